@@ -1,0 +1,17 @@
+# Aggressive: high desired speed, short headways and gaps, brisk acceleration, selfish and
+# eager lane changes.
+name: aggressive
+description: Fast, close following, eager and selfish lane changes.
+idm:
+  target_speed: 31.0
+  time_wanted: 0.8
+  distance_wanted: 7.0
+  acc_max: 6.0
+  comfort_acc_max: 4.0
+  comfort_acc_min: -6.0
+  delta: 4.0
+mobil:
+  politeness: 0.0
+  lane_change_min_acc_gain: 0.05
+  lane_change_max_braking_imposed: 3.0
+  lane_change_delay: 0.5

@@ -1,0 +1,17 @@
+# Defensive: low desired speed, long headways and gaps, gentle acceleration, polite and
+# reluctant lane changes.
+name: defensive
+description: Slow, long headways, gentle and polite, reluctant to change lanes.
+idm:
+  target_speed: 20.0
+  time_wanted: 2.6
+  distance_wanted: 14.0
+  acc_max: 4.0
+  comfort_acc_max: 1.5
+  comfort_acc_min: -3.0
+  delta: 4.0
+mobil:
+  politeness: 0.6
+  lane_change_min_acc_gain: 0.5
+  lane_change_max_braking_imposed: 1.0
+  lane_change_delay: 2.0

@@ -1,0 +1,185 @@
+"""The ``trajhf-rl`` command line: data generation and inspection (more tools join in later stages)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from trajhf_rl.data.commonroad import CommonRoadError
+from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, stack_scenes, write_dataset
+from trajhf_rl.data.profiles import ProfileError, ScenarioSuite, StyleProfile
+from trajhf_rl.data.schema import RasterConfig, SceneSchema, SchemaError
+
+log = logging.getLogger("trajhf_rl")
+
+DEFAULT_STYLES = ("normal", "aggressive", "defensive")
+
+
+def _schema(args: argparse.Namespace) -> SceneSchema:
+    r = RasterConfig(rows=args.raster_rows, cols=args.raster_cols, resolution=args.raster_resolution)
+    return SceneSchema(max_agents=args.max_agents, raster=r)
+
+
+def _add_schema_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-agents", type=int, default=16, help="neighbour agents kept per scene (nearest first)")
+    p.add_argument("--raster-rows", type=int, default=80, help="BEV raster cells along x")
+    p.add_argument("--raster-cols", type=int, default=32, help="BEV raster cells along y")
+    p.add_argument("--raster-resolution", type=float, default=1.25, help="BEV raster metres per cell")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _card_summary(card: dict) -> str:
+    st = card.get("statistics", {}).get("style", {})
+    def med(k: str) -> str:
+        v = st.get(k, {})
+        return f"{v['median']:.2f} [{v['q25']:.2f}, {v['q75']:.2f}]" if v.get("n") else "n/a"
+    lines = [
+        f"source: {card.get('source')}   style: {card.get('style')}   suite: {card.get('suite', {}).get('name', '-') if isinstance(card.get('suite'), dict) else card.get('suite', '-')}",
+        f"scenes: {card['num_scenes']} from {card['num_recordings']} recordings   splits: {card['splits']}",
+        f"schema v{card['schema_version']}   seed: {card.get('seed', '-')}   generated in {card.get('seconds', float('nan')):.1f} s",
+        f"speed m/s median [IQR]: {med('speed')}   headway s: {med('headway')}   |acc| m/s^2: {med('acc_abs')}   jerk: {med('jerk')}",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_data_highway(args: argparse.Namespace) -> int:
+    from trajhf_rl.data.highway import generate_highway, parse_style_mixture
+
+    out = Path(args.out)
+    check_output_dir(out, overwrite=args.overwrite)
+    mixture = parse_style_mixture(args.style)
+    styles = [(StyleProfile.load(n), w) for n, w in mixture]
+    suite = ScenarioSuite.load(args.suite)
+    if args.scenes < 1:
+        raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
+    schema = _schema(args)
+    t = time.perf_counter()
+    scenes, meta = generate_highway(styles, suite, args.scenes, seed=args.seed, workers=args.workers, schema=schema,
+                                    prune=not args.no_prune, progress=not args.quiet)
+    td = stack_scenes(scenes, schema)
+    seconds = time.perf_counter() - t
+    style_name = styles[0][0].name if len(styles) == 1 else "mixture"
+    meta.update({"source": "highway", "style": style_name, "seconds": seconds, "scenes_per_s": len(scenes) / seconds,
+                 "workers": args.workers})
+    card = write_dataset(out, td, schema=schema, meta=meta, split_seed=args.seed, overwrite=args.overwrite)
+    print(f"wrote {out}\n{_card_summary(card)}")
+    return 0
+
+
+def cmd_data_commonroad(args: argparse.Namespace) -> int:
+    from trajhf_rl.data.commonroad import collect_xml, commonroad_scenes
+
+    out = Path(args.out)
+    check_output_dir(out, overwrite=args.overwrite)
+    files = collect_xml(args.paths)
+    schema = _schema(args)
+    t = time.perf_counter()
+    scenes, meta = commonroad_scenes(files, schema, stride_s=args.stride, progress=not args.quiet)
+    if not scenes:
+        raise DatasetError("no scene could be cut from the given files (each needs a vehicle with 4 s of future)")
+    td = stack_scenes(scenes, schema)
+    seconds = time.perf_counter() - t
+    meta.update({"source": "commonroad", "style": "human", "seconds": seconds, "seed": args.seed})
+    card = write_dataset(out, td, schema=schema, meta=meta, split_seed=args.seed, overwrite=args.overwrite)
+    print(f"wrote {out} ({len(files)} files)\n{_card_summary(card)}")
+    return 0
+
+
+def cmd_data_info(args: argparse.Namespace) -> int:
+    ds = SceneDataset(args.path)
+    if args.json:
+        print(json.dumps(ds.card))
+    else:
+        print(f"{ds.path}\n{_card_summary(ds.card)}")
+    return 0
+
+
+def cmd_data_defaults(args: argparse.Namespace) -> int:
+    """The current main job: default highway datasets per style, NGSIM scenes, their cards."""
+    root = Path(args.out)
+    root.mkdir(parents=True, exist_ok=True)
+    made = []
+    for style in DEFAULT_STYLES:
+        out = root / f"highway-{style}"
+        if (out / "card.json").exists() and not args.overwrite:
+            log.info("%s exists, kept", out)
+        else:
+            ns = argparse.Namespace(**{**vars(args), "out": str(out), "style": style, "suite": "highway",
+                                        "scenes": args.scenes, "no_prune": False})
+            cmd_data_highway(ns)
+        made.append(out)
+    if args.ngsim:
+        out = root / "ngsim"
+        if (out / "card.json").exists() and not args.overwrite:
+            log.info("%s exists, kept", out)
+        else:
+            ns = argparse.Namespace(**{**vars(args), "out": str(out), "paths": [args.ngsim], "stride": 0.5})
+            cmd_data_commonroad(ns)
+        made.append(out)
+    print("\n== dataset cards ==")
+    for out in made:
+        print(f"\n{out}\n{_card_summary(SceneDataset(out).card)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="trajhf-rl", description=__doc__)
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="command", required=True)
+    data = sub.add_parser("data", help="generate and inspect scene datasets").add_subparsers(dest="data_cmd", required=True)
+
+    h = data.add_parser("highway", help="scenes from highway-env with a styled IDM/MOBIL ego")
+    h.add_argument("--style", required=True, help="style name in envs/styles, a YAML path, or a mixture 'normal:0.7,aggressive:0.3'")
+    h.add_argument("--scenes", type=int, required=True)
+    h.add_argument("--out", required=True)
+    h.add_argument("--suite", default="highway", help="scenario suite in envs/suites (or a YAML path)")
+    h.add_argument("--workers", type=int, default=1)
+    h.add_argument("--seed", type=int, default=0)
+    h.add_argument("--no-prune", action="store_true", help="keep far vehicles (slower)")
+    _add_schema_args(h)
+    h.set_defaults(func=cmd_data_highway)
+
+    c = data.add_parser("commonroad", help="scenes from CommonRoad XML recordings (NGSIM)")
+    c.add_argument("paths", nargs="+", help="XML files or folders of them")
+    c.add_argument("--out", required=True)
+    c.add_argument("--stride", type=float, default=0.5, help="seconds between scenes of one ego")
+    c.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split")
+    _add_schema_args(c)
+    c.set_defaults(func=cmd_data_commonroad)
+
+    i = data.add_parser("info", help="print a dataset's card")
+    i.add_argument("path")
+    i.add_argument("--json", action="store_true")
+    i.set_defaults(func=cmd_data_info)
+
+    d = data.add_parser("defaults", help="the default datasets: highway normal/aggressive/defensive (+ NGSIM)")
+    d.add_argument("--out", default="data")
+    d.add_argument("--scenes", type=int, default=1000, help="scenes per style")
+    d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--ngsim", default=None, help="folder of CommonRoad XML files to add as an 'ngsim' dataset")
+    _add_schema_args(d)
+    d.set_defaults(func=cmd_data_defaults)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except (ProfileError, DatasetError, CommonRoadError, SchemaError, ValueError, FileNotFoundError) as e:
+        print(f"trajhf-rl: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("trajhf-rl: interrupted; nothing partial was left behind", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,234 @@
+"""Real human driving from CommonRoad XML (NGSIM recordings), formats 2018b and 2020a.
+
+Parsed with ``xml.etree`` (no commonroad-io needed): lanelets become :class:`Lane` polylines,
+dynamic obstacles become tracks of a :class:`Recording`. State values may be ``exact`` or
+intervals (``intervalStart``/``intervalEnd``: the midpoint is used). NGSIM speeds and
+accelerations are noisy: both are smoothed with a centred moving average (``smooth_s``, 1 s)
+before anything is derived from them; a missing acceleration (2018b) is the derivative of the
+smoothed speed, smoothed again.
+"""
+
+from __future__ import annotations
+
+import logging
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from trajhf_rl.data.recording import Lane, Recording, extract_scene, moving_average, scene_frames_available
+from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.keys import SCENE
+
+log = logging.getLogger(__name__)
+
+VEHICLE_TYPES = {"car", "truck", "bus", "motorcycle", "taxi", "priorityVehicle", "parkedVehicle", "train"}
+EGO_TYPES = {"car", "truck", "bus", "taxi"}
+SUPPORTED_VERSIONS = {"2018b", "2020a"}
+
+
+class CommonRoadError(ValueError):
+    """A CommonRoad file is missing, truncated or malformed; the message names file and element."""
+
+
+def _value(el: ET.Element | None, path: str, where: str) -> float:
+    if el is None:
+        raise CommonRoadError(f"{where}: missing <{path}>")
+    exact = el.find("exact")
+    try:
+        if exact is not None:
+            return float(exact.text)
+        lo, hi = el.find("intervalStart"), el.find("intervalEnd")
+        if lo is not None and hi is not None:
+            return 0.5 * (float(lo.text) + float(hi.text))
+    except (TypeError, ValueError) as e:
+        raise CommonRoadError(f"{where}: <{path}> holds a non-numeric value") from e
+    raise CommonRoadError(f"{where}: <{path}> has neither <exact> nor <intervalStart>/<intervalEnd>")
+
+
+def _points(el: ET.Element | None, where: str) -> np.ndarray:
+    if el is None:
+        raise CommonRoadError(f"{where}: missing bound")
+    pts = []
+    for i, p in enumerate(el.findall("point")):
+        try:
+            pts.append((float(p.findtext("x")), float(p.findtext("y"))))
+        except (TypeError, ValueError) as e:
+            raise CommonRoadError(f"{where}: point {i} lacks a numeric <x>/<y>") from e
+    if len(pts) < 2:
+        raise CommonRoadError(f"{where}: expected at least 2 points, found {len(pts)}")
+    return np.asarray(pts, dtype=float)
+
+
+def _position(el: ET.Element | None, where: str) -> tuple[float, float]:
+    if el is None:
+        raise CommonRoadError(f"{where}: missing <position>")
+    p = el.find("point")
+    if p is None:  # interval positions: a shape; take its centre
+        p = el.find(".//center")
+    if p is None:
+        raise CommonRoadError(f"{where}: <position> has no <point> or shape <center>")
+    try:
+        return float(p.findtext("x")), float(p.findtext("y"))
+    except (TypeError, ValueError) as e:
+        raise CommonRoadError(f"{where}: <position> lacks a numeric <x>/<y>") from e
+
+
+def _resample_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if len(a) == len(b):
+        return a, b
+    n = max(len(a), len(b))
+
+    def rs(p: np.ndarray) -> np.ndarray:
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        t = np.linspace(0, s[-1], n)
+        return np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], 1)
+
+    return rs(a), rs(b)
+
+
+def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
+    """Parse one CommonRoad XML file into a :class:`Recording` (vehicles only, smoothed)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CommonRoadError(f"{path}: file not found")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise CommonRoadError(f"{path}: not well-formed XML ({e}); is the file truncated?") from e
+    if root.tag != "commonRoad":
+        raise CommonRoadError(f"{path}: root element is <{root.tag}>, expected <commonRoad>")
+    version = root.get("commonRoadVersion", "")
+    if version not in SUPPORTED_VERSIONS:
+        log.warning("%s: commonRoadVersion %r not tested (supported: %s)", path, version, sorted(SUPPORTED_VERSIONS))
+    try:
+        dt = float(root.get("timeStepSize", "0.1"))
+    except ValueError as e:
+        raise CommonRoadError(f"{path}: attribute timeStepSize is not a number") from e
+    lanes: list[Lane] = []
+    for ll in root.findall("lanelet"):
+        where = f"{path}: <lanelet id={ll.get('id')}>"
+        left, right = _resample_pair(_points(ll.find("leftBound"), where + " <leftBound>"), _points(ll.find("rightBound"), where + " <rightBound>"))
+        centre = 0.5 * (left + right)
+        width = float(np.mean(np.linalg.norm(left - right, axis=1)))
+        lanes.append(Lane(centre=centre, width=width, left=left, right=right))
+    if not lanes:
+        raise CommonRoadError(f"{path}: no <lanelet> elements")
+    obstacles = list(root.findall("dynamicObstacle"))
+    obstacles += [o for o in root.findall("obstacle") if (o.findtext("role") or "").strip() == "dynamic"]
+    tracks = []
+    for ob in obstacles:
+        oid = ob.get("id")
+        where = f"{path}: <{ob.tag} id={oid}>"
+        otype = (ob.findtext("type") or "").strip()
+        if otype not in VEHICLE_TYPES:
+            continue
+        rect = ob.find("shape/rectangle")
+        if rect is None:
+            raise CommonRoadError(f"{where}: missing <shape><rectangle>")
+        try:
+            length, width = float(rect.findtext("length")), float(rect.findtext("width"))
+        except (TypeError, ValueError) as e:
+            raise CommonRoadError(f"{where} <rectangle>: missing or non-numeric <length>/<width>") from e
+        states = [ob.find("initialState")] + list(ob.findall("trajectory/state"))
+        if states[0] is None:
+            raise CommonRoadError(f"{where}: missing <initialState>")
+        rows = []
+        for i, st in enumerate(states):
+            sw = f"{where} state {i}"
+            t = int(round(_value(st.find("time"), "time", sw)))
+            x, y = _position(st.find("position"), sw)
+            h = _value(st.find("orientation"), "orientation", sw)
+            v = _value(st.find("velocity"), "velocity", sw)
+            acc_el = st.find("acceleration")
+            a = _value(acc_el, "acceleration", sw) if acc_el is not None else np.nan
+            rows.append((t, x, y, h, v, a))
+        tracks.append((int(oid), otype, (length, width), np.asarray(rows)))
+    if not tracks:
+        raise CommonRoadError(f"{path}: no dynamic vehicle obstacles")
+    n_frames = int(max(tr[3][:, 0].max() for tr in tracks)) + 1
+    a_n = len(tracks)
+    xy = np.zeros((a_n, n_frames, 2))
+    heading = np.zeros((a_n, n_frames))
+    speed = np.zeros((a_n, n_frames))
+    acc = np.full((a_n, n_frames), np.nan)
+    valid = np.zeros((a_n, n_frames), bool)
+    size = np.zeros((a_n, 2))
+    for i, (_, _, sz, rows) in enumerate(tracks):
+        f = rows[:, 0].astype(int)
+        if (f < 0).any():
+            raise CommonRoadError(f"{path}: obstacle {tracks[i][0]} has a negative time step")
+        xy[i, f] = rows[:, 1:3]
+        heading[i, f] = np.unwrap(rows[:, 3])
+        speed[i, f] = rows[:, 4]
+        acc[i, f] = rows[:, 5]
+        valid[i, f] = True
+        size[i] = sz
+    win = max(1, int(round(smooth_s / dt)))
+    win += 1 - win % 2  # odd, centred
+    speed = np.maximum(moving_average(speed, valid, win), 0.0)
+    have_acc = np.isfinite(acc) & valid
+    derived = np.where(valid, np.gradient(speed, dt, axis=1), 0.0)
+    acc = np.where(have_acc, acc, derived)
+    acc = moving_average(acc, valid, win)
+    heading = (heading + np.pi) % (2 * np.pi) - np.pi
+    rec = Recording(
+        name=path.stem, dt=dt, xy=xy, heading=heading, speed=speed, acc=acc, valid=valid, size=size, lanes=lanes,
+        agent_ids=np.array([t[0] for t in tracks]),
+    )
+    rec.ego_candidates = np.array([t[1] in EGO_TYPES for t in tracks])  # type: ignore[attr-defined]
+    rec.version = version  # type: ignore[attr-defined]
+    return rec
+
+
+def collect_xml(paths: list[str | Path]) -> list[Path]:
+    """Expand files and folders (their ``*.xml``) into a sorted file list; errors on empty input."""
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(p.glob("*.xml"))
+            if not found:
+                raise CommonRoadError(f"{p}: folder holds no .xml files")
+            files.extend(found)
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise CommonRoadError(f"{p}: no such file or folder")
+    if not files:
+        raise CommonRoadError("no CommonRoad files given")
+    return sorted(dict.fromkeys(f.resolve() for f in files))
+
+
+def commonroad_scenes(
+    files: list[Path], schema: SceneSchema | None = None, *, stride_s: float = 0.5, progress: bool = True
+) -> tuple[list[dict], dict]:
+    """Every recorded vehicle as the ego in turn, every ``stride_s`` where 4 s of future exist."""
+    import time
+
+    schema = schema or SceneSchema()
+    scenes: list[dict] = []
+    per_file = []
+    for fi, f in enumerate(tqdm(files, desc="commonroad", unit="file", disable=not progress)):
+        t = time.perf_counter()
+        rec = parse_commonroad(f)
+        step = int(round(stride_s / rec.dt))
+        n = 0
+        for ego in range(rec.num_agents):
+            if not rec.ego_candidates[ego]:
+                continue
+            frames = np.flatnonzero(rec.valid[ego])
+            for f0 in range(int(frames[0]), int(frames[-1]) + 1, step):
+                if not scene_frames_available(rec, ego, f0, schema, min_history=0):
+                    continue
+                s = extract_scene(rec, ego, f0, schema)
+                s[SCENE.style] = np.int64(0)
+                s[SCENE.source] = np.int64(1)
+                s[SCENE.recording_id] = np.int64(fi * 1_000_000 + int(rec.agent_ids[ego]))
+                s[SCENE.time] = np.float32(f0 * rec.dt)
+                scenes.append(s)
+                n += 1
+        per_file.append({"file": f.name, "version": rec.version, "vehicles": rec.num_agents, "scenes": n,
+                         "seconds": round(time.perf_counter() - t, 3)})
+    meta = {"files": per_file, "styles": ["human"], "stride_s": stride_s}
+    return scenes, meta

@@ -1,0 +1,214 @@
+"""Datasets on disk: tensordict memmap storage per split plus a JSON card.
+
+Layout of a dataset folder::
+
+    DIR/card.json            source, style(s), suite, counts, seeds, schema, statistics
+    DIR/{train,val,test}/    one memory-mapped TensorDict per split
+
+A dataset is written into a sibling temporary folder and renamed into place only when complete
+(the card is the last file written), so an interrupted run never leaves a folder that looks
+like a dataset. Splits are by recording (a simulated episode or a recorded car).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from trajhf_rl.data.schema import SCHEMA_VERSION, SceneSchema, validate
+from trajhf_rl.keys import SCENE
+
+SPLITS = ("train", "val", "test")
+CARD = "card.json"
+
+
+class DatasetError(ValueError):
+    """A dataset folder is missing, incomplete, or of another schema version."""
+
+
+def stack_scenes(scenes: list[dict], schema: SceneSchema) -> TensorDict:
+    """Stack per-scene numpy dicts (keyed by schema key) into one batched TensorDict."""
+    td = TensorDict({}, batch_size=[len(scenes)])
+    dtypes = schema.dtypes()
+    for key in schema.shapes():
+        if key == SCENE.scene_id:
+            continue
+        arr = np.stack([np.asarray(s[key]) for s in scenes]) if scenes else np.zeros((0, *schema.shapes()[key]))
+        td.set(key, torch.as_tensor(arr).to(dtypes[key]))
+    td.set(SCENE.scene_id, torch.arange(len(scenes), dtype=torch.int64))
+    return td
+
+
+def split_by_recording(recording_ids: torch.Tensor, fractions=(0.8, 0.1, 0.1), seed: int = 0) -> dict[str, torch.Tensor]:
+    """Indices of each split; every recording lands in exactly one split.
+
+    Example:
+        >>> ids = torch.tensor([0, 0, 1, 1, 2, 3, 4, 5, 6, 7, 8, 9])
+        >>> s = split_by_recording(ids)
+        >>> sum(len(v) for v in s.values())
+        12
+    """
+    uniq = torch.unique(recording_ids)
+    g = torch.Generator().manual_seed(seed)
+    perm = uniq[torch.randperm(len(uniq), generator=g)]
+    n = len(uniq)
+    n_train = int(round(fractions[0] * n))
+    n_val = int(round(fractions[1] * n))
+    if n >= 3:
+        n_train = min(max(n_train, 1), n - 2)
+        n_val = max(n_val, 1)
+    groups = {"train": perm[:n_train], "val": perm[n_train : n_train + n_val], "test": perm[n_train + n_val :]}
+    return {k: torch.nonzero(torch.isin(recording_ids, v)).flatten() for k, v in groups.items()}
+
+
+def _float_stats(td: TensorDict) -> dict:
+    from trajhf_rl.data.style_stats import style_statistics, summarize
+
+    stats: dict = {}
+    if td.batch_size[0] == 0:
+        return stats
+    speed = td.get(SCENE.ego_state)[:, 0]
+    fut = td.get(SCENE.future)
+    stats["ego_speed"] = {"mean": speed.mean().item(), "std": speed.std().item(), "min": speed.min().item(), "max": speed.max().item()}
+    stats["future_final_x"] = {"mean": fut[:, -1, 0].mean().item(), "std": fut[:, -1, 0].std().item()}
+    stats["future_final_y"] = {"mean": fut[:, -1, 1].mean().item(), "std": fut[:, -1, 1].std().item()}
+    stats["agents_per_scene"] = td.get(SCENE.agents_mask).sum(-1).float().mean().item()
+    stats["lanes_per_scene"] = td.get(SCENE.lanes_mask).any(-1).sum(-1).float().mean().item()
+    stats["style"] = summarize(style_statistics(td))
+    return stats
+
+
+def write_dataset(
+    out: str | Path,
+    scenes: TensorDict,
+    *,
+    schema: SceneSchema,
+    meta: dict,
+    split_seed: int = 0,
+    fractions=(0.8, 0.1, 0.1),
+    overwrite: bool = False,
+) -> dict:
+    """Validate, split and write ``scenes`` to ``out`` atomically; return the card."""
+    out = Path(out)
+    check_output_dir(out, overwrite=overwrite)
+    validate(scenes, schema, where=str(out))
+    splits = split_by_recording(scenes.get(SCENE.recording_id), fractions, seed=split_seed)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        for name in SPLITS:
+            part = scenes[splits[name]]
+            part.memmap_(tmp / name)
+        card = {
+            "schema_version": SCHEMA_VERSION,
+            "schema": schema.to_dict(),
+            "num_scenes": int(scenes.batch_size[0]),
+            "num_recordings": int(torch.unique(scenes.get(SCENE.recording_id)).numel()),
+            "splits": {n: int(len(splits[n])) for n in SPLITS},
+            "split_seed": split_seed,
+            "split_fractions": list(fractions),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            **meta,
+            "statistics": _float_stats(scenes),
+        }
+        (tmp / CARD).write_text(json.dumps(card, indent=2))
+        if out.exists():
+            shutil.rmtree(out) if overwrite else out.rmdir()
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return card
+
+
+def check_output_dir(out: Path, *, overwrite: bool = False) -> None:
+    """Refuse an output folder that holds another dataset or other files (unless ``overwrite``)."""
+    out = Path(out)
+    if not out.exists() or overwrite:
+        if overwrite and out.exists() and not (out / CARD).exists() and any(out.iterdir()):
+            raise DatasetError(f"{out}: holds files that are not a dataset; refusing to overwrite")
+        return
+    if (out / CARD).exists():
+        raise DatasetError(f"{out}: already holds a dataset (pass --overwrite to replace it)")
+    if any(out.iterdir()):
+        raise DatasetError(f"{out}: folder is not empty")
+
+
+class SceneDataset:
+    """A dataset folder: its card and lazily memory-mapped splits.
+
+    Example:
+        >>> ds = SceneDataset("data/highway-normal")  # doctest: +SKIP
+        >>> batch = next(iter(ds.dataloader("train", batch_size=32)))  # doctest: +SKIP
+        >>> batch["future"].shape  # doctest: +SKIP
+        torch.Size([32, 8, 3])
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        card = self.path / CARD
+        if not card.is_file():
+            raise DatasetError(f"{self.path}: not a dataset (no {CARD}; an interrupted write leaves none)")
+        try:
+            self.card = json.loads(card.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{card}: not valid JSON ({e})") from e
+        if self.card.get("schema_version") != SCHEMA_VERSION:
+            raise DatasetError(
+                f"{card}: schema_version {self.card.get('schema_version')}, this trajhf-rl reads {SCHEMA_VERSION}; regenerate the dataset"
+            )
+        self.schema = SceneSchema.from_dict(self.card["schema"])
+        self._splits: dict[str, TensorDict] = {}
+
+    @property
+    def style_names(self) -> list[str]:
+        return list(self.card.get("styles", []))
+
+    def split(self, name: str) -> TensorDict:
+        """The memory-mapped TensorDict of a split (nothing is read until indexed)."""
+        if name not in SPLITS:
+            raise DatasetError(f"unknown split '{name}', expected one of {SPLITS}")
+        if name not in self._splits:
+            d = self.path / name
+            if not d.is_dir():
+                raise DatasetError(f"{d}: split folder missing")
+            self._splits[name] = TensorDict.load_memmap(d)
+        return self._splits[name]
+
+    def __len__(self) -> int:
+        return int(self.card["num_scenes"])
+
+    def dataloader(self, split: str, batch_size: int, *, shuffle: bool = True, seed: int = 0, drop_last: bool = False):
+        """A DataLoader of batched TensorDicts read from the memmap one batch at a time."""
+        td = self.split(split)
+        g = torch.Generator().manual_seed(seed)
+        return torch.utils.data.DataLoader(
+            range(td.batch_size[0]), batch_size=batch_size, shuffle=shuffle, generator=g, drop_last=drop_last,
+            collate_fn=lambda idx: td[torch.as_tensor(idx)],
+        )
+
+    def replay_buffer(self, split: str, batch_size: int, *, without_replacement: bool = True):
+        """A TorchRL ReplayBuffer sampling straight from the memmap storage."""
+        from torchrl.data import ReplayBuffer, TensorStorage
+        from torchrl.data.replay_buffers.samplers import RandomSampler, SamplerWithoutReplacement
+
+        td = self.split(split)
+        sampler = SamplerWithoutReplacement() if without_replacement else RandomSampler()
+        rb = ReplayBuffer(storage=TensorStorage(td), sampler=sampler, batch_size=batch_size)
+        return rb
+
+    def iter_batches(self, split: str, batch_size: int) -> Iterator[TensorDict]:
+        """Sequential batches (no shuffling)."""
+        td = self.split(split)
+        for i in range(0, td.batch_size[0], batch_size):
+            yield td[i : i + batch_size]

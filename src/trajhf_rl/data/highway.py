@@ -1,0 +1,269 @@
+"""Scenes from highway-env with the ego driven by IDM/MOBIL from a style profile.
+
+One episode: reset the scenario with a seed, replace the ego by a vehicle of the style's
+``IDMVehicle`` subclass, simulate at the suite's frequency (pruning far vehicles), record every
+vehicle's track, and cut ``scenes_per_episode`` scenes at ``warmup_s + i * scene_stride_s``.
+Episodes are seeded by ``seed + episode index``, so results do not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import multiprocessing as mp
+import numpy as np
+from tqdm.auto import tqdm
+
+from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+from trajhf_rl.data.recording import Lane, Recording, extract_scene, scene_frames_available
+from trajhf_rl.data.schema import SceneSchema
+
+log = logging.getLogger(__name__)
+
+_LANE_STEP = 4.0  # m between sampled lane points
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """What one worker task simulates."""
+
+    episode: int
+    seed: int
+    style: StyleProfile
+    style_index: int
+    suite: ScenarioSuite
+    prune: bool = True
+
+
+def _lane_geometry(road, x_lo: float, x_hi: float) -> list[Lane]:
+    lanes = []
+    for lane in road.network.lanes_list():
+        if lane.length > 2000:  # long straight lanes: sample the episode's window only
+            s_lo = max(0.0, lane.local_coordinates(np.array([x_lo, 0.0]))[0])
+            s_hi = min(lane.length, lane.local_coordinates(np.array([x_hi, 0.0]))[0])
+        else:
+            s_lo, s_hi = 0.0, lane.length
+        if s_hi - s_lo < 1.0:
+            continue
+        s = np.linspace(s_lo, s_hi, max(2, int((s_hi - s_lo) / _LANE_STEP) + 1))
+        centre = np.array([lane.position(si, 0.0) for si in s])
+        width = float(np.mean([lane.width_at(si) for si in s]))
+        lanes.append(Lane(centre=centre, width=width))
+    return lanes
+
+
+def simulate_episode(spec: EpisodeSpec) -> Recording | None:
+    """Run one episode and return its recording (None when the ego crashed before any scene)."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    suite = spec.suite
+    cfg = dict(suite.config)
+    cfg["simulation_frequency"] = suite.simulation_frequency
+    cfg["policy_frequency"] = 1
+    env = gym.make(suite.env_id, config=cfg, render_mode=None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env.reset(seed=spec.seed)
+    u = env.unwrapped
+    road = u.road
+    old = u.vehicle
+    ego = spec.style.vehicle_class().create_from(old)
+    ego.target_speed = spec.style.target_speed
+    road.vehicles[road.vehicles.index(old)] = ego
+    u.controlled_vehicles[0] = ego
+    dt = 1.0 / suite.simulation_frequency
+    t_end = suite.warmup_s + suite.scene_stride_s * (suite.scenes_per_episode - 1) + 4.0
+    n_frames = int(round(t_end / dt)) + 1
+    prune_cfg = suite.prune if (spec.prune and suite.prune) else None
+    tracks: dict[int, dict] = {}
+    order: list[int] = []
+    x_lo, x_hi = float(ego.position[0]), float(ego.position[0])
+
+    def record(f: int) -> None:
+        for v in road.vehicles:
+            k = id(v)
+            if k not in tracks:
+                tracks[k] = {"first": f, "rows": [], "size": (float(v.LENGTH), float(v.WIDTH))}
+                order.append(k)
+            tr = tracks[k]
+            acc = float(v.action.get("acceleration", 0.0)) if isinstance(v.action, dict) else 0.0
+            tr["rows"].append((f, v.position[0], v.position[1], v.heading, v.speed, acc))
+
+    def prune() -> None:
+        if prune_cfg is None:
+            return
+        ex = ego.position[0]
+        road.vehicles = [
+            v for v in road.vehicles if v is ego or (-prune_cfg["behind"] <= v.position[0] - ex <= prune_cfg["ahead"])
+        ]
+
+    prune()
+    ego_idx_key = id(ego)
+    crashed_at = None
+    for f in range(n_frames):
+        if f > 0:
+            road.act()
+            road.step(dt)
+            if f % suite.simulation_frequency == 0:
+                prune()
+        record(f)
+        x_lo, x_hi = min(x_lo, ego.position[0]), max(x_hi, ego.position[0])
+        if ego.crashed and crashed_at is None:
+            crashed_at = f
+            break
+    env.close()
+    a = len(order)
+    nf = f + 1
+    xy = np.zeros((a, nf, 2))
+    heading = np.zeros((a, nf))
+    speed = np.zeros((a, nf))
+    acc = np.zeros((a, nf))
+    valid = np.zeros((a, nf), bool)
+    size = np.zeros((a, 2))
+    ego_row = 0
+    for i, k in enumerate(order):
+        rows = np.array(tracks[k]["rows"])
+        fr = rows[:, 0].astype(int)
+        xy[i, fr] = rows[:, 1:3]
+        heading[i, fr], speed[i, fr], acc[i, fr] = rows[:, 3], rows[:, 4], rows[:, 5]
+        valid[i, fr] = True
+        size[i] = tracks[k]["size"]
+        if k == ego_idx_key:
+            ego_row = i
+    # ego first
+    perm = np.r_[ego_row, np.delete(np.arange(a), ego_row)]
+    rec = Recording(
+        name=f"{suite.name}-{spec.style.name}-ep{spec.episode}",
+        dt=dt,
+        xy=xy[perm],
+        heading=heading[perm],
+        speed=speed[perm],
+        acc=acc[perm],
+        valid=valid[perm],
+        size=size[perm],
+        lanes=_lane_geometry(road, x_lo - 150.0, x_hi + 250.0),
+    )
+    rec.crashed_at = crashed_at  # type: ignore[attr-defined]
+    return rec
+
+
+def episode_scenes(spec: EpisodeSpec, schema: SceneSchema) -> list[dict]:
+    """Simulate one episode and cut its scenes (dicts of numpy arrays keyed by schema key)."""
+    from trajhf_rl.keys import SCENE
+
+    rec = simulate_episode(spec)
+    out = []
+    suite = spec.suite
+    for i in range(suite.scenes_per_episode):
+        t0 = suite.warmup_s + i * suite.scene_stride_s
+        f0 = int(round(t0 / rec.dt))
+        if not scene_frames_available(rec, 0, f0, schema, min_history=schema.history):
+            continue
+        s = extract_scene(rec, 0, f0, schema)
+        s[SCENE.style] = np.int64(spec.style_index)
+        s[SCENE.source] = np.int64(0)
+        s[SCENE.recording_id] = np.int64(spec.episode)
+        s[SCENE.time] = np.float32(t0)
+        out.append(s)
+    return out
+
+
+def _worker(args: tuple[list[EpisodeSpec], SceneSchema]) -> list[dict]:
+    specs, schema = args
+    out = []
+    for spec in specs:
+        out.extend(episode_scenes(spec, schema))
+    return out
+
+
+def _init_worker() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    logging.getLogger("highway_env").setLevel(logging.ERROR)
+
+
+def parse_style_mixture(spec: str) -> list[tuple[str, float]]:
+    """``"normal:0.7,aggressive:0.15,defensive:0.15"`` -> [(name, weight)]; ``"aggressive"`` -> [(aggressive, 1)]."""
+    out = []
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        name, _, w = part.partition(":")
+        try:
+            weight = float(w) if w else 1.0
+        except ValueError as e:
+            raise ValueError(f"style mixture '{spec}': weight of '{name}' is not a number: {w!r}") from e
+        if weight <= 0:
+            raise ValueError(f"style mixture '{spec}': weight of '{name}' must be > 0")
+        out.append((name, weight))
+    if not out:
+        raise ValueError("empty style specification")
+    return out
+
+
+def generate_highway(
+    styles: list[tuple[StyleProfile, float]],
+    suite: ScenarioSuite,
+    num_scenes: int,
+    *,
+    seed: int = 0,
+    workers: int = 1,
+    schema: SceneSchema | None = None,
+    prune: bool = True,
+    progress: bool = True,
+) -> tuple[list[dict], dict]:
+    """Generate at least ``num_scenes`` scenes (trimmed to exactly that many).
+
+    ``styles``: profiles with mixture weights; each episode's style is drawn from them with a
+    generator seeded by ``seed``. Returns the scenes and generation metadata for the card.
+    """
+    schema = schema or SceneSchema()
+    weights = np.array([w for _, w in styles], dtype=float)
+    weights /= weights.sum()
+    rng = np.random.default_rng(seed)
+    per_ep = suite.scenes_per_episode
+    n_eps = int(np.ceil(num_scenes / per_ep * 1.08)) + 2  # a margin for crashed episodes
+    choice = rng.choice(len(styles), size=n_eps, p=weights)
+    specs = [
+        EpisodeSpec(episode=e, seed=seed * 1_000_003 + e, style=styles[c][0], style_index=int(c), suite=suite, prune=prune)
+        for e, c in enumerate(choice)
+    ]
+    chunk = 4
+    tasks = [(specs[i : i + chunk], schema) for i in range(0, len(specs), chunk)]
+    scenes: list[dict] = []
+    bar = tqdm(total=num_scenes, desc=f"highway {suite.name}", unit="scene", disable=not progress)
+    if workers <= 1:
+        _init_worker()
+        it = map(_worker, tasks)
+        pool = None
+    else:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"), initializer=_init_worker)
+        it = pool.map(_worker, tasks)
+    try:
+        for res in it:
+            scenes.extend(res)
+            bar.update(min(len(res), max(0, num_scenes - bar.n)))
+            if len(scenes) >= num_scenes:
+                break
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    if len(scenes) < num_scenes:
+        raise RuntimeError(f"only {len(scenes)} of {num_scenes} scenes could be generated (crashed episodes)")
+    scenes = scenes[:num_scenes]
+    meta = {
+        "suite": suite.to_dict(),
+        "styles": [p.name for p, _ in styles],
+        "style_profiles": [p.to_dict() for p, _ in styles],
+        "style_weights": weights.tolist(),
+        "seed": seed,
+        "episodes": len({int(s[("recording_id")]) for s in scenes}) if False else None,
+        "pruned": prune,
+    }
+    return scenes, meta

@@ -1,0 +1,178 @@
+"""Driving-style profiles and scenario suites, read from YAML files in ``envs/``.
+
+A name is resolved as a path to a YAML file if one exists, else as ``<envs>/styles/<name>.yaml``
+(or ``suites/``), where ``<envs>`` is ``$TRAJHF_ENVS_DIR`` or the repository's ``envs/``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import yaml
+
+_REPO_ENVS = Path(__file__).resolve().parents[3] / "envs"
+
+
+class ProfileError(ValueError):
+    """A style profile or suite file is missing or malformed."""
+
+
+def envs_dir() -> Path:
+    """The folder holding ``styles/`` and ``suites/``."""
+    return Path(os.environ.get("TRAJHF_ENVS_DIR", _REPO_ENVS))
+
+
+def available(kind: str) -> list[str]:
+    """Names of the available ``styles`` or ``suites``."""
+    d = envs_dir() / kind
+    return sorted(p.stem for p in d.glob("*.yaml")) if d.is_dir() else []
+
+
+def _resolve(name: str, kind: str) -> Path:
+    p = Path(name)
+    if p.suffix in (".yaml", ".yml") and p.is_file():
+        return p
+    cand = envs_dir() / kind / f"{name}.yaml"
+    if cand.is_file():
+        return cand
+    raise ProfileError(f"unknown {kind[:-1]} '{name}': no file {cand} (available: {', '.join(available(kind)) or 'none'})")
+
+
+def _load_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ProfileError(f"{path}: not valid YAML ({e})") from e
+    if not isinstance(data, dict):
+        raise ProfileError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+@dataclass(frozen=True)
+class StyleProfile:
+    """IDM/MOBIL parameters that define a driving style.
+
+    Example:
+        >>> p = StyleProfile.load("aggressive")
+        >>> p.target_speed > StyleProfile.load("defensive").target_speed
+        True
+    """
+
+    name: str
+    target_speed: float
+    time_wanted: float
+    distance_wanted: float
+    acc_max: float
+    comfort_acc_max: float
+    comfort_acc_min: float
+    delta: float
+    politeness: float
+    lane_change_min_acc_gain: float
+    lane_change_max_braking_imposed: float
+    lane_change_delay: float
+    description: str = ""
+
+    _RANGES = {
+        "target_speed": (1.0, 60.0),
+        "time_wanted": (0.1, 10.0),
+        "distance_wanted": (1.0, 50.0),
+        "acc_max": (0.1, 15.0),
+        "comfort_acc_max": (0.1, 15.0),
+        "comfort_acc_min": (-15.0, -0.1),
+        "delta": (1.0, 10.0),
+        "politeness": (0.0, 1.0),
+        "lane_change_min_acc_gain": (0.0, 10.0),
+        "lane_change_max_braking_imposed": (0.0, 15.0),
+        "lane_change_delay": (0.1, 20.0),
+    }
+
+    @classmethod
+    def load(cls, name: str) -> StyleProfile:
+        """Load a profile by name or path; errors name the file and field."""
+        path = _resolve(name, "styles")
+        data = _load_yaml(path)
+        flat: dict = {"name": str(data.get("name", path.stem)), "description": str(data.get("description", ""))}
+        for section in ("idm", "mobil"):
+            sec = data.get(section)
+            if not isinstance(sec, dict):
+                raise ProfileError(f"{path}: missing section '{section}'")
+            flat.update(sec)
+        for fname, (lo, hi) in cls._RANGES.items():
+            if fname not in flat:
+                raise ProfileError(f"{path}: missing field '{fname}'")
+            try:
+                v = float(flat[fname])
+            except (TypeError, ValueError) as e:
+                raise ProfileError(f"{path}: field '{fname}' must be a number, got {flat[fname]!r}") from e
+            if not lo <= v <= hi:
+                raise ProfileError(f"{path}: field '{fname}' = {v} outside [{lo}, {hi}]")
+            flat[fname] = v
+        unknown = set(flat) - set(cls._RANGES) - {"name", "description"}
+        if unknown:
+            raise ProfileError(f"{path}: unknown fields {sorted(unknown)}")
+        return cls(**flat)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def vehicle_class(self):
+        """An ``IDMVehicle`` subclass with this profile's parameters (highway-env)."""
+        from highway_env.vehicle.behavior import IDMVehicle
+
+        attrs = {
+            "ACC_MAX": self.acc_max,
+            "COMFORT_ACC_MAX": self.comfort_acc_max,
+            "COMFORT_ACC_MIN": self.comfort_acc_min,
+            "DISTANCE_WANTED": self.distance_wanted,
+            "TIME_WANTED": self.time_wanted,
+            "DELTA": self.delta,
+            "POLITENESS": self.politeness,
+            "LANE_CHANGE_MIN_ACC_GAIN": self.lane_change_min_acc_gain,
+            "LANE_CHANGE_MAX_BRAKING_IMPOSED": self.lane_change_max_braking_imposed,
+            "LANE_CHANGE_DELAY": self.lane_change_delay,
+        }
+        return type(f"{self.name.title().replace('-', '')}StyleVehicle", (IDMVehicle,), attrs)
+
+
+@dataclass(frozen=True)
+class ScenarioSuite:
+    """A highway-env scenario and how scenes are cut from its episodes.
+
+    Example:
+        >>> ScenarioSuite.load("highway").env_id
+        'highway-v0'
+    """
+
+    name: str
+    env_id: str
+    config: dict = field(default_factory=dict)
+    simulation_frequency: int = 10
+    warmup_s: float = 4.0
+    scene_stride_s: float = 4.0
+    scenes_per_episode: int = 3
+    prune: dict | None = None
+
+    @classmethod
+    def load(cls, name: str) -> ScenarioSuite:
+        path = _resolve(name, "suites")
+        data = _load_yaml(path)
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(data) - known
+        if unknown:
+            raise ProfileError(f"{path}: unknown fields {sorted(unknown)}")
+        if "env_id" not in data:
+            raise ProfileError(f"{path}: missing field 'env_id'")
+        data.setdefault("name", path.stem)
+        suite = cls(**data)
+        if suite.warmup_s < 2.0:
+            raise ProfileError(f"{path}: field 'warmup_s' = {suite.warmup_s}, expected >= 2.0 (2 s of history)")
+        if suite.scenes_per_episode < 1:
+            raise ProfileError(f"{path}: field 'scenes_per_episode' must be >= 1")
+        if int(suite.simulation_frequency) % 2:
+            raise ProfileError(f"{path}: field 'simulation_frequency' must be even (scenes are at 2 Hz)")
+        return suite
+
+    def to_dict(self) -> dict:
+        return asdict(self)

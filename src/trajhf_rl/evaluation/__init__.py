@@ -1,0 +1,1 @@
+"""Evaluation: displacement metrics, diversity, and (later) BOE, closed-loop scores, plots."""

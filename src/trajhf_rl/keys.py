@@ -1,0 +1,59 @@
+"""Canonical TensorDict keys of trajhf-rl.
+
+Every stage reads and writes scenes through these names, defined once here. Nested keys are
+tuples, exactly as in TorchRL. Losses and modules accept a ``set_keys`` override where a user
+wants other names.
+
+Shape vocabulary used throughout the docs: ``B`` batch of scenes, ``K`` samples per scene,
+``T`` denoising steps, ``L`` future waypoints (8), ``H`` history steps (4), ``N`` neighbour
+agents, ``P`` lane polylines, ``S`` points per polyline, ``C x Hr x Wr`` the BEV raster.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+NestedKey = str | tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class SceneKeys:
+    """Keys of one scene (or a batch of scenes) in a TensorDict.
+
+    Example:
+        >>> from trajhf_rl.keys import SCENE
+        >>> SCENE.future
+        'future'
+        >>> SCENE.agents_pose
+        ('agents', 'pose')
+    """
+
+    # ego
+    ego_state: NestedKey = ("ego", "state")  # [3] speed m/s, long. acceleration m/s^2, yaw rate rad/s
+    ego_size: NestedKey = ("ego", "size")  # [2] length, width m
+    ego_history: NestedKey = ("ego", "history")  # [H, 3] x, y m, heading rad in the current ego frame
+    ego_history_mask: NestedKey = ("ego", "history_mask")  # [H] bool
+    # neighbour agents at t = 0, in the ego frame
+    agents_pose: NestedKey = ("agents", "pose")  # [N, 3] x, y m, heading rad
+    agents_velocity: NestedKey = ("agents", "velocity")  # [N, 2] vx, vy m/s
+    agents_size: NestedKey = ("agents", "size")  # [N, 2] length, width m
+    agents_mask: NestedKey = ("agents", "mask")  # [N] bool
+    agents_future: NestedKey = ("agents", "future")  # [N, L, 2] x, y m (for headway and TTC)
+    agents_future_mask: NestedKey = ("agents", "future_mask")  # [N, L] bool
+    # road geometry, in the ego frame
+    lanes: NestedKey = ("map", "lanes")  # [P, S, 2] centreline points m
+    lanes_mask: NestedKey = ("map", "lanes_mask")  # [P, S] bool
+    lane_width: NestedKey = ("map", "lane_width")  # [P] m
+    bev: NestedKey = "bev"  # [C, Hr, Wr] uint8 raster
+    # target and labels
+    future: NestedKey = "future"  # [L, 3] x, y m, heading rad at 0.5 s spacing
+    style: NestedKey = "style"  # [] int64 index into the dataset card's style names
+    source: NestedKey = "source"  # [] int64 (0 highway-env, 1 CommonRoad)
+    scene_id: NestedKey = "scene_id"  # [] int64 unique within a dataset
+    recording_id: NestedKey = "recording_id"  # [] int64 episode or recorded car (split unit)
+    time: NestedKey = "time"  # [] float32 s since the recording started
+
+
+SCENE = SceneKeys()
+
+SOURCES = ("highway", "commonroad")

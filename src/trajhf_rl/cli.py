@@ -35,14 +35,19 @@ def _add_schema_args(p: argparse.ArgumentParser) -> None:
 
 def _card_summary(card: dict) -> str:
     st = card.get("statistics", {}).get("style", {})
+
     def med(k: str) -> str:
         v = st.get(k, {})
         return f"{v['median']:.2f} [{v['q25']:.2f}, {v['q75']:.2f}]" if v.get("n") else "n/a"
+
+    suite = card.get("suite", {}).get("name", "-") if isinstance(card.get("suite"), dict) else "-"
+    secs = card.get("seconds", float("nan"))
     lines = [
-        f"source: {card.get('source')}   style: {card.get('style')}   suite: {card.get('suite', {}).get('name', '-') if isinstance(card.get('suite'), dict) else card.get('suite', '-')}",
+        f"source: {card.get('source')}   style: {card.get('style')}   suite: {suite}",
         f"scenes: {card['num_scenes']} from {card['num_recordings']} recordings   splits: {card['splits']}",
-        f"schema v{card['schema_version']}   seed: {card.get('seed', '-')}   generated in {card.get('seconds', float('nan')):.1f} s",
-        f"speed m/s median [IQR]: {med('speed')}   headway s: {med('headway')}   |acc| m/s^2: {med('acc_abs')}   jerk: {med('jerk')}",
+        f"schema v{card['schema_version']}   seed: {card.get('seed', '-')}   generated in {secs:.1f} s",
+        f"speed m/s median [IQR]: {med('speed')}   headway s: {med('headway')}",
+        f"|acc| m/s^2: {med('acc_abs')}   jerk m/s^3: {med('jerk')}",
     ]
     return "\n".join(lines)
 
@@ -59,13 +64,28 @@ def cmd_data_highway(args: argparse.Namespace) -> int:
         raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
     schema = _schema(args)
     t = time.perf_counter()
-    scenes, meta = generate_highway(styles, suite, args.scenes, seed=args.seed, workers=args.workers, schema=schema,
-                                    prune=not args.no_prune, progress=not args.quiet)
+    scenes, meta = generate_highway(
+        styles,
+        suite,
+        args.scenes,
+        seed=args.seed,
+        workers=args.workers,
+        schema=schema,
+        prune=not args.no_prune,
+        progress=not args.quiet,
+    )
     td = stack_scenes(scenes, schema)
     seconds = time.perf_counter() - t
     style_name = styles[0][0].name if len(styles) == 1 else "mixture"
-    meta.update({"source": "highway", "style": style_name, "seconds": seconds, "scenes_per_s": len(scenes) / seconds,
-                 "workers": args.workers})
+    meta.update(
+        {
+            "source": "highway",
+            "style": style_name,
+            "seconds": seconds,
+            "scenes_per_s": len(scenes) / seconds,
+            "workers": args.workers,
+        }
+    )
     card = write_dataset(out, td, schema=schema, meta=meta, split_seed=args.seed, overwrite=args.overwrite)
     print(f"wrote {out}\n{_card_summary(card)}")
     return 0
@@ -109,8 +129,16 @@ def cmd_data_defaults(args: argparse.Namespace) -> int:
         if (out / "card.json").exists() and not args.overwrite:
             log.info("%s exists, kept", out)
         else:
-            ns = argparse.Namespace(**{**vars(args), "out": str(out), "style": style, "suite": "highway",
-                                        "scenes": args.scenes, "no_prune": False})
+            ns = argparse.Namespace(
+                **{
+                    **vars(args),
+                    "out": str(out),
+                    "style": style,
+                    "suite": "highway",
+                    "scenes": args.scenes,
+                    "no_prune": False,
+                }
+            )
             cmd_data_highway(ns)
         made.append(out)
     if args.ngsim:
@@ -131,10 +159,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajhf-rl", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command", required=True)
-    data = sub.add_parser("data", help="generate and inspect scene datasets").add_subparsers(dest="data_cmd", required=True)
+    data = sub.add_parser("data", help="generate and inspect scene datasets").add_subparsers(
+        dest="data_cmd", required=True
+    )
 
     h = data.add_parser("highway", help="scenes from highway-env with a styled IDM/MOBIL ego")
-    h.add_argument("--style", required=True, help="style name in envs/styles, a YAML path, or a mixture 'normal:0.7,aggressive:0.3'")
+    h.add_argument(
+        "--style",
+        required=True,
+        help="style name in envs/styles, a YAML path, or a mixture 'normal:0.7,aggressive:0.3'",
+    )
     h.add_argument("--scenes", type=int, required=True)
     h.add_argument("--out", required=True)
     h.add_argument("--suite", default="highway", help="scenario suite in envs/suites (or a YAML path)")
@@ -170,7 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     try:
         return int(args.func(args) or 0)
     except (ProfileError, DatasetError, CommonRoadError, SchemaError, ValueError, FileNotFoundError) as e:

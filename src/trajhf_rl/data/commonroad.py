@@ -109,7 +109,10 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
     lanes: list[Lane] = []
     for ll in root.findall("lanelet"):
         where = f"{path}: <lanelet id={ll.get('id')}>"
-        left, right = _resample_pair(_points(ll.find("leftBound"), where + " <leftBound>"), _points(ll.find("rightBound"), where + " <rightBound>"))
+        left, right = _resample_pair(
+            _points(ll.find("leftBound"), where + " <leftBound>"),
+            _points(ll.find("rightBound"), where + " <rightBound>"),
+        )
         centre = 0.5 * (left + right)
         width = float(np.mean(np.linalg.norm(left - right, axis=1)))
         lanes.append(Lane(centre=centre, width=width, left=left, right=right))
@@ -174,7 +177,15 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
     acc = moving_average(acc, valid, win)
     heading = (heading + np.pi) % (2 * np.pi) - np.pi
     rec = Recording(
-        name=path.stem, dt=dt, xy=xy, heading=heading, speed=speed, acc=acc, valid=valid, size=size, lanes=lanes,
+        name=path.stem,
+        dt=dt,
+        xy=xy,
+        heading=heading,
+        speed=speed,
+        acc=acc,
+        valid=valid,
+        size=size,
+        lanes=lanes,
         agent_ids=np.array([t[0] for t in tracks]),
     )
     rec.ego_candidates = np.array([t[1] in EGO_TYPES for t in tracks])  # type: ignore[attr-defined]
@@ -228,7 +239,14 @@ def commonroad_scenes(
                 s[SCENE.time] = np.float32(f0 * rec.dt)
                 scenes.append(s)
                 n += 1
-        per_file.append({"file": f.name, "version": rec.version, "vehicles": rec.num_agents, "scenes": n,
-                         "seconds": round(time.perf_counter() - t, 3)})
+        per_file.append(
+            {
+                "file": f.name,
+                "version": rec.version,
+                "vehicles": rec.num_agents,
+                "scenes": n,
+                "seconds": round(time.perf_counter() - t, 3),
+            }
+        )
     meta = {"files": per_file, "styles": ["human"], "stride_s": stride_s}
     return scenes, meta

@@ -47,7 +47,9 @@ def stack_scenes(scenes: list[dict], schema: SceneSchema) -> TensorDict:
     return td
 
 
-def split_by_recording(recording_ids: torch.Tensor, fractions=(0.8, 0.1, 0.1), seed: int = 0) -> dict[str, torch.Tensor]:
+def split_by_recording(
+    recording_ids: torch.Tensor, fractions=(0.8, 0.1, 0.1), seed: int = 0
+) -> dict[str, torch.Tensor]:
     """Indices of each split; every recording lands in exactly one split.
 
     Example:
@@ -77,7 +79,12 @@ def _float_stats(td: TensorDict) -> dict:
         return stats
     speed = td.get(SCENE.ego_state)[:, 0]
     fut = td.get(SCENE.future)
-    stats["ego_speed"] = {"mean": speed.mean().item(), "std": speed.std().item(), "min": speed.min().item(), "max": speed.max().item()}
+    stats["ego_speed"] = {
+        "mean": speed.mean().item(),
+        "std": speed.std().item(),
+        "min": speed.min().item(),
+        "max": speed.max().item(),
+    }
     stats["future_final_x"] = {"mean": fut[:, -1, 0].mean().item(), "std": fut[:, -1, 0].std().item()}
     stats["future_final_y"] = {"mean": fut[:, -1, 1].mean().item(), "std": fut[:, -1, 1].std().item()}
     stats["agents_per_scene"] = td.get(SCENE.agents_mask).sum(-1).float().mean().item()
@@ -165,7 +172,8 @@ class SceneDataset:
             raise DatasetError(f"{card}: not valid JSON ({e})") from e
         if self.card.get("schema_version") != SCHEMA_VERSION:
             raise DatasetError(
-                f"{card}: schema_version {self.card.get('schema_version')}, this trajhf-rl reads {SCHEMA_VERSION}; regenerate the dataset"
+                f"{card}: schema_version {self.card.get('schema_version')}, this trajhf-rl reads "
+                f"{SCHEMA_VERSION}; regenerate the dataset"
             )
         self.schema = SceneSchema.from_dict(self.card["schema"])
         self._splits: dict[str, TensorDict] = {}
@@ -193,7 +201,11 @@ class SceneDataset:
         td = self.split(split)
         g = torch.Generator().manual_seed(seed)
         return torch.utils.data.DataLoader(
-            range(td.batch_size[0]), batch_size=batch_size, shuffle=shuffle, generator=g, drop_last=drop_last,
+            range(td.batch_size[0]),
+            batch_size=batch_size,
+            shuffle=shuffle,
+            generator=g,
+            drop_last=drop_last,
             collate_fn=lambda idx: td[torch.as_tensor(idx)],
         )
 

@@ -9,18 +9,19 @@ Episodes are seeded by ``seed + episode index``, so results do not depend on the
 from __future__ import annotations
 
 import logging
+import multiprocessing as mp
 import os
 import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
-import multiprocessing as mp
 import numpy as np
 from tqdm.auto import tqdm
 
 from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
 from trajhf_rl.data.recording import Lane, Recording, extract_scene, scene_frames_available
 from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.keys import SCENE
 
 log = logging.getLogger(__name__)
 
@@ -65,9 +66,9 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
     cfg = dict(suite.config)
     cfg["simulation_frequency"] = suite.simulation_frequency
     cfg["policy_frequency"] = 1
-    env = gym.make(suite.env_id, config=cfg, render_mode=None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        env = gym.make(suite.env_id, config=cfg, render_mode=None)
         env.reset(seed=spec.seed)
     u = env.unwrapped
     road = u.road
@@ -154,8 +155,6 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
 
 def episode_scenes(spec: EpisodeSpec, schema: SceneSchema) -> list[dict]:
     """Simulate one episode and cut its scenes (dicts of numpy arrays keyed by schema key)."""
-    from trajhf_rl.keys import SCENE
-
     rec = simulate_episode(spec)
     out = []
     suite = spec.suite
@@ -230,7 +229,9 @@ def generate_highway(
     n_eps = int(np.ceil(num_scenes / per_ep * 1.08)) + 2  # a margin for crashed episodes
     choice = rng.choice(len(styles), size=n_eps, p=weights)
     specs = [
-        EpisodeSpec(episode=e, seed=seed * 1_000_003 + e, style=styles[c][0], style_index=int(c), suite=suite, prune=prune)
+        EpisodeSpec(
+            episode=e, seed=seed * 1_000_003 + e, style=styles[c][0], style_index=int(c), suite=suite, prune=prune
+        )
         for e, c in enumerate(choice)
     ]
     chunk = 4
@@ -263,7 +264,7 @@ def generate_highway(
         "style_profiles": [p.to_dict() for p, _ in styles],
         "style_weights": weights.tolist(),
         "seed": seed,
-        "episodes": len({int(s[("recording_id")]) for s in scenes}) if False else None,
+        "episodes": len({int(s[SCENE.recording_id]) for s in scenes}),
         "pruned": prune,
     }
     return scenes, meta

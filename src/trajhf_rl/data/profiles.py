@@ -37,7 +37,9 @@ def _resolve(name: str, kind: str) -> Path:
     cand = envs_dir() / kind / f"{name}.yaml"
     if cand.is_file():
         return cand
-    raise ProfileError(f"unknown {kind[:-1]} '{name}': no file {cand} (available: {', '.join(available(kind)) or 'none'})")
+    raise ProfileError(
+        f"unknown {kind[:-1]} '{name}': no file {cand} (available: {', '.join(available(kind)) or 'none'})"
+    )
 
 
 def _load_yaml(path: Path) -> dict:

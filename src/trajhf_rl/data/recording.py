@@ -285,7 +285,12 @@ def extract_scene(
     for lane in rec.lanes:
         left, right = lane.bounds()
         c = _to_frame(lane.centre, origin, h0)
-        inside = (c[:, 0] >= x_min - margin) & (c[:, 0] <= x_max + margin) & (c[:, 1] >= y_min - margin) & (c[:, 1] <= y_max + margin)
+        inside = (
+            (c[:, 0] >= x_min - margin)
+            & (c[:, 0] <= x_max + margin)
+            & (c[:, 1] >= y_min - margin)
+            & (c[:, 1] <= y_max + margin)
+        )
         if not inside.any():
             continue
         # keep one point either side of the box so segments cross its edge

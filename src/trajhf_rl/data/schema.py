@@ -191,6 +191,9 @@ def validate(td: TensorDict, schema: SceneSchema | None = None, *, where: str = 
             )
         if value.dtype != dtypes[key]:
             raise SchemaError(f"{prefix}key '{name}': dtype {value.dtype}, expected {dtypes[key]}")
+    for key in schema.shapes():
+        name = _name(key)
+        value = td.get(key)
         if value.is_floating_point():
             bad = ~torch.isfinite(value)
             if key in _MASKS:
@@ -221,7 +224,9 @@ def validate(td: TensorDict, schema: SceneSchema | None = None, *, where: str = 
             )
     src = td.get(SCENE.source)
     if ((src < 0) | (src >= 2)).any():
-        raise SchemaError(f"{prefix}key 'source': expected 0 (highway) or 1 (commonroad) at {_first_bad((src < 0) | (src >= 2), nb)}")
+        raise SchemaError(
+            f"{prefix}key 'source': expected 0 (highway) or 1 (commonroad) at {_first_bad((src < 0) | (src >= 2), nb)}"
+        )
     if not math.isclose(schema.dt, 0.5):
         raise SchemaError(f"{prefix}schema dt {schema.dt}, expected 0.5 s")
     return td

@@ -112,5 +112,11 @@ def summarize(stats: TensorDict) -> dict:
             out[key] = {"n": 0}
             continue
         q = torch.quantile(v, torch.tensor([0.25, 0.5, 0.75]))
-        out[key] = {"n": int(v.numel()), "mean": v.mean().item(), "median": q[1].item(), "q25": q[0].item(), "q75": q[2].item()}
+        out[key] = {
+            "n": int(v.numel()),
+            "mean": v.mean().item(),
+            "median": q[1].item(),
+            "q25": q[0].item(),
+            "q75": q[2].item(),
+        }
     return out

@@ -6,11 +6,12 @@ Distances are L2 in metres on (x, y).
 Diversity (DiffusionDrive): ``1 - mean_i Area(tau_i) / Area(union_j tau_j)``. Footprint
 convention: the area a trajectory sweeps is the union of the ego's rectangle (``length`` x
 ``width``, default 4.8 m x 2.0 m) placed at poses interpolated along the path from the current
-pose (origin, heading 0) through the L waypoints every ``step`` metres (default 0.25 m), with
-the heading of the path segment (or the waypoints' heading column when ``use_heading``).
-Areas are counted on a ``grid`` metre raster (default 0.25 m) by sampling each rectangle at
-half-cell spacing. K identical plans give 0; K plans with disjoint footprints of equal area
-give ``1 - 1/K``.
+pose (origin, heading 0; so every plan shares the ego's own box) through the L waypoints
+every ``step`` metres (default 0.25 m), with the heading of the path segment (or the
+waypoints' heading column when ``use_heading``). Areas are counted on a ``grid`` metre raster
+(default 0.25 m) by sampling each rectangle at half-cell spacing. K identical plans give 0;
+two straight plans of length D, one forward and one backward, give
+``1 - A / (2A - A_ego)`` with ``A = (D + length) * width``.
 """
 
 from __future__ import annotations
@@ -22,9 +23,14 @@ from tensordict import TensorDict
 
 def _check(pred: torch.Tensor, gt: torch.Tensor) -> None:
     if pred.ndim != 4 or gt.ndim != 3:
-        raise ValueError(f"expected predictions [B, K, L, D] and ground truth [B, L, D], got {tuple(pred.shape)} and {tuple(gt.shape)}")
+        raise ValueError(
+            "expected predictions [B, K, L, D] and ground truth [B, L, D], "
+            f"got {tuple(pred.shape)} and {tuple(gt.shape)}"
+        )
     if pred.shape[0] != gt.shape[0] or pred.shape[2] != gt.shape[1] or pred.shape[-1] < 2 or gt.shape[-1] < 2:
-        raise ValueError(f"predictions {tuple(pred.shape)} and ground truth {tuple(gt.shape)} disagree on B or L (or D < 2)")
+        raise ValueError(
+            f"predictions {tuple(pred.shape)} and ground truth {tuple(gt.shape)} disagree on B or L (or D < 2)"
+        )
 
 
 def displacement_metrics(pred: torch.Tensor, gt: torch.Tensor) -> TensorDict:
@@ -42,12 +48,19 @@ def displacement_metrics(pred: torch.Tensor, gt: torch.Tensor) -> TensorDict:
     ade = d.mean(-1)
     fde = d[..., -1]
     return TensorDict(
-        {"min_ade": ade.min(-1).values, "mean_ade": ade.mean(-1), "min_fde": fde.min(-1).values, "mean_fde": fde.mean(-1)},
+        {
+            "min_ade": ade.min(-1).values,
+            "mean_ade": ade.mean(-1),
+            "min_fde": fde.min(-1).values,
+            "mean_fde": fde.mean(-1),
+        },
         batch_size=[pred.shape[0]],
     )
 
 
-def _footprint_cells(traj: np.ndarray, length: float, width: float, grid: float, step: float, use_heading: bool) -> np.ndarray:
+def _footprint_cells(
+    traj: np.ndarray, length: float, width: float, grid: float, step: float, use_heading: bool
+) -> np.ndarray:
     pts = np.concatenate([np.zeros((1, 2)), traj[:, :2]], axis=0)
     hd = np.concatenate([[0.0], traj[:, 2]]) if (use_heading and traj.shape[1] >= 3) else None
     seg = np.diff(pts, axis=0)
@@ -93,9 +106,9 @@ def diversity(
         >>> a = torch.zeros(1, 2, 8, 2); a[..., 0] = torch.arange(1, 9.0)
         >>> diversity(a).item()
         0.0
-        >>> a[0, 1, :, 1] = 10.0  # a parallel, disjoint footprint
-        >>> round(diversity(a).item(), 6)
-        0.5
+        >>> a[0, 1, :, 0] *= -1  # one plan forward, one backward: they share only the ego box
+        >>> round(diversity(a).item(), 2)
+        0.38
     """
     if pred.ndim != 4:
         raise ValueError(f"expected predictions [B, K, L, D], got {tuple(pred.shape)}")

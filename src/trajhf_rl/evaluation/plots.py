@@ -1,0 +1,98 @@
+"""Plots for people to look at: BEV scenes with ground truth, samples and a chosen plan."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from trajhf_rl.data.schema import SceneSchema  # noqa: E402
+from trajhf_rl.keys import SCENE  # noqa: E402
+
+
+def plot_scene(
+    ax,
+    scene: TensorDict,
+    schema: SceneSchema | None = None,
+    *,
+    samples: torch.Tensor | None = None,
+    plan: torch.Tensor | None = None,
+    title: str = "",
+) -> None:
+    """Draw one scene (unbatched TensorDict) on ``ax``: raster, lanes, agents, history, future.
+
+    ``samples`` [K, L, >=2] are drawn thin, ``plan`` [L, >=2] bold. Axes: x forward (up), y left.
+    """
+    schema = schema or SceneSchema()
+    x_min, x_max, y_min, y_max = schema.raster.extent
+    bev = scene.get(SCENE.bev).float().numpy() / 255.0
+    img = np.ones((*bev.shape[1:], 3))
+    img[bev[0] > 0] = (0.85, 0.85, 0.85)
+    img[bev[1] > 0] = (0.65, 0.65, 0.75)
+    img[bev[2] > 0] = (0.95, 0.6, 0.4)
+    img[bev[4] > 0] = (0.3, 0.5, 0.9)
+    # row 0 = farthest ahead (x_max), col 0 = leftmost (y_max); plot y to the left as -y on the horizontal axis
+    ax.imshow(img, extent=(-y_max, -y_min, x_min, x_max), origin="upper", interpolation="nearest")
+    lanes, lmask = scene.get(SCENE.lanes).numpy(), scene.get(SCENE.lanes_mask).numpy()
+    for p in range(lanes.shape[0]):
+        if lmask[p].any():
+            ax.plot(-lanes[p, lmask[p], 1], lanes[p, lmask[p], 0], color="0.5", lw=0.5, ls="--")
+    hist, hm = scene.get(SCENE.ego_history).numpy(), scene.get(SCENE.ego_history_mask).numpy()
+    ax.plot(-hist[hm, 1], hist[hm, 0], "o-", color="tab:blue", ms=2, lw=1, label="history")
+    if samples is not None:
+        s = samples.detach().cpu().numpy()
+        for k in range(s.shape[0]):
+            ax.plot(
+                -s[k, :, 1], s[k, :, 0], "-", color="tab:purple", alpha=0.5, lw=0.8, label="samples" if k == 0 else None
+            )
+    fut = scene.get(SCENE.future).numpy()
+    ax.plot(-fut[:, 1], fut[:, 0], "o-", color="tab:green", ms=2.5, lw=1.5, label="ground truth")
+    if plan is not None:
+        pl = plan.detach().cpu().numpy()
+        ax.plot(-pl[:, 1], pl[:, 0], "s-", color="tab:red", ms=2.5, lw=1.8, label="plan")
+    ax.set_xlim(-y_max, -y_min)
+    ax.set_ylim(x_min, x_max)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_title(title, fontsize=7)
+
+
+def save_scene_grid(
+    scenes: TensorDict,
+    path: str | Path,
+    schema: SceneSchema | None = None,
+    *,
+    samples: torch.Tensor | None = None,
+    plans: torch.Tensor | None = None,
+    titles: list[str] | None = None,
+    cols: int = 6,
+) -> Path:
+    """Save a PNG grid of scenes [B] (optionally with samples [B, K, L, D] and plans [B, L, D])."""
+    b = scenes.batch_size[0]
+    rows = int(np.ceil(b / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(1.6 * cols, 4.0 * rows), squeeze=False)
+    for i, ax in enumerate(axes.flat):
+        if i >= b:
+            ax.axis("off")
+            continue
+        plot_scene(
+            ax,
+            scenes[i],
+            schema,
+            samples=None if samples is None else samples[i],
+            plan=None if plans is None else plans[i],
+            title=titles[i] if titles else f"scene {int(scenes[i].get(SCENE.scene_id))}",
+        )
+    axes.flat[0].legend(fontsize=5, loc="lower left")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=140)
+    plt.close(fig)
+    return path

@@ -1,0 +1,29 @@
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+NGSIM_DIR = Path(os.environ.get("TRAJHF_NGSIM_DIR", REPO.parent / "shared" / "data" / "ngsim-commonroad"))
+
+
+@pytest.fixture(scope="session")
+def ngsim_dir() -> Path:
+    if not NGSIM_DIR.is_dir():
+        pytest.skip(f"NGSIM CommonRoad files not found at {NGSIM_DIR}")
+    return NGSIM_DIR
+
+
+@pytest.fixture(scope="session")
+def highway_scenes():
+    """A small deterministic highway dataset (numpy scene dicts), shared by several tests."""
+    from trajhf_rl.data.highway import generate_highway
+    from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+
+    scenes, meta = generate_highway(
+        [(StyleProfile.load("normal"), 1.0)], ScenarioSuite.load("highway"), 16, seed=3, progress=False
+    )
+    return scenes, meta

@@ -1,0 +1,97 @@
+import json
+
+import pytest
+import torch
+
+from trajhf_rl.data.dataset import DatasetError, SceneDataset, split_by_recording, stack_scenes, write_dataset
+from trajhf_rl.data.schema import SceneSchema, SchemaError, empty_scenes
+from trajhf_rl.keys import SCENE
+
+
+@pytest.fixture()
+def written(tmp_path, highway_scenes):
+    scenes, meta = highway_scenes
+    td = stack_scenes(scenes, SceneSchema())
+    out = tmp_path / "ds"
+    card = write_dataset(out, td, schema=SceneSchema(), meta={**meta, "source": "highway", "style": "normal"})
+    return out, td, card
+
+
+def test_roundtrip_and_card(written):
+    out, td, card = written
+    ds = SceneDataset(out)
+    assert card["num_scenes"] == 16 == sum(card["splits"].values())
+    total = sum(ds.split(s).batch_size[0] for s in ("train", "val", "test"))
+    assert total == 16
+    got = torch.cat([ds.split(s)["scene_id"].clone() for s in ("train", "val", "test")]).sort().values
+    assert torch.equal(got, torch.arange(16))
+    tr = ds.split("train")
+    idx = tr["scene_id"][0].item()
+    assert torch.equal(tr["bev"][0], td["bev"][idx])
+    assert card["statistics"]["style"]["speed"]["n"] == 16
+    assert json.loads((out / "card.json").read_text())["schema_version"] == 1
+
+
+def test_splits_never_share_a_recording():
+    ids = torch.arange(60) // 3  # 20 recordings, 3 scenes each
+    s = split_by_recording(ids, seed=4)
+    sets = {k: set(ids[v].tolist()) for k, v in s.items()}
+    assert not (sets["train"] & sets["val"]) and not (sets["train"] & sets["test"]) and not (sets["val"] & sets["test"])
+    assert sum(len(v) for v in s.values()) == 60 and all(len(v) > 0 for v in s.values())
+
+
+def test_loaders_stream_batches(written):
+    out, _, _ = written
+    ds = SceneDataset(out)
+    batches = list(ds.dataloader("train", batch_size=4, shuffle=True, seed=0))
+    assert sum(b.batch_size[0] for b in batches) == ds.split("train").batch_size[0]
+    assert batches[0]["future"].shape == (4, 8, 3)
+    rb = ds.replay_buffer("train", batch_size=5)
+    sample = rb.sample()
+    assert sample["bev"].shape == (5, 5, 80, 32)
+    assert sum(b.batch_size[0] for b in ds.iter_batches("val", 1)) == ds.split("val").batch_size[0]
+
+
+def test_refuses_existing_and_non_dataset(written, tmp_path):
+    out, td, _ = written
+    with pytest.raises(DatasetError, match="already holds a dataset"):
+        write_dataset(out, td, schema=SceneSchema(), meta={})
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("x")
+    with pytest.raises(DatasetError, match="folder is not empty"):
+        write_dataset(other, td, schema=SceneSchema(), meta={})
+    with pytest.raises(DatasetError, match="not a dataset"):
+        SceneDataset(other)
+
+
+def test_invalid_scenes_leave_nothing(tmp_path):
+    td = empty_scenes(4)
+    td["ego", "state"][2, 0] = float("nan")
+    out = tmp_path / "bad"
+    with pytest.raises(SchemaError, match=r"bad: key 'ego.state': non-finite"):
+        write_dataset(out, td, schema=SceneSchema(), meta={})
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_interrupted_write_leaves_no_dataset(tmp_path, monkeypatch):
+    td = empty_scenes(6)
+    td.set(SCENE.recording_id, torch.arange(6))
+    out = tmp_path / "ds"
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("trajhf_rl.data.dataset._float_stats", boom)
+    with pytest.raises(KeyboardInterrupt):
+        write_dataset(out, td, schema=SceneSchema(), meta={})
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_schema_version_mismatch(written):
+    out, _, _ = written
+    card = json.loads((out / "card.json").read_text())
+    card["schema_version"] = 99
+    (out / "card.json").write_text(json.dumps(card))
+    with pytest.raises(DatasetError, match="schema_version 99"):
+        SceneDataset(out)

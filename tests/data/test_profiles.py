@@ -44,7 +44,8 @@ def test_style_dir_from_env(tmp_path, monkeypatch):
     (tmp_path / "styles").mkdir()
     (tmp_path / "styles" / "calm.yaml").write_text(
         "idm: {target_speed: 18, time_wanted: 3, distance_wanted: 15, acc_max: 3, comfort_acc_max: 1,"
-        " comfort_acc_min: -2, delta: 4}\nmobil: {politeness: 0.9, lane_change_min_acc_gain: 1, lane_change_max_braking_imposed: 1,"
+        " comfort_acc_min: -2, delta: 4}\n"
+        "mobil: {politeness: 0.9, lane_change_min_acc_gain: 1, lane_change_max_braking_imposed: 1,"
         " lane_change_delay: 3}\n"
     )
     monkeypatch.setenv("TRAJHF_ENVS_DIR", str(tmp_path))

@@ -126,9 +126,7 @@ def main() -> None:
         if ngsim.is_dir():
             rows.append(style_row("NGSIM (human)", ng_td))
     res["style_table"] = rows
-    print(
-        "\n| dataset | scenes | speed m/s | time headway s | abs. long. acc. m/s^2 | jerk RMS m/s^3 | lane changes |"
-    )
+    print("\n| dataset | scenes | speed m/s | time headway s | abs. long. acc. m/s^2 | jerk RMS m/s^3 | lane changes |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(

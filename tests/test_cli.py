@@ -29,7 +29,10 @@ def test_highway_then_info(tmp_path, capsys):
     ("args", "message"),
     [
         (["data", "highway", "--style", "sporty", "--scenes", "4", "--out", "{tmp}/a"], "unknown style 'sporty'"),
-        (["data", "highway", "--style", "normal", "--scenes", "4", "--suite", "moon", "--out", "{tmp}/a"], "unknown suite"),
+        (
+            ["data", "highway", "--style", "normal", "--scenes", "4", "--suite", "moon", "--out", "{tmp}/a"],
+            "unknown suite",
+        ),
         (["data", "commonroad", "{tmp}/empty", "--out", "{tmp}/b"], "holds no .xml files"),
         (["data", "info", "{tmp}/empty"], "not a dataset"),
     ],

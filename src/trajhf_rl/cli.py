@@ -13,6 +13,7 @@ from trajhf_rl.data.commonroad import CommonRoadError
 from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, stack_scenes, write_dataset
 from trajhf_rl.data.profiles import ProfileError, ScenarioSuite, StyleProfile
 from trajhf_rl.data.schema import RasterConfig, SceneSchema, SchemaError
+from trajhf_rl.modules.planner import CheckpointError
 
 log = logging.getLogger("trajhf_rl")
 
@@ -155,6 +156,64 @@ def cmd_data_defaults(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_planner(args: argparse.Namespace) -> int:
+    import torch
+
+    from trajhf_rl.evaluation.planner_eval import evaluate_constant_velocity, evaluate_planner
+    from trajhf_rl.modules.planner import load_planner
+
+    torch.set_num_threads(args.threads)
+    ds = SceneDataset(args.data)
+    planner = load_planner(args.checkpoint)
+    if planner.schema != ds.schema:
+        raise DatasetError(f"{args.data}: scene schema differs from the checkpoint's ({args.checkpoint})")
+    split = ds.split(args.split)
+
+    def batches():
+        return (split[i : i + args.batch_size] for i in range(0, split.batch_size[0], args.batch_size))
+
+    n = args.max_scenes
+    res = {"checkpoint": str(args.checkpoint), "data": str(args.data), "split": args.split, "k": args.k}
+    res["diffusion"] = evaluate_planner(
+        planner, batches(), k=args.k, seed=args.seed, progress=not args.quiet, max_scenes=n
+    )
+    res["constant_velocity"] = evaluate_constant_velocity(batches(), max_scenes=n)
+    if args.regression:
+        reg = load_planner(args.regression)
+        res["regression"] = evaluate_planner(reg, batches(), max_scenes=n)
+    if args.plots:
+        from trajhf_rl.evaluation.plots import save_scene_grid
+
+        sub = split[: min(12, split.batch_size[0])]
+        out = planner.plan(sub, args.k, generator=torch.Generator().manual_seed(args.seed))
+        p = save_scene_grid(
+            sub,
+            Path(args.plots) / f"samples_{args.split}.png",
+            ds.schema,
+            samples=out.get("samples"),
+            plans=out.get("plan"),
+        )
+        res["plot"] = str(p)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    d, cv = res["diffusion"], res["constant_velocity"]
+    print(f"{args.data} [{args.split}], {d['scenes']} scenes, K={args.k}")
+    print("| model | minADE | meanADE | minFDE | meanFDE | Diversity | ADE (selected) | FDE (selected) |")
+    print("|---|---|---|---|---|---|---|---|")
+    print(
+        f"| diffusion (EM) | {d['min_ade']:.3f} | {d['mean_ade']:.3f} | {d['min_fde']:.3f} | {d['mean_fde']:.3f} | "
+        f"{d['diversity']:.3f} | {d['em_ade']:.3f} | {d['em_fde']:.3f} |"
+    )
+    if "regression" in res:
+        r = res["regression"]
+        print(f"| regression | - | - | - | - | - | {r['ade']:.3f} | {r['fde']:.3f} |")
+    print(f"| constant velocity | - | - | - | - | - | {cv['ade']:.3f} | {cv['fde']:.3f} |")
+    if "plot" in res:
+        print(f"plot: {res['plot']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajhf-rl", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -199,6 +258,22 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--ngsim", default=None, help="folder of CommonRoad XML files to add as an 'ngsim' dataset")
     _add_schema_args(d)
     d.set_defaults(func=cmd_data_defaults)
+
+    ev = sub.add_parser("eval", help="evaluate models").add_subparsers(dest="eval_cmd", required=True)
+    ep = ev.add_parser("planner", help="open-loop metrics of a planner beside the baselines")
+    ep.add_argument("--checkpoint", required=True, help="planner checkpoint folder (model.safetensors + config.json)")
+    ep.add_argument("--data", required=True)
+    ep.add_argument("--split", default="test", choices=("train", "val", "test"))
+    ep.add_argument("--regression", default=None, help="a regression-head checkpoint to evaluate beside it")
+    ep.add_argument("--k", type=int, default=8)
+    ep.add_argument("--seed", type=int, default=0)
+    ep.add_argument("--batch-size", type=int, default=64)
+    ep.add_argument("--max-scenes", type=int, default=None)
+    ep.add_argument("--plots", default=None, help="folder for a PNG of scenes with samples and the EM plan")
+    ep.add_argument("--threads", type=int, default=2)
+    ep.add_argument("--json", action="store_true")
+    ep.add_argument("--quiet", action="store_true")
+    ep.set_defaults(func=cmd_eval_planner)
     return p
 
 
@@ -209,7 +284,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.func(args) or 0)
-    except (ProfileError, DatasetError, CommonRoadError, SchemaError, ValueError, FileNotFoundError) as e:
+    except (
+        ProfileError,
+        DatasetError,
+        CommonRoadError,
+        SchemaError,
+        CheckpointError,
+        ValueError,
+        FileNotFoundError,
+    ) as e:
         print(f"trajhf-rl: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

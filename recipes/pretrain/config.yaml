@@ -1,0 +1,32 @@
+# Pretraining the planner (diffusion or the regression baseline) on a scene dataset.
+# Override any field on the command line: python recipes/pretrain/pretrain.py data=DIR train.steps=500
+data: data/highway-mixture        # a dataset folder written by `trajhf-rl data ...`
+out: runs/pretrain                # run folder: logs/, ckpt/last.pt (resume state), model/ (export)
+seed: 0
+model:
+  head: diffusion                 # diffusion | regression
+  dim: 64                         # token width of encoders and denoiser
+  depth: 3                        # denoiser blocks
+  heads: 4
+  T: 10                           # denoising steps
+  schedule: cosine                # cosine | linear
+  variance: posterior             # posterior | beta
+  clip_x0: 5.0                    # clamp of the predicted x0, normalised units
+  use_bev: true
+  use_agents: true
+  use_lanes: true
+train:
+  steps: 3000
+  batch_size: 64
+  lr: 1.0e-3
+  weight_decay: 1.0e-4
+  grad_clip: 1.0
+  num_threads: 2                  # torch threads
+eval:
+  every: 500                      # steps between validations
+  k: 8                            # samples per scene for minADE@K
+  max_scenes: 100                 # validation scenes per evaluation
+checkpoint:
+  every: 250                      # steps between resume checkpoints
+logger: csv                       # csv | tensorboard
+progress: true

@@ -1,0 +1,1 @@
+"""Learned modules: condition encoders, the multi-conditional denoiser, planners, EM aggregation."""

@@ -1,0 +1,331 @@
+"""Planners: the DDPM planner in action space, and a deterministic regression baseline.
+
+Both share the condition encoders and take a scene TensorDict in and give a TensorDict out.
+Shapes: B scenes, K samples per scene, T denoising steps, L = 8 waypoints.
+
+Checkpoints are a folder with ``model.safetensors`` and ``config.json`` (head type, scene schema
+and its version, encoder/denoiser/schedule sizes, the action normaliser's statistics), so the
+next stage loads a model without the training config: ``load_planner(folder)``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from tensordict import TensorDict
+from torch import nn
+
+from trajhf_rl.data.schema import SCHEMA_VERSION, SceneSchema, validate
+from trajhf_rl.diffusion.actions import ActionNormalizer, actions_to_trajectory, trajectory_to_actions, with_heading
+from trajhf_rl.diffusion.schedule import DDPMSchedule, gaussian_log_prob
+from trajhf_rl.keys import SCENE
+from trajhf_rl.modules.denoiser import DenoiserConfig, MultiConditionalDenoiser
+from trajhf_rl.modules.em import EMConfig, em_aggregate
+from trajhf_rl.modules.encoders import EncoderConfig, SceneEncoder
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder is missing, of another schema version, or inconsistent."""
+
+
+@dataclass
+class PlannerConfig:
+    """Everything needed to rebuild a planner (stored as config.json)."""
+
+    head: str = "diffusion"  # "diffusion" | "regression"
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
+    T: int = 10
+    schedule: str = "cosine"
+    variance: str = "posterior"
+    clip_x0: float | None = 5.0  # clamp of the predicted x0 in normalised units (None: off)
+
+    def to_dict(self) -> dict:
+        return {
+            "head": self.head,
+            "encoder": self.encoder.to_dict(),
+            "denoiser": self.denoiser.to_dict(),
+            "T": self.T,
+            "schedule": self.schedule,
+            "variance": self.variance,
+            "clip_x0": self.clip_x0,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PlannerConfig:
+        return cls(
+            head=d.get("head", "diffusion"),
+            encoder=EncoderConfig.from_dict(d.get("encoder", {})),
+            denoiser=DenoiserConfig(**d.get("denoiser", {})),
+            T=int(d.get("T", 10)),
+            schedule=d.get("schedule", "cosine"),
+            variance=d.get("variance", "posterior"),
+            clip_x0=d.get("clip_x0", 5.0),
+        )
+
+
+class _PlannerBase(nn.Module):
+    def __init__(self, config: PlannerConfig, schema: SceneSchema, normalizer: ActionNormalizer):
+        super().__init__()
+        if config.encoder.dim != config.denoiser.dim:
+            raise ValueError(f"encoder dim {config.encoder.dim} != denoiser dim {config.denoiser.dim}")
+        if normalizer.horizon != config.denoiser.horizon or schema.future != config.denoiser.horizon:
+            raise ValueError(
+                f"normaliser horizon {normalizer.horizon}, denoiser horizon {config.denoiser.horizon} and scene "
+                f"schema future {schema.future} must agree"
+            )
+        self.config, self.schema = config, schema
+        self.normalizer = normalizer
+        self.encoder = SceneEncoder(schema, config.encoder)
+        self.net = MultiConditionalDenoiser(config.denoiser)
+
+    # -- conditions ---------------------------------------------------------------------------
+    def check_scenes(self, scenes: TensorDict) -> None:
+        """Validate a scene batch against the planner's schema (clear error before the model)."""
+        validate(scenes, self.schema, where="planner input")
+
+    def encode(self, scenes: TensorDict) -> TensorDict:
+        """Condition tokens of each scene: TensorDict(tokens [B, M, D], mask [B, M], ego [B, D])."""
+        return self.encoder(scenes)
+
+    def target_actions(self, scenes: TensorDict) -> torch.Tensor:
+        """Normalised ground-truth actions [B, L, 2]."""
+        return self.normalizer.normalize(trajectory_to_actions(scenes.get(SCENE.future)))
+
+    def actions_to_plans(self, actions: torch.Tensor) -> torch.Tensor:
+        """Normalised actions [..., L, 2] -> plans [..., L, 3] in metres with heading."""
+        return with_heading(actions_to_trajectory(self.normalizer.denormalize(actions)))
+
+    # -- checkpoints --------------------------------------------------------------------------
+    def save_pretrained(self, path: str | Path, extra: dict | None = None) -> Path:
+        """Write ``model.safetensors`` + ``config.json`` into ``path`` (atomically per file)."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        cfg = {
+            "trajhf_rl_model": type(self).__name__,
+            "schema_version": SCHEMA_VERSION,
+            "schema": self.schema.to_dict(),
+            "planner": self.config.to_dict(),
+            "normalizer": self.normalizer.to_dict(),
+            **(extra or {}),
+        }
+        tmp = path / "model.safetensors.tmp"
+        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp))
+        tmp.replace(path / "model.safetensors")
+        (path / "config.json.tmp").write_text(json.dumps(cfg, indent=2))
+        (path / "config.json.tmp").replace(path / "config.json")
+        return path
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+class DiffusionPlanner(_PlannerBase):
+    """DDPM planner in action space with a multi-conditional denoiser.
+
+    Example:
+        >>> import torch
+        >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
+        >>> from trajhf_rl.diffusion.actions import ActionNormalizer
+        >>> cfg = PlannerConfig(encoder=EncoderConfig(dim=32), denoiser=DenoiserConfig(dim=32, depth=1))
+        >>> planner = DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer(torch.zeros(8, 2), torch.ones(8, 2)))
+        >>> out = planner.sample(empty_scenes(2), k=4, generator=torch.Generator().manual_seed(0))
+        >>> out["samples"].shape
+        torch.Size([2, 4, 8, 3])
+    """
+
+    def __init__(self, config: PlannerConfig, schema: SceneSchema, normalizer: ActionNormalizer):
+        super().__init__(config, schema, normalizer)
+        self.schedule = DDPMSchedule(config.T, config.schedule, config.variance)
+
+    @property
+    def T(self) -> int:
+        return self.schedule.T
+
+    def predict_eps(self, x_t: torch.Tensor, t: torch.Tensor, cond: TensorDict) -> torch.Tensor:
+        """eps_theta for x_t [B, K, L, 2] at steps t [B, K] given per-scene conditions [B]."""
+        return self.net(x_t, t, cond.get("tokens"), cond.get("mask"), cond.get("ego"))
+
+    def step_distribution(
+        self, x_t: torch.Tensor, t: torch.Tensor, cond: TensorDict, std_floor: float | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std of pi(x_{t-1} | x_t, o), each [B, K, L, 2]."""
+        eps = self.predict_eps(x_t, t, cond)
+        mean = self.schedule.reverse_mean(x_t, t, eps, clip_x0=self.config.clip_x0)
+        std = self.schedule.step_std(t, floor=std_floor, like=mean)
+        return mean, std
+
+    def log_prob(
+        self,
+        x_prev: torch.Tensor,
+        x_t: torch.Tensor,
+        t: torch.Tensor,
+        cond: TensorDict,
+        std_floor: float,
+        reduction: str = "sum",
+    ) -> torch.Tensor:
+        """log pi(x_{t-1} | x_t, o) [B, K], summed (exact density) or averaged over the L x 2 dims."""
+        mean, std = self.step_distribution(x_t, t, cond, std_floor)
+        return gaussian_log_prob(x_prev, mean, std, reduction)
+
+    def eps_loss(
+        self, scenes: TensorDict, generator: torch.Generator | None = None, cond: TensorDict | None = None
+    ) -> torch.Tensor:
+        """Per-scene eps-MSE [B] with t ~ U{1..T} (the DDPM training objective)."""
+        x0 = self.target_actions(scenes).unsqueeze(1)  # [B, 1, L, 2]
+        b = x0.shape[0]
+        t = torch.randint(1, self.T + 1, (b, 1), generator=generator, device=x0.device)
+        eps = torch.randn(x0.shape, generator=generator, device=x0.device)
+        x_t = self.schedule.q_sample(x0, t, eps)
+        cond = self.encode(scenes) if cond is None else cond
+        return (self.predict_eps(x_t, t, cond) - eps).pow(2).mean((-1, -2, -3))
+
+    @torch.no_grad()
+    def sample(
+        self,
+        scenes: TensorDict,
+        k: int = 8,
+        *,
+        generator: torch.Generator | None = None,
+        std_floor: float | None = None,
+        return_chain: bool = False,
+        shared_noise: bool = False,
+        cond: TensorDict | None = None,
+        check: bool = True,
+    ) -> TensorDict:
+        """Draw K plans per scene by running the T-step reverse chain.
+
+        Returns a TensorDict [B] with ``samples`` [B, K, L, 3] (metres, heading) and ``actions``
+        [B, K, L, 2] (normalised x_0); with ``return_chain`` also ``chain`` [B, K, T+1, L, 2]
+        (x_T .. x_0) and ``chain_log_prob`` [B, K, T] (log-probability of each step under the
+        floored step distribution; ``std_floor`` defaults to 1e-3 there). ``shared_noise``
+        gives the K samples of a scene the same x_T (the paper's group setting).
+        """
+        if check:
+            self.check_scenes(scenes)
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        cond = self.encode(scenes) if cond is None else cond
+        b, l_ = scenes.batch_size[0], self.config.denoiser.horizon
+        dev = cond.get("ego").device
+        shape = (b, 1 if shared_noise else k, l_, 2)
+        x = torch.randn(shape, generator=generator, device=dev).expand(b, k, l_, 2).clone()
+        chain, logps = [x], []
+        lp_floor = std_floor if std_floor is not None else 1e-3
+        for step in range(self.T, 0, -1):
+            t = torch.full((b, k), step, dtype=torch.long, device=dev)
+            mean, std = self.step_distribution(x, t, cond, std_floor)
+            noise = torch.randn(x.shape, generator=generator, device=dev)
+            x_new = mean + std * noise
+            if return_chain:
+                logps.append(gaussian_log_prob(x_new, mean, std.clamp_min(lp_floor)))
+                chain.append(x_new)
+            x = x_new
+        out = TensorDict({"actions": x, "samples": self.actions_to_plans(x)}, batch_size=[b])
+        if return_chain:
+            out.set("chain", torch.stack(chain, 2))
+            out.set("chain_log_prob", torch.stack(logps, -1))
+        return out
+
+    @torch.no_grad()
+    def plan(self, scenes: TensorDict, k: int = 8, *, em: EMConfig | None = None, **kw) -> TensorDict:
+        """K samples plus the EM-aggregated plan [B, L, 3] and cluster weights [B, M]."""
+        out = self.sample(scenes, k, **kw)
+        plan_xy, weights = em_aggregate(out.get("samples"), cfg=em)
+        out.set("plan", with_heading(plan_xy))
+        out.set("cluster_weights", weights)
+        return out
+
+    def forward(self, scenes: TensorDict, k: int = 8, generator: torch.Generator | None = None) -> TensorDict:
+        """TensorDict in, TensorDict out: writes ``planner.samples``, ``planner.plan``, ``planner.cluster_weights``."""
+        out = self.plan(scenes, k, generator=generator)
+        scenes.set(("planner", "samples"), out.get("samples"))
+        scenes.set(("planner", "plan"), out.get("plan"))
+        scenes.set(("planner", "cluster_weights"), out.get("cluster_weights"))
+        return scenes
+
+
+class RegressionPlanner(_PlannerBase):
+    """Deterministic baseline: the same encoders and network, one plan, trained with MSE on actions.
+
+    The network sees x_t = 0 and t = 0 and its output is read as the normalised actions.
+
+    Example:
+        >>> import torch
+        >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
+        >>> from trajhf_rl.diffusion.actions import ActionNormalizer
+        >>> cfg = PlannerConfig(head="regression", encoder=EncoderConfig(dim=32),
+        ...                     denoiser=DenoiserConfig(dim=32, depth=1))
+        >>> m = RegressionPlanner(cfg, SceneSchema(), ActionNormalizer(torch.zeros(8, 2), torch.ones(8, 2)))
+        >>> m.sample(empty_scenes(3), k=2)["samples"].shape
+        torch.Size([3, 2, 8, 3])
+    """
+
+    def predict_actions(self, scenes: TensorDict, cond: TensorDict | None = None) -> torch.Tensor:
+        cond = self.encode(scenes) if cond is None else cond
+        b = scenes.batch_size[0]
+        x = torch.zeros(b, 1, self.config.denoiser.horizon, 2, device=cond.get("ego").device)
+        t = torch.zeros(b, 1, dtype=torch.long, device=x.device)
+        return self.net(x, t, cond.get("tokens"), cond.get("mask"), cond.get("ego"))[:, 0]
+
+    def regression_loss(self, scenes: TensorDict) -> torch.Tensor:
+        """Per-scene MSE [B] between predicted and ground-truth normalised actions."""
+        return (self.predict_actions(scenes) - self.target_actions(scenes)).pow(2).mean((-1, -2))
+
+    @torch.no_grad()
+    def sample(self, scenes: TensorDict, k: int = 1, *, check: bool = True, **_) -> TensorDict:
+        if check:
+            self.check_scenes(scenes)
+        a = self.predict_actions(scenes).unsqueeze(1).expand(-1, k, -1, -1)
+        return TensorDict({"actions": a, "samples": self.actions_to_plans(a)}, batch_size=[scenes.batch_size[0]])
+
+    @torch.no_grad()
+    def plan(self, scenes: TensorDict, k: int = 1, **kw) -> TensorDict:
+        out = self.sample(scenes, 1, **{k_: v for k_, v in kw.items() if k_ == "check"})
+        out.set("plan", out.get("samples")[:, 0])
+        return out
+
+
+def make_planner(config: PlannerConfig, schema: SceneSchema, normalizer: ActionNormalizer) -> _PlannerBase:
+    """Build the planner named by ``config.head``."""
+    if config.head == "diffusion":
+        return DiffusionPlanner(config, schema, normalizer)
+    if config.head == "regression":
+        return RegressionPlanner(config, schema, normalizer)
+    raise ValueError(f"unknown planner head {config.head!r} (expected 'diffusion' or 'regression')")
+
+
+def load_planner(path: str | Path, map_location: str = "cpu") -> _PlannerBase:
+    """Load a planner written by ``save_pretrained`` (no training config needed)."""
+    path = Path(path)
+    cfg_file, weights = path / "config.json", path / "model.safetensors"
+    if not cfg_file.is_file() or not weights.is_file():
+        raise CheckpointError(f"{path}: not a planner checkpoint (needs config.json and model.safetensors)")
+    cfg = json.loads(cfg_file.read_text())
+    if cfg.get("schema_version") != SCHEMA_VERSION:
+        raise CheckpointError(
+            f"{cfg_file}: checkpoint for scene schema version {cfg.get('schema_version')}, this trajhf-rl uses "
+            f"{SCHEMA_VERSION}; retrain or convert it"
+        )
+    try:
+        normalizer = ActionNormalizer.from_dict(cfg["normalizer"])
+    except (KeyError, ValueError) as e:
+        raise CheckpointError(f"{cfg_file}: field 'normalizer' missing or malformed ({e})") from e
+    try:
+        model = make_planner(PlannerConfig.from_dict(cfg["planner"]), SceneSchema.from_dict(cfg["schema"]), normalizer)
+    except ValueError as e:
+        raise CheckpointError(f"{cfg_file}: {e}") from e
+    state = load_file(str(weights), device=map_location)
+    for key in ("normalizer.mean", "normalizer.std"):
+        if key in state and not torch.allclose(state[key], getattr(model.normalizer, key.split(".")[1]), atol=1e-6):
+            raise CheckpointError(f"{path}: the normaliser in config.json does not match the one in model.safetensors")
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{weights}: weights do not fit the config (missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
+    return model

@@ -1,0 +1,1 @@
+"""Shared training utilities for the recipes: config files with overrides, resume state, loggers."""

@@ -1,0 +1,54 @@
+"""YAML configs with dotted ``key=value`` overrides (Hydra-style command lines, no Hydra needed).
+
+Example:
+    >>> cfg = apply_overrides({"train": {"lr": 1e-3}}, ["train.lr=5e-4", "seed=3"])
+    >>> cfg["train"]["lr"], cfg["seed"]
+    (0.0005, 3)
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config file or override is malformed."""
+
+
+def apply_overrides(cfg: dict, overrides: list[str], *, strict: bool = False) -> dict:
+    """Return a copy of ``cfg`` with ``a.b.c=value`` overrides applied (values parsed as YAML)."""
+    cfg = copy.deepcopy(cfg)
+    for ov in overrides:
+        if "=" not in ov:
+            raise ConfigError(f"override {ov!r} is not of the form key=value")
+        key, raw = ov.split("=", 1)
+        parts = key.strip().split(".")
+        node = cfg
+        for p in parts[:-1]:
+            if p not in node or not isinstance(node[p], dict):
+                if strict:
+                    raise ConfigError(f"override {ov!r}: no section '{p}'")
+                node[p] = {}
+            node = node[p]
+        if strict and parts[-1] not in node:
+            raise ConfigError(f"override {ov!r}: unknown key '{key}'")
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"override {ov!r}: value is not valid YAML ({e})") from e
+    return cfg
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> dict:
+    """Read a YAML config and apply overrides; unknown keys in overrides are errors."""
+    path = Path(path)
+    try:
+        cfg = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError as e:
+        raise ConfigError(f"{path}: config file not found") from e
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from e
+    return apply_overrides(cfg, overrides or [], strict=True)

@@ -1,0 +1,80 @@
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from trajhf_rl.data.dataset import stack_scenes, write_dataset
+from trajhf_rl.data.schema import SceneSchema
+
+REPO = Path(__file__).resolve().parents[2]
+RECIPE = REPO / "recipes" / "pretrain" / "pretrain.py"
+TINY = [
+    "model.dim=16",
+    "model.depth=1",
+    "model.heads=2",
+    "train.batch_size=4",
+    "eval.every=10",
+    "eval.k=2",
+    "eval.max_scenes=4",
+    "checkpoint.every=3",
+    "progress=false",
+    "train.num_threads=1",
+]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, highway_scenes):
+    out = tmp_path_factory.mktemp("d") / "ds"
+    scenes, meta = highway_scenes
+    write_dataset(out, stack_scenes(scenes, SceneSchema()), schema=SceneSchema(), meta={**meta, "source": "highway"})
+    return out
+
+
+def _load_recipe():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("pretrain_recipe", RECIPE)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("head", ["diffusion", "regression"])
+def test_recipe_runs_and_exports(dataset, tmp_path, head):
+    out = tmp_path / head
+    summary = _load_recipe().main([f"data={dataset}", f"out={out}", "train.steps=12", f"model.head={head}", *TINY])
+    assert (out / "model" / "model.safetensors").is_file() and (out / "model" / "config.json").is_file()
+    assert summary["steps"] == 12
+    assert (out / "logs" / "scalars" / "train" / "loss.csv").read_text().count("\n") == 12
+    key = "eval/min_ade" if head == "diffusion" else "eval/ade"
+    assert key in summary
+
+
+def test_killed_run_resumes_to_the_same_result(dataset, tmp_path):
+    args = [f"data={dataset}", "train.steps=60", *TINY]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, str(RECIPE), f"out={killed}", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    ckpt = killed / "ckpt" / "last.pt"
+    deadline = time.time() + 120
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    proc.kill()
+    proc.wait()
+    assert ckpt.exists(), "no checkpoint was written before the kill"
+    assert not (killed / "summary.json").exists(), "the run finished before it could be killed"
+    recipe = _load_recipe()
+    recipe.main([f"out={killed}", *args])  # the same command again: resumes
+    straight = tmp_path / "straight"
+    recipe.main([f"out={straight}", *args])
+    a = load_file(str(killed / "model" / "model.safetensors"))
+    b = load_file(str(straight / "model" / "model.safetensors"))
+    assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
+    rows = (killed / "logs" / "scalars" / "train" / "loss.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows] == list(range(1, 61))  # no step logged twice
+    assert json.loads((killed / "summary.json").read_text())["steps"] == 60

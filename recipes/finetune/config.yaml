@@ -1,0 +1,36 @@
+# Finetuning a pretrained planner toward a driving style.
+#   python recipes/finetune/finetune.py pretrained=runs/pretrain/model data=data/highway-aggressive [key=value ...]
+pretrained: runs/pretrain/model     # planner checkpoint folder (model.safetensors + config.json)
+data: data/highway-aggressive       # style dataset: train split = RL scenes and D_p for the refresh; val split = validation
+out: runs/finetune
+seed: 0
+objective: grpo                     # grpo (this recipe); ppo | dpo | sl come with the objectives issue
+reward: ade                         # ade: -ADE to the style ground truth | style_rule: rule-based style reward
+style: aggressive                   # for reward=style_rule: aggressive | defensive
+grpo:
+  iterations: 60                    # collector batches
+  num_scenes: 16                    # B scenes per batch
+  group_size: 8                     # K chains per scene
+  shared_noise: true                # the K chains of a scene start from the same x_T (paper)
+  gamma: 0.99                       # denoising discount
+  alpha: 0.1                        # BC weight
+  clip_epsilon: null                # ratio clip (needed for epochs > 1)
+  epochs: 1
+  lr: 1.0e-4
+  std_floor: 0.1                    # std floor of the policy (normalised units)
+  bc_chains: 1
+  train_encoder: false              # finetune the denoiser only (encoders frozen)
+  grad_clip: 1.0
+refresh:
+  steps: 50                         # supervised eps-MSE refresh on D_p after RL (0: skip)
+  batch_size: 64
+  lr: 5.0e-5
+eval:
+  every: 20
+  k: 8
+  max_scenes: 100
+checkpoint:
+  every: 10
+logger: csv
+threads: 2
+progress: true

@@ -1,0 +1,223 @@
+"""Finetune a pretrained diffusion planner with DPGRPO (TorchRL collector + group-relative loss).
+
+    python recipes/finetune/finetune.py pretrained=DIR data=DIR [key=value ...]   (see config.yaml)
+
+Top to bottom: config -> pretrained planner -> reward -> scene cache, DenoisingEnv, policy ->
+Collector -> advantage + loss (the reference is copied from the pretrained weights) ->
+optimiser -> logger -> resume -> RL loop -> supervised refresh -> export ``out/model``.
+Logs: train/reward_mean, train/kl_ref, train/loss_*, eval/min_ade..., time/collect, time/advantage,
+time/loss, time/backward. Killed runs resume from ``out/ckpt/last.pt``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torchrl.collectors import Collector
+from tqdm.auto import tqdm
+
+from trajhf_rl.data.dataset import SceneDataset
+from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
+from trajhf_rl.envs.rewards import NegativeADEReward, StyleRuleReward
+from trajhf_rl.envs.scene_cache import SceneCache
+from trajhf_rl.evaluation.planner_eval import evaluate_planner
+from trajhf_rl.evaluation.rewards_eval import mean_reward
+from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
+from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
+from trajhf_rl.training.config import load_config
+from trajhf_rl.training.state import (
+    epoch_batches,
+    load_state,
+    make_logger,
+    save_state,
+    seed_everything,
+    truncate_csv_logs,
+)
+
+DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
+
+
+def make_reward(cfg: dict):
+    if cfg["reward"] == "ade":
+        return NegativeADEReward()
+    if cfg["reward"] == "style_rule":
+        return StyleRuleReward(cfg["style"])
+    raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade' or 'style_rule')")
+
+
+def evaluate(planner, scenes, reward, cfg) -> dict:
+    n = min(int(cfg["eval"]["max_scenes"]), scenes.batch_size[0])
+    sub = scenes[:n]
+    res = evaluate_planner(
+        planner, (sub[i : i + 64] for i in range(0, n, 64)), k=int(cfg["eval"]["k"]), seed=0, with_diversity=False
+    )
+    res["reward_mean"] = mean_reward(planner, sub, reward, k=int(cfg["eval"]["k"]), seed=0)
+    return {f"eval/{k}": v for k, v in res.items() if k != "scenes"}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    if cfg["objective"] != "grpo":
+        raise ValueError(f"this recipe runs objective=grpo, got {cfg['objective']!r}")
+    torch.set_num_threads(int(cfg["threads"]))
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    seed = int(cfg["seed"])
+    seed_everything(seed)
+    gc = cfg["grpo"]
+
+    # models and data
+    planner = load_planner(cfg["pretrained"])
+    if not isinstance(planner, DiffusionPlanner):
+        raise ValueError(f"{cfg['pretrained']}: DPGRPO needs a diffusion planner, got {type(planner).__name__}")
+    ds = SceneDataset(cfg["data"])
+    if ds.schema != planner.schema:
+        raise ValueError(f"{cfg['data']}: scene schema differs from the planner's")
+    train, val = ds.split("train"), ds.split("val")
+    reward = make_reward(cfg)
+    for p in planner.encoder.parameters():
+        p.requires_grad_(bool(gc["train_encoder"]))
+
+    # environment, policy, collector, loss (the reference is taken now, from the pretrained weights)
+    cache = SceneCache(capacity=4)
+    env = DenoisingEnv(
+        planner,
+        train,
+        reward,
+        num_scenes=int(gc["num_scenes"]),
+        group_size=int(gc["group_size"]),
+        shared_noise=bool(gc["shared_noise"]),
+        cache=cache,
+        seed=seed,
+    )
+    policy = make_policy(
+        planner, cache, std_floor=float(gc["std_floor"]), train_encoder=bool(gc["train_encoder"]), spec=env.action_spec
+    )
+    advantage = GroupRelativeAdvantage(gamma=float(gc["gamma"]))
+    loss_fn = DPGRPOLoss(
+        policy,
+        alpha=float(gc["alpha"]),
+        clip_epsilon=gc["clip_epsilon"],
+        bc_chains=int(gc["bc_chains"]),
+        generator=torch.Generator().manual_seed(seed + 7),
+    )
+    params = [p for p in planner.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=float(gc["lr"]))
+    logger = make_logger(cfg["logger"], out, "logs")
+    (out / "config.resolved.json").write_text(json.dumps(cfg, indent=2))
+
+    # resume
+    it, stage, refresh_step = 0, "rl", 0
+    before: dict = {}
+    state = load_state(out / "ckpt" / "last.pt")
+    if state is not None:
+        planner.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        env.rng.set_state(state["env_rng"])
+        env.source.generator.set_state(state["source_rng"])
+        loss_fn.generator.set_state(state["loss_rng"])
+        it, stage, refresh_step, before = state["iteration"], state["stage"], state["refresh_step"], state["before"]
+        truncate_csv_logs(out / "logs", it + refresh_step)
+    else:
+        before = evaluate(planner, val, reward, cfg)
+        logger.log_metrics(before, step=0)
+
+    def checkpoint() -> None:
+        save_state(
+            out / "ckpt" / "last.pt",
+            {
+                "model": planner.state_dict(),
+                "optimizer": opt.state_dict(),
+                "env_rng": env.rng.get_state(),
+                "source_rng": env.source.generator.get_state(),
+                "loss_rng": loss_fn.generator.get_state(),
+                "iteration": it,
+                "stage": stage,
+                "refresh_step": refresh_step,
+                "before": before,
+            },
+        )
+
+    iterations = int(gc["iterations"])
+    frames = env.batch_size[0] * env.T
+    if stage == "rl" and it < iterations:
+        collector = Collector(
+            env,
+            policy,
+            frames_per_batch=frames,
+            total_frames=frames * (iterations - it),
+            auto_register_policy_transforms=False,
+        )
+        bar = tqdm(total=iterations, initial=it, desc="dpgrpo", disable=not cfg["progress"])
+        t_collect = time.perf_counter()
+        for batch in collector:
+            m: dict = {"time/collect": time.perf_counter() - t_collect}
+            t0 = time.perf_counter()
+            advantage(batch)
+            m["time/advantage"] = time.perf_counter() - t0
+            for _ in range(int(gc["epochs"])):
+                t0 = time.perf_counter()
+                losses = loss_fn(batch)
+                total = losses["loss_rl"] + losses["loss_bc"]
+                m["time/loss"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                torch.nn.utils.clip_grad_norm_(params, float(gc["grad_clip"]))
+                opt.step()
+                m["time/backward"] = time.perf_counter() - t0
+            it += 1
+            m.update({f"train/{k}": v.item() for k, v in losses.items()})
+            if it % int(cfg["eval"]["every"]) == 0 or it == iterations:
+                m.update(evaluate(planner, val, reward, cfg))
+            logger.log_metrics(m, step=it)
+            bar.update(1)
+            bar.set_postfix(reward=f"{m['train/reward_mean']:.3f}", kl=f"{m['train/kl_ref']:.3f}")
+            if it % int(cfg["checkpoint"]["every"]) == 0:
+                checkpoint()
+            t_collect = time.perf_counter()
+        collector.shutdown()
+        bar.close()
+        stage = "refresh"
+        checkpoint()
+
+    # supervised refresh: eps-MSE on the preference scenes (the style train split)
+    rc = cfg["refresh"]
+    n_refresh = int(rc["steps"])
+    if stage == "refresh" and refresh_step < n_refresh:
+        ropt = torch.optim.Adam(params, lr=float(rc["lr"]))
+        g = torch.Generator().manual_seed(seed + 11 + refresh_step)
+        bs = min(int(rc["batch_size"]), train.batch_size[0])
+        order = [b for e in range(n_refresh) for b in epoch_batches(train.batch_size[0], bs, seed, e)]
+        for step in range(refresh_step, n_refresh):
+            planner.train()
+            loss = planner.eps_loss(train[order[step]], generator=g).mean()
+            ropt.zero_grad(set_to_none=True)
+            loss.backward()
+            ropt.step()
+            logger.log_metrics({"refresh/loss": loss.item()}, step=iterations + step + 1)
+        refresh_step = n_refresh
+    stage = "done"
+    checkpoint()
+    after = evaluate(planner, val, reward, cfg)
+    logger.log_metrics({k.replace("eval/", "final/"): v for k, v in after.items()}, step=iterations + n_refresh)
+    planner.save_pretrained(
+        out / "model",
+        extra={
+            "finetuned_from": str(cfg["pretrained"]),
+            "objective": "grpo",
+            "reward": cfg["reward"],
+            "data": str(cfg["data"]),
+        },
+    )
+    summary = {"before": before, "after": after, "iterations": iterations, "refresh_steps": n_refresh}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(), indent=2))

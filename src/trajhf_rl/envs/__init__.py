@@ -1,0 +1,1 @@
+"""Environments: the denoising chain as a TorchRL MDP, reward modules (closed-loop driving later)."""

@@ -1,0 +1,251 @@
+"""The denoising chain as a T-step TorchRL environment, and the planner step as its policy.
+
+MDP (METHOD.md section 6): state psi_t = (o, x_{T-t}), action a_t = x_{T-t-1}, deterministic
+transition psi_{t+1} = (o, a_t), reward r(o, x_0) at the last step, zero before.
+
+Batch layout: ``num_scenes`` B scenes, each repeated ``group_size`` K times as a group, so the
+env's batch size is N = B*K with the K rows of a scene contiguous (row = b*K + k).
+
+Specs (per row; N leading):
+
+=================  ==========================  =============================================
+key                spec                        meaning
+=================  ==========================  =============================================
+``x_t``            Unbounded [N, L, 2] f32     the current noisy (normalised) action sequence
+``t``              Bounded [N, 1] int64 0..T   the diffusion step of ``x_t`` (T at reset)
+``scene_uid``      Unbounded [N] int64         id of the scene in the :class:`SceneCache`
+``group_id``       Unbounded [N] int64         the group (same scene) of the row
+``action``         Unbounded [N, L, 2] f32     x_{t-1}
+``reward``         Unbounded [N, 1] f32        r(o, x_0) at the last step, 0 before
+``done``           [N, 1] bool                 after the T-th step
+=================  ==========================  =============================================
+
+Conditions are encoded once per scene at reset (stored in the cache, never in the TensorDict).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.distributions as D
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.modules import ProbabilisticActor
+
+from trajhf_rl.envs.rewards import TRAJECTORY_KEY
+from trajhf_rl.envs.scene_cache import SceneCache
+from trajhf_rl.modules.planner import DiffusionPlanner
+
+
+class TrajectoryNormal(D.Independent):
+    """Diagonal Gaussian over a whole [.., L, 2] action (both dims are the event).
+
+    ``log_prob`` is the exact density: the sum over the L x 2 action entries.
+    """
+
+    num_params: int = 2
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor):
+        super().__init__(D.Normal(loc, scale), 2)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        return self.mean
+
+
+class SceneSource:
+    """Draws B scenes per reset from a scene TensorDict (e.g. a memmap split) or a replay buffer."""
+
+    def __init__(self, source, generator: torch.Generator | None = None):
+        self.source = source
+        self.generator = generator or torch.Generator().manual_seed(0)
+
+    def __call__(self, b: int) -> TensorDict:
+        if isinstance(self.source, TensorDictBase):
+            n = self.source.batch_size[0]
+            idx = torch.randint(n, (b,), generator=self.generator)
+            return self.source[idx].clone()
+        if hasattr(self.source, "sample"):
+            return self.source.sample(b).clone()
+        if callable(self.source):
+            return self.source(b)
+        raise TypeError(f"scene source must be a TensorDict, a replay buffer or a callable, got {type(self.source)}")
+
+
+class DenoisingEnv(EnvBase):
+    """The T-step denoising MDP over B scenes x K samples (batched TorchRL env).
+
+    Example:
+        >>> import torch
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
+        >>> from trajhf_rl.diffusion.actions import ActionNormalizer
+        >>> from trajhf_rl.envs.rewards import NegativeADEReward
+        >>> from trajhf_rl.modules.denoiser import DenoiserConfig
+        >>> from trajhf_rl.modules.encoders import EncoderConfig
+        >>> from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
+        >>> cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
+        >>> planner = DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer(torch.zeros(8, 2), torch.ones(8, 2)))
+        >>> env = DenoisingEnv(planner, empty_scenes(4), NegativeADEReward(), num_scenes=2, group_size=3)
+        >>> check_env_specs(env)
+        >>> env.batch_size
+        torch.Size([6])
+    """
+
+    def __init__(
+        self,
+        planner: DiffusionPlanner,
+        scenes,
+        reward: nn.Module,
+        *,
+        num_scenes: int,
+        group_size: int = 8,
+        shared_noise: bool = True,
+        cache: SceneCache | None = None,
+        seed: int = 0,
+    ):
+        n = num_scenes * group_size
+        super().__init__(batch_size=torch.Size([n]), device="cpu")
+        self.planner, self.reward_fn = planner, reward
+        self.num_scenes, self.group_size, self.shared_noise = num_scenes, group_size, shared_noise
+        self.cache = cache if cache is not None else SceneCache()
+        self.rng = torch.Generator().manual_seed(seed)
+        self.source = (
+            scenes if isinstance(scenes, SceneSource) else SceneSource(scenes, torch.Generator().manual_seed(seed + 1))
+        )
+        self.T = planner.T
+        self.horizon = planner.config.denoiser.horizon
+        self._uids = torch.zeros(n, dtype=torch.long)
+        self._groups = 0
+        shape = (n, self.horizon, 2)
+        self.observation_spec = Composite(
+            x_t=Unbounded(shape=shape, dtype=torch.float32),
+            t=Bounded(low=0, high=self.T, shape=(n, 1), dtype=torch.int64),
+            scene_uid=Unbounded(shape=(n,), dtype=torch.int64),
+            group_id=Unbounded(shape=(n,), dtype=torch.int64),
+            shape=(n,),
+        )
+        self.action_spec = Unbounded(shape=shape, dtype=torch.float32)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32)
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self.rng.manual_seed(seed)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset")
+            if not (mask.all() or (~mask).all()):
+                raise RuntimeError("DenoisingEnv resets all rows together (every chain has exactly T steps)")
+        b, k, n = self.num_scenes, self.group_size, self.batch_size[0]
+        scenes = self.source(b)
+        with torch.no_grad():
+            cond = self.planner.encode(scenes)
+        uids = self.cache.add(scenes, cond)
+        self._uids = uids.repeat_interleave(k)
+        self._groups += b
+        shape = (b, 1 if self.shared_noise else k, self.horizon, 2)
+        x = torch.randn(shape, generator=self.rng).expand(b, k, self.horizon, 2).reshape(n, self.horizon, 2).clone()
+        return TensorDict(
+            {
+                "x_t": x,
+                "t": torch.full((n, 1), self.T, dtype=torch.int64),
+                "scene_uid": self._uids.clone(),
+                "group_id": (self._groups - b + torch.arange(b)).repeat_interleave(k),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+            batch_size=self.batch_size,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        t = tensordict.get("t") - 1
+        done = t == 0
+        reward = torch.zeros(t.shape, dtype=torch.float32)
+        if done.any():
+            reward = self.reward_of(tensordict.get("scene_uid"), action).unsqueeze(-1) * done
+        return TensorDict(
+            {
+                "x_t": action.clone(),
+                "t": t,
+                "scene_uid": tensordict.get("scene_uid").clone(),
+                "group_id": tensordict.get("group_id").clone(),
+                "reward": reward,
+                "done": done.clone(),
+                "terminated": done.clone(),
+            },
+            batch_size=self.batch_size,
+        )
+
+    @torch.no_grad()
+    def reward_of(self, scene_uid: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+        """Reward [N] of denoised actions x0 [N, L, 2] (normalised) for the cached scenes."""
+        td = self.cache.scenes(scene_uid).clone()
+        td.set(TRAJECTORY_KEY, self.planner.actions_to_plans(x0))
+        return self.reward_fn(td).float()
+
+
+class PlannerStep(nn.Module):
+    """The planner's reverse step as a policy head: (x_t, t, scene_uid) -> (loc, scale).
+
+    Rows are grouped by scene: the conditions of each *unique* scene are looked up in the cache
+    (no grad) or, when ``train_encoder`` and gradients are on, re-encoded once from the cached
+    scenes; the denoiser then runs all rows of a scene against one condition set.
+    """
+
+    def __init__(
+        self, planner: DiffusionPlanner, cache: SceneCache, *, std_floor: float = 0.1, train_encoder: bool = False
+    ):
+        super().__init__()
+        self.planner, self.cache = planner, cache
+        self.std_floor, self.train_encoder = std_floor, train_encoder
+
+    def conditions(self, uids: torch.Tensor) -> TensorDict:
+        if self.train_encoder and torch.is_grad_enabled():
+            return self.planner.encode(self.cache.scenes(uids))
+        cond = self.cache.conditions(uids)
+        if cond is None:
+            return self.planner.encode(self.cache.scenes(uids))
+        return cond
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, scene_uid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lead = x_t.shape[:-2]
+        x = x_t.reshape(-1, *x_t.shape[-2:])
+        tt = t.reshape(-1)
+        uid = scene_uid.reshape(-1)
+        uniq, inv, counts = torch.unique(uid, return_inverse=True, return_counts=True)
+        order = torch.argsort(inv, stable=True)
+        cond = self.conditions(uniq)
+        if bool((counts == counts[0]).all()):
+            c = int(counts[0])
+            xg = x[order].reshape(len(uniq), c, *x.shape[-2:])
+            tg = tt[order].reshape(len(uniq), c)
+            mean, std = self.planner.step_distribution(xg, tg, cond, self.std_floor)
+            mean = mean.reshape(-1, *x.shape[-2:])
+            std = std.reshape(-1, *x.shape[-2:])
+            out_m, out_s = torch.empty_like(mean), torch.empty_like(std)
+            out_m[order], out_s[order] = mean, std
+        else:  # uneven groups: one condition row per action row
+            rows = cond[inv]
+            out_m, out_s = self.planner.step_distribution(x.unsqueeze(1), tt.unsqueeze(1), rows, self.std_floor)
+            out_m, out_s = out_m[:, 0], out_s[:, 0]
+        return out_m.reshape(*lead, *x.shape[-2:]), out_s.reshape(*lead, *x.shape[-2:])
+
+
+def make_policy(
+    planner: DiffusionPlanner, cache: SceneCache, *, std_floor: float = 0.1, train_encoder: bool = False, spec=None
+) -> ProbabilisticActor:
+    """The planner step as a ``ProbabilisticActor`` over ``TrajectoryNormal`` (log-prob under ``action_log_prob``)."""
+    step = PlannerStep(planner, cache, std_floor=std_floor, train_encoder=train_encoder)
+    module = TensorDictModule(step, in_keys=["x_t", "t", "scene_uid"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        out_keys=["action"],
+        distribution_class=TrajectoryNormal,
+        return_log_prob=True,
+        spec=spec,
+    )

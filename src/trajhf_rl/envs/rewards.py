@@ -1,0 +1,99 @@
+"""Reward modules for the DenoisingEnv: TensorDict in, reward out.
+
+The protocol: a callable (usually an ``nn.Module``) that takes a TensorDict [N] holding the
+scene keys plus ``trajectory`` [N, L, 3] (the denoised plan in metres, ego frame) and returns
+the reward [N] (float32, no grad needed). Anything that maps (scene, trajectory) to a scalar can
+be the reward: the learned Bradley-Terry reward model plugs in through the same interface.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from trajhf_rl.data.style_stats import style_statistics
+from trajhf_rl.keys import SCENE
+
+TRAJECTORY_KEY = "trajectory"
+
+
+class NegativeADEReward(nn.Module):
+    """r = -ADE(trajectory, target) in metres; the target defaults to the scene's ``future``.
+
+    Finetuning with it on a style split pulls the planner toward that style's ground truth.
+
+    Example:
+        >>> from trajhf_rl.data.schema import empty_scenes
+        >>> td = empty_scenes(2); td["trajectory"] = td["future"].clone(); td["trajectory"][1, :, 1] += 2
+        >>> NegativeADEReward()(td).tolist()
+        [-0.0, -2.0]
+    """
+
+    def __init__(self, target_key=SCENE.future, trajectory_key=TRAJECTORY_KEY):
+        super().__init__()
+        self.target_key, self.trajectory_key = target_key, trajectory_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        traj, gt = td.get(self.trajectory_key)[..., :2], td.get(self.target_key)[..., :2]
+        return -(traj - gt).norm(dim=-1).mean(-1)
+
+
+class StyleRuleReward(nn.Module):
+    """A rule-based style reward from the plan's style statistics.
+
+    ``r = s * [(speed - speed_ref) / speed_scale - (min(headway, headway_cap) - headway_ref) / headway_scale]``
+    with ``s = +1`` for ``aggressive`` (faster, shorter headways are better) and ``-1`` for
+    ``defensive``; a plan without a leader counts as ``headway_cap``. ``comfort`` subtracts that
+    weight times the RMS jerk (m/s^3) for both styles. References default to the normal
+    highway profile's medians (docs/data.md).
+
+    Example:
+        >>> from trajhf_rl.data.schema import empty_scenes
+        >>> td = empty_scenes(2); td["ego", "state"][:, 0] = 20.0
+        >>> t = torch.arange(1, 9.0) * 0.5
+        >>> td["trajectory"] = torch.stack([torch.stack([v * t, 0 * t, 0 * t], -1) for v in (20.0, 30.0)])
+        >>> r = StyleRuleReward("aggressive")(td)
+        >>> bool(r[1] > r[0])
+        True
+    """
+
+    def __init__(
+        self,
+        style: str,
+        *,
+        speed_ref: float = 23.0,
+        speed_scale: float = 4.0,
+        headway_ref: float = 3.1,
+        headway_scale: float = 1.5,
+        headway_cap: float = 6.0,
+        comfort: float = 0.0,
+        trajectory_key=TRAJECTORY_KEY,
+    ):
+        super().__init__()
+        if style not in ("aggressive", "defensive"):
+            raise ValueError(f"StyleRuleReward knows 'aggressive' and 'defensive', got {style!r}")
+        self.sign = 1.0 if style == "aggressive" else -1.0
+        self.speed_ref, self.speed_scale = speed_ref, speed_scale
+        self.headway_ref, self.headway_scale, self.headway_cap = headway_ref, headway_scale, headway_cap
+        self.comfort, self.trajectory_key = comfort, trajectory_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        st = style_statistics(td, td.get(self.trajectory_key))
+        hw = torch.nan_to_num(st.get("headway"), nan=self.headway_cap).clamp(max=self.headway_cap)
+        r = (st.get("speed") - self.speed_ref) / self.speed_scale - (hw - self.headway_ref) / self.headway_scale
+        return self.sign * r - self.comfort * st.get("jerk")
+
+
+class NormalizedReward(nn.Module):
+    """Wrap a reward module and standardise its output with fixed (mean, std)."""
+
+    def __init__(self, reward: nn.Module, mean: float = 0.0, std: float = 1.0):
+        super().__init__()
+        self.reward, self.mean, self.std = reward, mean, std
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        return (self.reward(td) - self.mean) / self.std

@@ -1,0 +1,1 @@
+"""Objectives, one algorithm family per file (TorchRL LossModule conventions)."""

@@ -1,0 +1,218 @@
+"""DPGRPO: group-relative policy optimisation over the denoising chain, with a BC regulariser.
+
+Formulas (METHOD.md section 6; the paper's notation):
+
+- group advantage ``A_k = (r_k - mean(r_1..K)) / (std(r_1..K) + eps)`` with the *unbiased*
+  std (ddof = 1, as TorchRL's ``MCAdvantage``), eps = 1e-6; equal rewards give A = 0;
+- broadcast to the T steps of a chain with the denoising discount ``gamma^(T-1-t)``, t = 0..T-1
+  the MDP step (the step that produces x_0 has weight 1);
+- ``L_RL = -(1/(K T)) sum_k sum_t log pi_theta(a_t^k | psi_t^k) gamma^(T-1-t) A_k`` (averaged
+  over all groups of the batch as well); with ``clip_epsilon`` the log-prob is replaced by the
+  clipped importance ratio to the collecting policy (PPO-style), which allows several epochs
+  per batch;
+- ``L_BC = -(1/T) sum_t log pi_theta(a_t | psi_t)`` over chains drawn from the *frozen
+  reference* policy; total ``L = L_RL + alpha L_BC`` (alpha = 0.1).
+
+How the BC chains are sampled: at every loss call, for every unique scene of the batch,
+``bc_chains`` chains (default 1) are drawn with the reference parameters (swapped into the
+planner with tensordict's ``to_module``; the reference is a detached copy made with
+``from_module`` at construction, never a second module) through the full T-step reverse chain,
+with the same std floor as the policy and fresh noise. Their transitions are then scored by
+the current policy with gradients.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictParams
+from torch import nn
+from torchrl.objectives import LossModule
+
+from trajhf_rl.envs.denoising import PlannerStep
+from trajhf_rl.modules.planner import DiffusionPlanner
+
+
+class GroupRelativeAdvantage(nn.Module):
+    """Writes ``advantage`` [N, T, 1] from a collected batch [N, T] of complete chains.
+
+    Returns ``r`` [N] are the sums of ``("next", "reward")`` over T; groups come from
+    ``group_id``. The advantage of step t is ``gamma^(T-1-t) * A``.
+
+    Example:
+        >>> td = TensorDict({"group_id": torch.tensor([[0, 0], [0, 0], [1, 1], [1, 1]]),
+        ...                  "next": {"reward": torch.tensor([[0., 1.], [0., 3.], [0., 2.], [0., 2.]])[..., None]}},
+        ...                 batch_size=[4, 2])
+        >>> adv = GroupRelativeAdvantage(gamma=0.5)(td)["advantage"]
+        >>> [[round(v, 4) for v in row] for row in adv[:, :, 0].tolist()]  # group 0: r = 1, 3 -> A = -/+0.7071; group 1: equal -> 0
+        [[-0.3536, -0.7071], [0.3536, 0.7071], [0.0, 0.0], [0.0, 0.0]]
+    """
+
+    def __init__(
+        self,
+        *,
+        gamma: float = 0.99,
+        eps: float = 1e-6,
+        reward_key=("next", "reward"),
+        group_key="group_id",
+        advantage_key="advantage",
+    ):
+        super().__init__()
+        self.gamma, self.eps = gamma, eps
+        self.reward_key, self.group_key, self.advantage_key = reward_key, group_key, advantage_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if td.ndim != 2:
+            raise ValueError(f"expected a batch [N, T] of complete chains, got batch_size {tuple(td.batch_size)}")
+        n, T = td.batch_size
+        r = td.get(self.reward_key).reshape(n, T).sum(-1)
+        g = td.get(self.group_key)[:, 0]
+        uniq, inv = torch.unique(g, return_inverse=True)
+        cnt = torch.zeros(len(uniq)).index_add_(0, inv, torch.ones(n))
+        mean = torch.zeros(len(uniq)).index_add_(0, inv, r) / cnt
+        var = torch.zeros(len(uniq)).index_add_(0, inv, (r - mean[inv]) ** 2) / (cnt - 1).clamp_min(1)
+        a = (r - mean[inv]) / (var.sqrt()[inv] + self.eps)
+        disc = self.gamma ** torch.arange(T - 1, -1, -1, dtype=torch.float32)
+        td.set(self.advantage_key, (a[:, None] * disc[None]).unsqueeze(-1))
+        td.set("return", r.unsqueeze(-1).expand(n, T).unsqueeze(-1))
+        return td
+
+
+class DPGRPOLoss(LossModule):
+    """DPGRPO loss: group-relative policy gradient over denoising chains + BC to the reference.
+
+    Args:
+        actor_network: the ``ProbabilisticActor`` from :func:`trajhf_rl.envs.denoising.make_policy`.
+
+    Keyword Args:
+        alpha: BC weight (0.1; 0 disables the BC term).
+        clip_epsilon: ratio clip for several epochs per batch (None: plain log-prob weighting).
+        bc_chains: reference chains per unique scene for the BC term.
+        log_prob_reduction: ``"sum"`` (exact density) or ``"mean"`` over the L x 2 action entries.
+
+    Output keys: ``loss_rl``, ``loss_bc`` (differentiable); detached ``clip_fraction``,
+    ``kl_ref`` (mean KL(pi_theta || pi_ref) per step, closed form for equal-std Gaussians),
+    ``ratio``, ``advantage_mean``, ``advantage_std``, ``reward_mean``, ``reward_std``, ``log_prob``.
+
+    Example:
+        >>> # see tests/objectives/test_grpo.py and docs/dpgrpo.md for a full collector + loss loop
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        advantage: str = "advantage"
+        action: str = "action"
+        sample_log_prob: str = "action_log_prob"
+        x_t: str = "x_t"
+        t: str = "t"
+        scene_uid: str = "scene_uid"
+        reward: tuple = ("next", "reward")
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network,
+        *,
+        alpha: float = 0.1,
+        clip_epsilon: float | None = None,
+        bc_chains: int = 1,
+        log_prob_reduction: str = "sum",
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        self._set_deprecated_ctor_keys()
+        step = actor_network.module[0].module if hasattr(actor_network.module[0], "module") else None
+        if not isinstance(step, PlannerStep):
+            raise TypeError("actor_network must come from trajhf_rl.envs.denoising.make_policy")
+        if log_prob_reduction not in ("sum", "mean"):
+            raise ValueError(f"log_prob_reduction must be 'sum' or 'mean', got {log_prob_reduction!r}")
+        self.actor_network = actor_network
+        self.step: PlannerStep = step
+        self.planner: DiffusionPlanner = step.planner
+        self.alpha, self.clip_epsilon, self.bc_chains = alpha, clip_epsilon, bc_chains
+        self.log_prob_reduction = log_prob_reduction
+        self.generator = generator or torch.Generator().manual_seed(0)
+        ref = TensorDict.from_module(self.planner).detach().clone()
+        self.ref_params = TensorDictParams(ref, no_convert=True)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def _scale(self, lp: torch.Tensor) -> torch.Tensor:
+        if self.log_prob_reduction == "mean":
+            return lp / (self.planner.config.denoiser.horizon * 2)
+        return lp
+
+    def _dist(self, td: TensorDictBase):
+        return self.actor_network.get_dist(td)
+
+    @torch.no_grad()
+    def reference_chains(self, uids: torch.Tensor) -> TensorDict:
+        """BC transitions from the frozen reference: TensorDict [U * bc_chains * T] of (x_t, t, scene_uid, action)."""
+        scenes = self.step.cache.scenes(uids)
+        with self.ref_params.to_module(self.planner):
+            out = self.planner.sample(
+                scenes,
+                self.bc_chains,
+                generator=self.generator,
+                std_floor=self.step.std_floor,
+                return_chain=True,
+                check=False,
+            )
+        chain = out.get("chain")  # [U, C, T+1, L, 2]
+        u, c, tp1 = chain.shape[:3]
+        T = tp1 - 1
+        steps = torch.arange(T, 0, -1)
+        x_t = chain[:, :, :-1].reshape(-1, *chain.shape[-2:])
+        act = chain[:, :, 1:].reshape(-1, *chain.shape[-2:])
+        t = steps.view(1, 1, T).expand(u, c, T).reshape(-1, 1)
+        uid = uids.view(u, 1, 1).expand(u, c, T).reshape(-1)
+        k = self.tensor_keys
+        return TensorDict({k.x_t: x_t, k.t: t, k.scene_uid: uid, k.action: act}, batch_size=[u * c * T])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        td = tensordict.reshape(-1)
+        adv = td.get(k.advantage).reshape(-1)
+        old_lp = td.get(k.sample_log_prob).reshape(-1)
+        # reference means for the KL diagnostic and BC chains, under the frozen parameters
+        with torch.no_grad(), self.ref_params.to_module(self.planner):
+            ref_loc = self._dist(td.select(k.x_t, k.t, k.scene_uid).clone()).mean
+        bc = self.reference_chains(torch.unique(td.get(k.scene_uid))) if self.alpha > 0 else None
+        dist = self._dist(td.select(k.x_t, k.t, k.scene_uid).clone())
+        lp = dist.log_prob(td.get(k.action))
+        log_ratio = lp - old_lp
+        ratio = log_ratio.exp()
+        if self.clip_epsilon is None:
+            loss_rl = -(self._scale(lp) * adv).mean()
+            clip_fraction = torch.zeros(())
+        else:
+            clipped = ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon)
+            loss_rl = -torch.min(ratio * adv, clipped * adv).mean()
+            clip_fraction = ((ratio - 1).abs() > self.clip_epsilon).float().mean()
+        out = TensorDict({"loss_rl": loss_rl}, batch_size=[])
+        if bc is not None:
+            bc_lp = self._dist(bc.select(k.x_t, k.t, k.scene_uid)).log_prob(bc.get(k.action))
+            out.set("loss_bc", -self.alpha * self._scale(bc_lp).mean())
+        else:
+            out.set("loss_bc", torch.zeros((), requires_grad=False))
+        scale = dist.base_dist.scale.detach()
+        kl = ((dist.mean.detach() - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2))
+        r = td.get(k.reward).reshape(-1)
+        out.update(
+            {
+                "clip_fraction": clip_fraction.detach(),
+                "kl_ref": kl.mean(),
+                "ratio": ratio.detach().mean(),
+                "log_prob": lp.detach().mean(),
+                "advantage_mean": adv.mean(),
+                "advantage_std": adv.std(),
+                "reward_mean": r[r != 0].mean() if (r != 0).any() else r.mean(),
+                "reward_std": r[r != 0].std() if (r != 0).sum() > 1 else torch.zeros(()),
+            }
+        )
+        return out

@@ -42,11 +42,12 @@ class GroupRelativeAdvantage(nn.Module):
     ``group_id``. The advantage of step t is ``gamma^(T-1-t) * A``.
 
     Example:
-        >>> td = TensorDict({"group_id": torch.tensor([[0, 0], [0, 0], [1, 1], [1, 1]]),
-        ...                  "next": {"reward": torch.tensor([[0., 1.], [0., 3.], [0., 2.], [0., 2.]])[..., None]}},
-        ...                 batch_size=[4, 2])
+        >>> reward = torch.tensor([[0., 1.], [0., 3.], [0., 2.], [0., 2.]])[..., None]
+        >>> groups = torch.tensor([[0, 0], [0, 0], [1, 1], [1, 1]])
+        >>> td = TensorDict({"group_id": groups, "next": {"reward": reward}}, batch_size=[4, 2])
         >>> adv = GroupRelativeAdvantage(gamma=0.5)(td)["advantage"]
-        >>> [[round(v, 4) for v in row] for row in adv[:, :, 0].tolist()]  # group 0: r = 1, 3 -> A = -/+0.7071; group 1: equal -> 0
+        >>> # group 0: r = 1, 3 -> A = -/+0.7071 (ddof 1); group 1: equal rewards -> 0
+        >>> [[round(v, 4) for v in row] for row in adv[:, :, 0].tolist()]
         [[-0.3536, -0.7071], [0.3536, 0.7071], [0.0, 0.0], [0.0, 0.0]]
     """
 

@@ -1,0 +1,97 @@
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
+
+from trajhf_rl.data.dataset import stack_scenes
+from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
+from trajhf_rl.diffusion.schedule import gaussian_log_prob
+from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
+from trajhf_rl.envs.rewards import NegativeADEReward, StyleRuleReward
+from trajhf_rl.envs.scene_cache import SceneCache
+from trajhf_rl.modules.denoiser import DenoiserConfig
+from trajhf_rl.modules.encoders import EncoderConfig
+from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
+
+
+@pytest.fixture(scope="module")
+def scenes(highway_scenes):
+    return stack_scenes(highway_scenes[0], SceneSchema())
+
+
+def tiny_planner(scenes):
+    torch.manual_seed(0)
+    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
+    return DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"])))
+
+
+def make(scenes, b=3, k=4, **kw):
+    planner = tiny_planner(scenes)
+    cache = SceneCache()
+    env = DenoisingEnv(planner, scenes, NegativeADEReward(), num_scenes=b, group_size=k, cache=cache, **kw)
+    return planner, cache, env, make_policy(planner, cache, spec=env.action_spec)
+
+
+def test_specs_and_shapes(scenes):
+    _, _, env, _ = make(scenes)
+    check_env_specs(env)
+    td = env.reset()
+    assert td["x_t"].shape == (12, 8, 2) and (td["t"] == 10).all()
+    assert td["scene_uid"].view(3, 4).unique(dim=1).shape == (3, 1)  # K contiguous rows per scene
+    assert torch.equal(td["x_t"][0], td["x_t"][3])  # shared initial noise within a group
+    _, _, env2, _ = make(scenes, shared_noise=False)
+    td2 = env2.reset()
+    assert not torch.equal(td2["x_t"][0], td2["x_t"][1])
+
+
+def test_collector_rollout_structure(scenes):
+    _, _, env, policy = make(scenes)
+    col = Collector(env, policy, frames_per_batch=12 * 10, total_frames=240, auto_register_policy_transforms=False)
+    batches = list(col)
+    col.shutdown()
+    assert len(batches) == 2
+    b = batches[1]
+    assert b.batch_size == (12, 10)
+    assert b["t"][:, :, 0].tolist() == [list(range(10, 0, -1))] * 12
+    r = b["next", "reward"][..., 0]
+    assert (r[:, :-1] == 0).all() and (r[:, -1] < 0).all()  # terminal reward only (-ADE < 0)
+    assert b["next", "done"][:, -1].all() and not b["next", "done"][:, :-1].any()
+    assert torch.equal(b["next", "x_t"][:, :-1], b["x_t"][:, 1:])  # deterministic transition
+    assert not torch.equal(batches[0]["scene_uid"], b["scene_uid"])  # fresh scenes each batch
+
+
+def test_log_prob_is_the_closed_form_gaussian(scenes):
+    planner, cache, env, policy = make(scenes)
+    td = env.reset()
+    with set_exploration_type(ExplorationType.RANDOM):
+        td = policy(td)
+    ref = gaussian_log_prob(td["action"], td["loc"], td["scale"], "sum")
+    torch.testing.assert_close(td["action_log_prob"], ref)
+    cond = cache.conditions(td["scene_uid"][::4])
+    lp = planner.log_prob(
+        td["action"].view(3, 4, 8, 2), td["x_t"].view(3, 4, 8, 2), td["t"].view(3, 4), cond, std_floor=0.1
+    )
+    torch.testing.assert_close(td["action_log_prob"].view(3, 4), lp, atol=1e-4, rtol=1e-5)
+    assert (td["scale"] >= 0.1 - 1e-7).all()  # std floor
+
+
+def test_reward_modules(scenes):
+    td = scenes[:4].clone()
+    td["trajectory"] = td["future"].clone()
+    assert torch.allclose(NegativeADEReward()(td), torch.zeros(4))
+    fast = td.clone()
+    fast["trajectory"] = td["future"] * torch.tensor([1.2, 1.0, 1.0])
+    agg, dfn = StyleRuleReward("aggressive"), StyleRuleReward("defensive")
+    assert (agg(fast) > agg(td)).all() and (dfn(fast) < dfn(td)).all()
+    with pytest.raises(ValueError, match="knows 'aggressive' and 'defensive'"):
+        StyleRuleReward("sporty")
+
+
+def test_cache_evicts_old_batches(scenes):
+    cache = SceneCache(capacity=1)
+    cache.add(scenes[:2], None)
+    cache.add(scenes[2:4], None)
+    with pytest.raises(KeyError, match="no longer in the cache"):
+        cache.scenes(torch.tensor([0]))
+    assert cache.scenes(torch.tensor([3, 2]))["scene_id"].tolist() == scenes[2:4]["scene_id"].flip(0).tolist()

@@ -18,6 +18,7 @@ from trajhf_rl.modules.planner import CheckpointError
 log = logging.getLogger("trajhf_rl")
 
 DEFAULT_STYLES = ("normal", "aggressive", "defensive")
+MIXTURE = "normal:0.7,aggressive:0.15,defensive:0.15"  # the pretraining mixture (METHOD.md section 10)
 
 
 def _schema(args: argparse.Namespace) -> SceneSchema:
@@ -121,7 +122,7 @@ def cmd_data_info(args: argparse.Namespace) -> int:
 
 
 def cmd_data_defaults(args: argparse.Namespace) -> int:
-    """The current main job: default highway datasets per style, NGSIM scenes, their cards."""
+    """The current main job: highway datasets per style and the pretraining mixture, NGSIM scenes, their cards."""
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
     made = []
@@ -138,6 +139,24 @@ def cmd_data_defaults(args: argparse.Namespace) -> int:
                     "suite": "highway",
                     "scenes": args.scenes,
                     "no_prune": False,
+                }
+            )
+            cmd_data_highway(ns)
+        made.append(out)
+    if args.mixture_scenes > 0:
+        out = root / "highway-mixture"
+        if (out / "card.json").exists() and not args.overwrite:
+            log.info("%s exists, kept", out)
+        else:
+            ns = argparse.Namespace(
+                **{
+                    **vars(args),
+                    "out": str(out),
+                    "style": MIXTURE,
+                    "suite": "highway",
+                    "scenes": args.mixture_scenes,
+                    "no_prune": False,
+                    "seed": args.seed + 1,
                 }
             )
             cmd_data_highway(ns)
@@ -253,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = data.add_parser("defaults", help="the default datasets: highway normal/aggressive/defensive (+ NGSIM)")
     d.add_argument("--out", default="data")
     d.add_argument("--scenes", type=int, default=1000, help="scenes per style")
+    d.add_argument(
+        "--mixture-scenes", type=int, default=3000, help="scenes of the 70/15/15 pretraining mixture (0: none)"
+    )
     d.add_argument("--workers", type=int, default=2)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--ngsim", default=None, help="folder of CommonRoad XML files to add as an 'ngsim' dataset")

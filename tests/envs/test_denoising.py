@@ -95,3 +95,35 @@ def test_cache_evicts_old_batches(scenes):
     with pytest.raises(KeyError, match="no longer in the cache"):
         cache.scenes(torch.tensor([0]))
     assert cache.scenes(torch.tensor([3, 2]))["scene_id"].tolist() == scenes[2:4]["scene_id"].flip(0).tolist()
+
+
+def test_multiprocess_collector_and_loss_in_main(scenes, tmp_path):
+    from torchrl.collectors import MultiSyncCollector
+
+    from trajhf_rl.data.dataset import SceneDataset, write_dataset
+    from trajhf_rl.envs.denoising import denoising_env_factory
+    from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
+
+    planner = tiny_planner(scenes)
+    planner.save_pretrained(tmp_path / "model")
+    write_dataset(tmp_path / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
+    train = SceneDataset(tmp_path / "ds").split("train")
+    make_env = denoising_env_factory(tmp_path / "model", tmp_path / "ds", num_scenes=2, group_size=4)
+    policy = make_policy(planner, SceneCache(store=train))  # the main process has never seen these scenes
+    col = MultiSyncCollector(
+        [make_env, make_env],
+        policy,
+        frames_per_batch=2 * 8 * 10,
+        total_frames=2 * 8 * 10 * 2,
+        auto_register_policy_transforms=False,
+    )
+    col.set_seed(3)
+    loss = DPGRPOLoss(policy, alpha=0.1)
+    for batch in col:
+        assert batch.batch_size == (2, 8, 10)
+        groups = batch["group_id"][..., 0]
+        assert not set(groups[0].tolist()) & set(groups[1].tolist())  # workers never share a group id
+        GroupRelativeAdvantage()(batch)
+        out = loss(batch)
+        assert torch.isfinite(out["loss_rl"]) and out["loss_bc"].requires_grad
+    col.shutdown()

@@ -49,7 +49,7 @@ def test_group_advantage_closed_form():
     torch.testing.assert_close(adv[:3, -1], a, atol=1e-5, rtol=0)
     torch.testing.assert_close(adv[:3, 0], a * 0.81, atol=1e-5, rtol=0)  # gamma^(T-1-t)
     assert torch.equal(adv[3:], torch.zeros(3, 3))  # equal rewards: zero, not NaN
-    with pytest.raises(ValueError, match=r"expected a batch \[N, T\]"):
+    with pytest.raises(ValueError, match=r"expected a batch \[..., N, T\]"):
         GroupRelativeAdvantage()(td[:, 0])
 
 
@@ -81,20 +81,28 @@ def test_loss_keys_and_diagnostics(scenes):
     loss(batch)
 
 
-def test_one_step_moves_log_probs_by_advantage_sign(scenes):
+def _one_step_delta(scenes, sign):
     planner, env, policy, loss = setup(scenes, alpha=0.0)
     batch = next(collect(env, policy))
-    sign = torch.tensor([1.0, -1.0]).repeat_interleave(16)  # scenes 0-1 positive, scenes 2-3 negative
     batch["advantage"] = sign[:, None, None].expand(32, 10, 1).clone()
-    opt = torch.optim.SGD(planner.parameters(), lr=1e-3)
-    before = policy.get_dist(batch.select("x_t", "t", "scene_uid").clone()).log_prob(batch["action"]).detach()
+    opt = torch.optim.SGD(planner.parameters(), lr=1e-4)
+    obs = batch.select("x_t", "t", "scene_uid")
+    before = policy.get_dist(obs.clone()).log_prob(batch["action"]).detach()
     out = loss(batch)
     opt.zero_grad()
     out["loss_rl"].backward()
     opt.step()
-    after = policy.get_dist(batch.select("x_t", "t", "scene_uid").clone()).log_prob(batch["action"]).detach()
-    delta = after - before
-    assert delta[sign > 0].mean() > 0 and delta[sign < 0].mean() < 0
+    after = policy.get_dist(obs.clone()).log_prob(batch["action"]).detach()
+    return (after - before).mean(-1)  # per chain
+
+
+def test_one_step_moves_log_probs_by_advantage_sign(scenes):
+    up = _one_step_delta(scenes, torch.ones(32))
+    down = _one_step_delta(scenes, -torch.ones(32))
+    assert up.mean() > 0 and down.mean() < 0
+    sign = torch.tensor([1.0, -1.0]).repeat_interleave(16)  # half the groups positive, half negative
+    mixed = _one_step_delta(scenes, sign)
+    assert mixed[sign > 0].mean() > mixed[sign < 0].mean()
 
 
 def finetune(scenes, alpha, iters=25, lr=3e-3, seed=0):

@@ -56,21 +56,31 @@ class TrajectoryNormal(D.Independent):
 
 
 class SceneSource:
-    """Draws B scenes per reset from a scene TensorDict (e.g. a memmap split) or a replay buffer."""
+    """Draws B scenes per reset from a scene TensorDict (e.g. a memmap split) or a replay buffer.
+
+    From a TensorDict the B scenes are distinct rows (drawn without replacement) and their row
+    indices are returned as ids, so every process can find them again in the same store.
+    """
 
     def __init__(self, source, generator: torch.Generator | None = None):
         self.source = source
         self.generator = generator or torch.Generator().manual_seed(0)
 
-    def __call__(self, b: int) -> TensorDict:
+    @property
+    def store(self) -> TensorDictBase | None:
+        return self.source if isinstance(self.source, TensorDictBase) else None
+
+    def __call__(self, b: int) -> tuple[TensorDict, torch.Tensor | None]:
         if isinstance(self.source, TensorDictBase):
             n = self.source.batch_size[0]
-            idx = torch.randint(n, (b,), generator=self.generator)
-            return self.source[idx].clone()
+            if b > n:
+                raise ValueError(f"asked for {b} distinct scenes per batch from a source of {n}")
+            idx = torch.randperm(n, generator=self.generator)[:b]
+            return self.source[idx].clone(), idx
         if hasattr(self.source, "sample"):
-            return self.source.sample(b).clone()
+            return self.source.sample(b).clone(), None
         if callable(self.source):
-            return self.source(b)
+            return self.source(b), None
         raise TypeError(f"scene source must be a TensorDict, a replay buffer or a callable, got {type(self.source)}")
 
 
@@ -119,6 +129,7 @@ class DenoisingEnv(EnvBase):
         self.horizon = planner.config.denoiser.horizon
         self._uids = torch.zeros(n, dtype=torch.long)
         self._groups = 0
+        self._group_base = int(seed) * 1_000_000_000
         shape = (n, self.horizon, 2)
         self.observation_spec = Composite(
             x_t=Unbounded(shape=shape, dtype=torch.float32),
@@ -131,8 +142,12 @@ class DenoisingEnv(EnvBase):
         self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32)
 
     def _set_seed(self, seed: int | None) -> None:
+        """Seeds the initial noise and the scene draws; group ids are offset by the seed so that
+        several workers seeded differently never share a group id."""
         if seed is not None:
             self.rng.manual_seed(seed)
+            self.source.generator.manual_seed(seed + 1)
+            self._group_base = int(seed) * 1_000_000_000
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is not None and "_reset" in tensordict.keys():
@@ -140,10 +155,10 @@ class DenoisingEnv(EnvBase):
             if not (mask.all() or (~mask).all()):
                 raise RuntimeError("DenoisingEnv resets all rows together (every chain has exactly T steps)")
         b, k, n = self.num_scenes, self.group_size, self.batch_size[0]
-        scenes = self.source(b)
+        scenes, ids = self.source(b)
         with torch.no_grad():
             cond = self.planner.encode(scenes)
-        uids = self.cache.add(scenes, cond)
+        uids = self.cache.add(scenes, cond, ids)
         self._uids = uids.repeat_interleave(k)
         self._groups += b
         shape = (b, 1 if self.shared_noise else k, self.horizon, 2)
@@ -153,7 +168,7 @@ class DenoisingEnv(EnvBase):
                 "x_t": x,
                 "t": torch.full((n, 1), self.T, dtype=torch.int64),
                 "scene_uid": self._uids.clone(),
-                "group_id": (self._groups - b + torch.arange(b)).repeat_interleave(k),
+                "group_id": (self._group_base + self._groups - b + torch.arange(b)).repeat_interleave(k),
                 "done": torch.zeros(n, 1, dtype=torch.bool),
                 "terminated": torch.zeros(n, 1, dtype=torch.bool),
             },
@@ -207,8 +222,10 @@ class PlannerStep(nn.Module):
         if self.train_encoder and torch.is_grad_enabled():
             return self.planner.encode(self.cache.scenes(uids))
         cond = self.cache.conditions(uids)
-        if cond is None:
-            return self.planner.encode(self.cache.scenes(uids))
+        if cond is None:  # e.g. a policy in another process than the env: encode once, then cache
+            with torch.no_grad():
+                cond = self.planner.encode(self.cache.scenes(uids))
+            self.cache.put_conditions(uids, cond)
         return cond
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, scene_uid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -249,3 +266,36 @@ def make_policy(
         return_log_prob=True,
         spec=spec,
     )
+
+
+def _build_env(
+    checkpoint: str, data: str, split: str, reward: str, style: str | None, env_kwargs: dict
+) -> DenoisingEnv:
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.envs.rewards import NegativeADEReward, StyleRuleReward
+    from trajhf_rl.modules.planner import load_planner
+
+    planner = load_planner(checkpoint)
+    scenes = SceneDataset(data).split(split)
+    fn = NegativeADEReward() if reward == "ade" else StyleRuleReward(style or "aggressive")
+    return DenoisingEnv(planner, scenes, fn, **env_kwargs)
+
+
+def denoising_env_factory(
+    checkpoint: str, data: str, *, split: str = "train", reward: str = "ade", style: str | None = None, **env_kwargs
+):
+    """A picklable constructor of a DenoisingEnv, for TorchRL's multi-process collectors.
+
+    Every worker loads the planner checkpoint and opens the memmap split itself; scene ids are
+    row indices of that split, so the main process (and the loss) can find the same scenes.
+
+    Example:
+        >>> from torchrl.collectors import MultiSyncCollector  # doctest: +SKIP
+        >>> make_env = denoising_env_factory("runs/pretrain/model", "data/highway-aggressive",
+        ...                                  num_scenes=8)  # doctest: +SKIP
+        >>> collector = MultiSyncCollector([make_env, make_env], policy, frames_per_batch=1280)  # doctest: +SKIP
+        >>> collector.set_seed(0)  # distinct seeds per worker: distinct scenes, noise and group ids  # doctest: +SKIP
+    """
+    import functools
+
+    return functools.partial(_build_env, str(checkpoint), str(data), split, reward, style, env_kwargs)

@@ -1,10 +1,15 @@
 """A cache of the scenes (and their encoded conditions) that a DenoisingEnv is rolling out.
 
 The environment encodes each scene once at reset and stores the scene and its conditions here
-under a unique id (``scene_uid``). The observation carries only that id, so conditions are
-never copied B*K*T times: the policy looks them up per *unique* scene, and the loss re-reads
-the scenes to re-encode each unique scene once with gradients when the encoders are trained.
-The cache keeps the last ``capacity`` scene batches.
+under an id (``scene_uid``). The observation carries only that id, so conditions are never
+copied B*K*T times: the policy looks them up per *unique* scene, and the loss re-reads the
+scenes to re-encode each unique scene once with gradients when the encoders are trained.
+
+With a ``store`` (the scene split the env samples from, e.g. a memmap TensorDict) the uid is
+the row index in that store, so any process can recover a scene that its own cache has never
+seen: this is what lets TorchRL's multi-process collectors run the env and the policy in
+workers while the loss runs in the main process. The cache keeps the last ``capacity``
+batches.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
 
 class SceneCache:
@@ -28,55 +33,69 @@ class SceneCache:
         torch.Size([2])
     """
 
-    def __init__(self, capacity: int = 4):
+    def __init__(self, capacity: int = 4, store: TensorDictBase | None = None):
         self.capacity = capacity
-        self._batches: OrderedDict[int, tuple[int, TensorDict, TensorDict | None]] = OrderedDict()
-        self._next = 0
+        self.store = store
+        self._batches: OrderedDict[int, tuple[torch.Tensor, TensorDict, TensorDict | None]] = OrderedDict()
+        self._index: dict[int, tuple[int, int]] = {}
+        self._next_key = 0
+        self._next_uid = 0
 
-    def add(self, scenes: TensorDict, cond: TensorDict | None) -> torch.Tensor:
-        """Store a batch [B]; return its uids [B]."""
+    def add(self, scenes: TensorDict, cond: TensorDict | None, uids: torch.Tensor | None = None) -> torch.Tensor:
+        """Store a batch [B] under ``uids`` (default: fresh running ids); return the uids."""
         b = scenes.batch_size[0]
-        start = self._next
-        self._batches[start] = (b, scenes, cond)
-        self._next += b
+        if uids is None:
+            uids = torch.arange(self._next_uid, self._next_uid + b)
+            self._next_uid += b
+        key = self._next_key
+        self._next_key += 1
+        self._batches[key] = (uids, scenes, cond)
+        for row, u in enumerate(uids.tolist()):
+            self._index[u] = (key, row)
         while len(self._batches) > self.capacity:
-            self._batches.popitem(last=False)
-        return torch.arange(start, start + b)
+            old, (ou, _, _) = self._batches.popitem(last=False)
+            for u in ou.tolist():
+                if self._index.get(u, (None,))[0] == old:
+                    del self._index[u]
+        return uids
 
-    def _locate(self, uids: torch.Tensor) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
-        out = []
-        found = torch.zeros(uids.shape, dtype=torch.bool)
-        for start, (b, _, _) in self._batches.items():
-            sel = (uids >= start) & (uids < start + b)
-            if sel.any():
-                out.append((start, sel.nonzero().flatten(), uids[sel] - start))
-                found |= sel
-        if not found.all():
-            missing = uids[~found][:5].tolist()
-            raise KeyError(f"scene uids {missing} are no longer in the cache (capacity {self.capacity} batches)")
-        return out
+    def put_conditions(self, uids: torch.Tensor, cond: TensorDict) -> None:
+        """Cache conditions computed elsewhere (e.g. by a policy in a worker process)."""
+        self.add(self.scenes(uids), cond, uids)
 
-    def _gather(self, uids: torch.Tensor, which: int) -> TensorDict:
-        parts = self._locate(uids)
-        if len(parts) == 1 and len(parts[0][1]) == len(uids):
-            start, _, rows = parts[0]
-            return self._batches[start][which][rows]
-        pieces, order = [], []
-        for start, pos, rows in parts:
-            pieces.append(self._batches[start][which][rows])
-            order.append(pos)
-        td = torch.cat(pieces)
-        inv = torch.empty_like(torch.cat(order))
-        inv[torch.cat(order)] = torch.arange(len(inv))
-        return td[inv]
+    def _gather(self, uids: torch.Tensor, which: int) -> TensorDict | None:
+        locs = [self._index.get(u) for u in uids.tolist()]
+        if any(loc is None for loc in locs):
+            if which == 2:
+                return None
+            if self.store is None:
+                missing = [u for u, loc in zip(uids.tolist(), locs, strict=True) if loc is None][:5]
+                raise KeyError(f"scene uids {missing} are no longer in the cache (capacity {self.capacity} batches)")
+            return self.store[uids].clone()  # uids are row indices of the store
+        keys = {loc[0] for loc in locs}
+        if len(keys) == 1:
+            src = self._batches[keys.pop()][which]
+            return None if src is None else src[torch.tensor([loc[1] for loc in locs])]
+        pieces = []
+        for k, row in locs:
+            src = self._batches[k][which]
+            if src is None:
+                return None
+            pieces.append(src[row])
+        return torch.stack(pieces)
 
     def scenes(self, uids: torch.Tensor) -> TensorDict:
         """Scene rows for ``uids`` (in the given order)."""
         return self._gather(uids, 1)
 
-    def conditions(self, uids: torch.Tensor) -> TensorDict:
-        """Encoded conditions for ``uids`` (in the given order)."""
+    def conditions(self, uids: torch.Tensor) -> TensorDict | None:
+        """Encoded conditions for ``uids`` (in the given order), or None if any is not cached."""
         return self._gather(uids, 2)
 
+    def clear(self) -> None:
+        """Forget every batch (e.g. after the encoder weights changed)."""
+        self._batches.clear()
+        self._index.clear()
+
     def __len__(self) -> int:
-        return sum(b for b, _, _ in self._batches.values())
+        return len(self._index)

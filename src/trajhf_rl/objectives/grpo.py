@@ -36,7 +36,7 @@ from trajhf_rl.modules.planner import DiffusionPlanner
 
 
 class GroupRelativeAdvantage(nn.Module):
-    """Writes ``advantage`` [N, T, 1] from a collected batch [N, T] of complete chains.
+    """Writes ``advantage`` [..., N, T, 1] from a collected batch [..., N, T] of complete chains.
 
     Returns ``r`` [N] are the sums of ``("next", "reward")`` over T; groups come from
     ``group_id``. The advantage of step t is ``gamma^(T-1-t) * A``.
@@ -66,19 +66,20 @@ class GroupRelativeAdvantage(nn.Module):
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        if td.ndim != 2:
-            raise ValueError(f"expected a batch [N, T] of complete chains, got batch_size {tuple(td.batch_size)}")
-        n, T = td.batch_size
+        if td.ndim < 2:
+            raise ValueError(f"expected a batch [..., N, T] of complete chains, got batch_size {tuple(td.batch_size)}")
+        lead, T = tuple(td.batch_size[:-1]), td.batch_size[-1]
+        n = int(torch.tensor(lead).prod())
         r = td.get(self.reward_key).reshape(n, T).sum(-1)
-        g = td.get(self.group_key)[:, 0]
+        g = td.get(self.group_key).reshape(n, T)[:, 0]
         uniq, inv = torch.unique(g, return_inverse=True)
         cnt = torch.zeros(len(uniq)).index_add_(0, inv, torch.ones(n))
         mean = torch.zeros(len(uniq)).index_add_(0, inv, r) / cnt
         var = torch.zeros(len(uniq)).index_add_(0, inv, (r - mean[inv]) ** 2) / (cnt - 1).clamp_min(1)
         a = (r - mean[inv]) / (var.sqrt()[inv] + self.eps)
         disc = self.gamma ** torch.arange(T - 1, -1, -1, dtype=torch.float32)
-        td.set(self.advantage_key, (a[:, None] * disc[None]).unsqueeze(-1))
-        td.set("return", r.unsqueeze(-1).expand(n, T).unsqueeze(-1))
+        td.set(self.advantage_key, (a[:, None] * disc[None]).reshape(*lead, T, 1))
+        td.set("return", r.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
         return td
 
 

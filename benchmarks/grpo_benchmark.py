@@ -1,0 +1,136 @@
+"""DPGRPO framework overhead and iteration breakdown on this CPU.
+
+1. A TorchRL ``Collector`` rollout of B scenes x K x T (default 32 x 8 x 10) against a bare torch
+   loop doing the same policy forwards (encode once, T reverse steps with the same std floor and
+   sampling), timed side by side in one run.
+2. One DPGRPO iteration broken down: collect, advantage, loss forward, backward + step.
+
+Usage:
+    python benchmarks/grpo_benchmark.py --checkpoint runs/pretrain/model --data data/highway-aggressive
+        [--scenes 32] [--k 8] [--repeats 5] [--threads 1] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from torchrl.collectors import Collector
+
+from trajhf_rl.data.dataset import SceneDataset
+from trajhf_rl.envs.denoising import DenoisingEnv, SceneSource, make_policy
+from trajhf_rl.envs.rewards import NegativeADEReward
+from trajhf_rl.envs.scene_cache import SceneCache
+from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
+
+
+@torch.no_grad()
+def bare_rollout(
+    planner, source: SceneSource, b: int, k: int, std_floor: float, reward, g: torch.Generator
+) -> torch.Tensor:
+    scenes = source(b)
+    cond = planner.encode(scenes)
+    x = torch.randn(b, 1, planner.config.denoiser.horizon, 2, generator=g).expand(b, k, -1, -1).clone()
+    for step in range(planner.T, 0, -1):
+        t = torch.full((b, k), step, dtype=torch.long)
+        mean, std = planner.step_distribution(x, t, cond, std_floor)
+        x = mean + std * torch.randn(x.shape, generator=g)
+    rep = scenes[torch.arange(b).repeat_interleave(k)].clone()
+    rep.set("trajectory", planner.actions_to_plans(x.reshape(b * k, *x.shape[-2:])))
+    return reward(rep)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--scenes", type=int, default=32)
+    ap.add_argument("--k", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    planner = load_planner(args.checkpoint)
+    for p in planner.encoder.parameters():
+        p.requires_grad_(False)
+    train = SceneDataset(args.data).split("train")
+    reward = NegativeADEReward()
+    cache = SceneCache()
+    env = DenoisingEnv(planner, train, reward, num_scenes=args.scenes, group_size=args.k, cache=cache, seed=0)
+    policy = make_policy(planner, cache, spec=env.action_spec)
+    frames = env.batch_size[0] * env.T
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=frames,
+        total_frames=frames * (2 * args.repeats + 2),
+        auto_register_policy_transforms=False,
+    )
+    it = iter(collector)
+    next(it)  # warm-up
+    src = SceneSource(train, torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(2)
+    bare_rollout(planner, src, args.scenes, args.k, 0.1, reward, g)
+    t_col, t_bare = [], []
+    for _ in range(args.repeats):  # interleaved, side by side
+        t = time.perf_counter()
+        next(it)
+        t_col.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        bare_rollout(planner, src, args.scenes, args.k, 0.1, reward, g)
+        t_bare.append(time.perf_counter() - t)
+    col_s, bare_s = min(t_col), min(t_bare)
+    # one DPGRPO iteration broken down
+    adv = GroupRelativeAdvantage()
+    loss = DPGRPOLoss(policy, alpha=0.1)
+    opt = torch.optim.Adam([p for p in planner.parameters() if p.requires_grad], lr=1e-5)
+    parts = {"collect": [], "advantage": [], "loss": [], "backward": []}
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        batch = next(it)
+        parts["collect"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        adv(batch)
+        parts["advantage"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        out = loss(batch)
+        parts["loss"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        opt.zero_grad()
+        (out["loss_rl"] + out["loss_bc"]).backward()
+        opt.step()
+        parts["backward"].append(time.perf_counter() - t)
+    collector.shutdown()
+    med = {k: sorted(v)[len(v) // 2] for k, v in parts.items()}
+    res = {
+        "scenes": args.scenes,
+        "k": args.k,
+        "T": planner.T,
+        "threads": args.threads,
+        "collector_s": col_s,
+        "bare_loop_s": bare_s,
+        "overhead_ratio": col_s / bare_s,
+        "iteration_breakdown_s": med,
+        "iteration_s": sum(med.values()),
+    }
+    print(
+        f"rollout {args.scenes} scenes x K={args.k} x T={planner.T}: Collector {col_s * 1e3:.0f} ms, "
+        f"bare torch loop {bare_s * 1e3:.0f} ms -> {col_s / bare_s:.2f}x"
+    )
+    print(
+        "DPGRPO iteration (median): "
+        + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in med.items())
+        + f"; total {res['iteration_s'] * 1e3:.0f} ms"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -32,7 +32,7 @@ from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 def bare_rollout(
     planner, source: SceneSource, b: int, k: int, std_floor: float, reward, g: torch.Generator
 ) -> torch.Tensor:
-    scenes = source(b)
+    scenes, _ = source(b)
     cond = planner.encode(scenes)
     x = torch.randn(b, 1, planner.config.denoiser.horizon, 2, generator=g).expand(b, k, -1, -1).clone()
     for step in range(planner.T, 0, -1):

@@ -28,7 +28,8 @@ refresh:
 eval:
   every: 20
   k: 8
-  max_scenes: 100
+  max_scenes: 100                   # validation scenes for the periodic evaluation
+  test_max_scenes: 1000             # test scenes for the before/after evaluation
 checkpoint:
   every: 10
 logger: csv

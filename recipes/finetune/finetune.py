@@ -49,14 +49,14 @@ def make_reward(cfg: dict):
     raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade' or 'style_rule')")
 
 
-def evaluate(planner, scenes, reward, cfg) -> dict:
-    n = min(int(cfg["eval"]["max_scenes"]), scenes.batch_size[0])
+def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int | None = None) -> dict:
+    n = min(int(max_scenes or cfg["eval"]["max_scenes"]), scenes.batch_size[0])
     sub = scenes[:n]
     res = evaluate_planner(
         planner, (sub[i : i + 64] for i in range(0, n, 64)), k=int(cfg["eval"]["k"]), seed=0, with_diversity=False
     )
     res["reward_mean"] = mean_reward(planner, sub, reward, k=int(cfg["eval"]["k"]), seed=0)
-    return {f"eval/{k}": v for k, v in res.items() if k != "scenes"}
+    return {f"{prefix}/{k}": v for k, v in res.items() if k != "scenes"}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> dict:
     ds = SceneDataset(cfg["data"])
     if ds.schema != planner.schema:
         raise ValueError(f"{cfg['data']}: scene schema differs from the planner's")
-    train, val = ds.split("train"), ds.split("val")
+    train, val, test = ds.split("train"), ds.split("val"), ds.split("test")
     reward = make_reward(cfg)
     for p in planner.encoder.parameters():
         p.requires_grad_(bool(gc["train_encoder"]))
@@ -125,6 +125,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         before = evaluate(planner, val, reward, cfg)
         logger.log_metrics(before, step=0)
+        before.update(evaluate(planner, test, reward, cfg, "test", cfg["eval"]["test_max_scenes"]))
 
     def checkpoint() -> None:
         save_state(
@@ -204,6 +205,7 @@ def main(argv: list[str] | None = None) -> dict:
     stage = "done"
     checkpoint()
     after = evaluate(planner, val, reward, cfg)
+    after.update(evaluate(planner, test, reward, cfg, "test", cfg["eval"]["test_max_scenes"]))
     logger.log_metrics({k.replace("eval/", "final/"): v for k, v in after.items()}, step=iterations + n_refresh)
     planner.save_pretrained(
         out / "model",

@@ -203,7 +203,10 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
     if args.plots:
         from trajhf_rl.evaluation.plots import save_scene_grid
 
-        sub = split[: min(12, split.batch_size[0])]
+        speed = split.get(("ego", "state"))[:, 0]
+        moving = torch.nonzero(speed > 2.0).flatten()
+        pool = moving if len(moving) >= 12 else torch.arange(split.batch_size[0])
+        sub = split[pool[torch.linspace(0, len(pool) - 1, min(12, len(pool))).long()]]  # spread, moving scenes first
         out = planner.plan(sub, args.k, generator=torch.Generator().manual_seed(args.seed))
         p = save_scene_grid(
             sub,
@@ -273,7 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="data")
     d.add_argument("--scenes", type=int, default=1000, help="scenes per style")
     d.add_argument(
-        "--mixture-scenes", type=int, default=3000, help="scenes of the 70/15/15 pretraining mixture (0: none)"
+        "--mixture-scenes", type=int, default=4000, help="scenes of the 70/15/15 pretraining mixture (0: none)"
     )
     d.add_argument("--workers", type=int, default=2)
     d.add_argument("--seed", type=int, default=0)

@@ -4,5 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 V="${VENV:-.venv}"
-"$V/bin/ruff" check src tests benchmarks recipes
+"$V/bin/ruff" check src tests benchmarks recipes examples
 "$V/bin/python" -m pytest -q "$@"

@@ -27,3 +27,22 @@ def highway_scenes():
         [(StyleProfile.load("normal"), 1.0)], ScenarioSuite.load("highway"), 16, seed=3, progress=False
     )
     return scenes, meta
+
+
+@pytest.fixture()
+def run_and_kill():
+    """Start a command, kill -9 it as soon as ``path`` exists; return True if it was killed before finishing."""
+    import subprocess
+    import time
+
+    def run(cmd: list[str], path: Path, timeout: float = 180.0) -> bool:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + timeout
+        while not path.exists() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.01)
+        finished = proc.poll() is not None
+        proc.kill()
+        proc.wait()
+        return path.exists() and not finished
+
+    return run

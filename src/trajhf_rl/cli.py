@@ -125,49 +125,26 @@ def cmd_data_defaults(args: argparse.Namespace) -> int:
     """The current main job: highway datasets per style and the pretraining mixture, NGSIM scenes, their cards."""
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
-    made = []
-    for style in DEFAULT_STYLES:
-        out = root / f"highway-{style}"
-        if (out / "card.json").exists() and not args.overwrite:
-            log.info("%s exists, kept", out)
-        else:
-            ns = argparse.Namespace(
-                **{
-                    **vars(args),
-                    "out": str(out),
-                    "style": style,
-                    "suite": "highway",
-                    "scenes": args.scenes,
-                    "no_prune": False,
-                }
-            )
-            cmd_data_highway(ns)
-        made.append(out)
+    jobs: list[tuple[str, object, dict]] = [
+        (f"highway-{style}", cmd_data_highway, {"style": style, "scenes": args.scenes}) for style in DEFAULT_STYLES
+    ]
     if args.mixture_scenes > 0:
-        out = root / "highway-mixture"
-        if (out / "card.json").exists() and not args.overwrite:
-            log.info("%s exists, kept", out)
-        else:
-            ns = argparse.Namespace(
-                **{
-                    **vars(args),
-                    "out": str(out),
-                    "style": MIXTURE,
-                    "suite": "highway",
-                    "scenes": args.mixture_scenes,
-                    "no_prune": False,
-                    "seed": args.seed + 1,
-                }
+        jobs.append(
+            (
+                "highway-mixture",
+                cmd_data_highway,
+                {"style": MIXTURE, "scenes": args.mixture_scenes, "seed": args.seed + 1},
             )
-            cmd_data_highway(ns)
-        made.append(out)
+        )
     if args.ngsim:
-        out = root / "ngsim"
+        jobs.append(("ngsim", cmd_data_commonroad, {"paths": [args.ngsim], "stride": 0.5}))
+    made = []
+    for name, fn, extra in jobs:
+        out = root / name
         if (out / "card.json").exists() and not args.overwrite:
             log.info("%s exists, kept", out)
         else:
-            ns = argparse.Namespace(**{**vars(args), "out": str(out), "paths": [args.ngsim], "stride": 0.5})
-            cmd_data_commonroad(ns)
+            fn(argparse.Namespace(**{**vars(args), "out": str(out), "suite": "highway", "no_prune": False, **extra}))
         made.append(out)
     print("\n== dataset cards ==")
     for out in made:

@@ -1,7 +1,5 @@
 import json
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -54,19 +52,10 @@ def test_recipe_runs_and_exports(dataset, tmp_path, head):
     assert key in summary
 
 
-def test_killed_run_resumes_to_the_same_result(dataset, tmp_path):
+def test_killed_run_resumes_to_the_same_result(dataset, tmp_path, run_and_kill):
     args = [f"data={dataset}", "train.steps=60", *TINY]
     killed = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [sys.executable, str(RECIPE), f"out={killed}", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    ckpt = killed / "ckpt" / "last.pt"
-    deadline = time.time() + 120
-    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    proc.kill()
-    proc.wait()
-    assert ckpt.exists(), "no checkpoint was written before the kill"
+    assert run_and_kill([sys.executable, str(RECIPE), f"out={killed}", *args], killed / "ckpt" / "last.pt")
     assert not (killed / "summary.json").exists(), "the run finished before it could be killed"
     recipe = _load_recipe()
     recipe.main([f"out={killed}", *args])  # the same command again: resumes

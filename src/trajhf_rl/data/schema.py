@@ -157,6 +157,16 @@ def _first_bad(bad: torch.Tensor, batch_ndim: int) -> str:
     return f"batch index {tuple(idx[:batch_ndim])}, element {tuple(idx[batch_ndim:])}"
 
 
+def _masked(td: TensorDict, key: NestedKey, flags: torch.Tensor) -> torch.Tensor:
+    """Keep only the flags of valid (unmasked) entries of ``key``."""
+    if key not in _MASKS:
+        return flags
+    mask = td.get(_MASKS[key])
+    while mask.ndim < flags.ndim:
+        mask = mask.unsqueeze(-1)
+    return flags & mask.expand_as(flags)
+
+
 def validate(td: TensorDict, schema: SceneSchema | None = None, *, where: str = "") -> TensorDict:
     """Check that ``td`` is a batch of scenes following ``schema``; return it unchanged.
 
@@ -195,12 +205,7 @@ def validate(td: TensorDict, schema: SceneSchema | None = None, *, where: str = 
         name = _name(key)
         value = td.get(key)
         if value.is_floating_point():
-            bad = ~torch.isfinite(value)
-            if key in _MASKS:
-                mask = td.get(_MASKS[key])
-                while mask.ndim < value.ndim:
-                    mask = mask.unsqueeze(-1)
-                bad = bad & mask.expand_as(bad)
+            bad = _masked(td, key, ~torch.isfinite(value))
             if bad.any():
                 raise SchemaError(f"{prefix}key '{name}': non-finite value at {_first_bad(bad, nb)}")
     checks: list[tuple[NestedKey, torch.Tensor, float, float]] = []
@@ -210,12 +215,7 @@ def validate(td: TensorDict, schema: SceneSchema | None = None, *, where: str = 
     for i, (lo, hi) in enumerate(_EGO_STATE_RANGES):
         checks.append((SCENE.ego_state, state[..., i : i + 1], lo, hi))
     for key, value, lo, hi in checks:
-        out = (value < lo) | (value > hi)
-        if key in _MASKS:
-            mask = td.get(_MASKS[key])
-            while mask.ndim < value.ndim:
-                mask = mask.unsqueeze(-1)
-            out = out & mask.expand_as(out)
+        out = _masked(td, key, (value < lo) | (value > hi))
         if out.any():
             idx = out.nonzero()[0]
             v = value[tuple(idx.tolist())].item()

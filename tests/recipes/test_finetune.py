@@ -1,0 +1,100 @@
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from trajhf_rl.data.dataset import stack_scenes, write_dataset
+from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
+from trajhf_rl.modules.denoiser import DenoiserConfig
+from trajhf_rl.modules.encoders import EncoderConfig
+from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig, load_planner
+
+REPO = Path(__file__).resolve().parents[2]
+RECIPE = REPO / "recipes" / "finetune" / "finetune.py"
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory, highway_scenes):
+    root = tmp_path_factory.mktemp("ft")
+    scenes = stack_scenes(highway_scenes[0], SceneSchema())
+    write_dataset(root / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
+    torch.manual_seed(0)
+    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
+    DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
+        root / "pre"
+    )
+    return root
+
+
+def args(root, out, iters=4):
+    return [
+        f"pretrained={root / 'pre'}",
+        f"data={root / 'ds'}",
+        f"out={out}",
+        f"grpo.iterations={iters}",
+        "grpo.num_scenes=2",
+        "grpo.group_size=4",
+        "refresh.steps=3",
+        "refresh.batch_size=4",
+        "eval.every=2",
+        "eval.k=2",
+        "eval.max_scenes=4",
+        "eval.test_max_scenes=4",
+        "checkpoint.every=1",
+        "threads=1",
+        "progress=false",
+    ]
+
+
+def _recipe():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("finetune_recipe", RECIPE)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_finetune_runs_logs_and_keeps_pretrained(setup, tmp_path):
+    out = tmp_path / "run"
+    before = load_planner(setup / "pre").state_dict()
+    summary = _recipe().main(args(setup, out))
+    for key in ("eval/min_ade", "eval/reward_mean", "test/min_ade", "test/min_fde", "test/reward_mean"):
+        assert key in summary["before"] and key in summary["after"]
+    logs = out / "logs" / "scalars"
+    for name in (
+        "train/reward_mean",
+        "train/kl_ref",
+        "train/loss_rl",
+        "train/loss_bc",
+        "time/collect",
+        "time/loss",
+        "refresh/loss",
+    ):
+        assert (logs / f"{name}.csv").is_file(), name
+    after = load_planner(out / "model").state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("net."))  # the denoiser moved
+    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("encoder."))  # encoders frozen
+    assert load_planner(setup / "pre").state_dict()["net.out.weight"].equal(before["net.out.weight"])
+
+
+def test_killed_finetune_resumes_and_finishes(setup, tmp_path, run_and_kill):
+    out = tmp_path / "killed"
+    a = args(setup, out, iters=30)
+    assert run_and_kill([sys.executable, str(RECIPE), *a], out / "ckpt" / "last.pt")
+    assert not (out / "summary.json").exists()
+    summary = _recipe().main(a)
+    assert summary["iterations"] == 30 and (out / "model" / "model.safetensors").is_file()
+    steps = [int(r.split(",")[0]) for r in (out / "logs" / "scalars" / "train" / "reward_mean.csv").read_text().split()]
+    assert steps == list(range(1, 31))  # every iteration logged exactly once
+    assert json.loads((out / "summary.json").read_text())["refresh_steps"] == 3
+
+
+def test_bad_objective_and_reward(setup, tmp_path):
+    with pytest.raises(ValueError, match="objective=grpo"):
+        _recipe().main([*args(setup, tmp_path / "x"), "objective=ppo"])
+    with pytest.raises(ValueError, match="unknown reward"):
+        _recipe().main([*args(setup, tmp_path / "y"), "reward=speed"])

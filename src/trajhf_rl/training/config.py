@@ -18,6 +18,20 @@ class ConfigError(ValueError):
     """A config file or override is malformed."""
 
 
+def parse_value(raw: str, where: str = "") -> object:
+    """A YAML scalar, with YAML 1.1's gap closed: ``5e-4`` is a float, not a string."""
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {where!r}: value is not valid YAML ({e})") from e
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def apply_overrides(cfg: dict, overrides: list[str], *, strict: bool = False) -> dict:
     """Return a copy of ``cfg`` with ``a.b.c=value`` overrides applied (values parsed as YAML)."""
     cfg = copy.deepcopy(cfg)
@@ -35,10 +49,7 @@ def apply_overrides(cfg: dict, overrides: list[str], *, strict: bool = False) ->
             node = node[p]
         if strict and parts[-1] not in node:
             raise ConfigError(f"override {ov!r}: unknown key '{key}'")
-        try:
-            node[parts[-1]] = yaml.safe_load(raw)
-        except yaml.YAMLError as e:
-            raise ConfigError(f"override {ov!r}: value is not valid YAML ({e})") from e
+        node[parts[-1]] = parse_value(raw, ov)
     return cfg
 
 

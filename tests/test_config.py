@@ -1,0 +1,20 @@
+import pytest
+
+from trajhf_rl.training.config import ConfigError, apply_overrides, load_config
+
+
+def test_overrides_parse_types():
+    cfg = apply_overrides({"a": {"b": 1}}, ["a.b=2", "lr=5e-4", "name=run1", "flag=true", "none=null", "l=[1, 2]"])
+    assert cfg == {"a": {"b": 2}, "lr": 5e-4, "name": "run1", "flag": True, "none": None, "l": [1, 2]}
+
+
+def test_strict_overrides_name_the_key(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("train:\n  lr: 1.0e-3\n")
+    assert load_config(p, ["train.lr=1e-2"])["train"]["lr"] == 1e-2
+    with pytest.raises(ConfigError, match="unknown key 'train.lrr'"):
+        load_config(p, ["train.lrr=1"])
+    with pytest.raises(ConfigError, match="not of the form key=value"):
+        load_config(p, ["train.lr"])
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "nope.yaml")

@@ -183,6 +183,7 @@ def main(argv: list[str] | None = None) -> dict:
             t_collect = time.perf_counter()
         collector.shutdown()
         bar.close()
+    if stage == "rl":
         stage = "refresh"
         checkpoint()
 

@@ -98,3 +98,13 @@ def test_bad_objective_and_reward(setup, tmp_path):
         _recipe().main([*args(setup, tmp_path / "x"), "objective=ppo"])
     with pytest.raises(ValueError, match="unknown reward"):
         _recipe().main([*args(setup, tmp_path / "y"), "reward=speed"])
+
+
+def test_refresh_runs_without_rl_iterations(setup, tmp_path):
+    out = tmp_path / "sl"
+    before = load_planner(setup / "pre").state_dict()
+    summary = _recipe().main([*args(setup, out, iters=0)])
+    assert summary["iterations"] == 0 and summary["refresh_steps"] == 3
+    after = load_planner(out / "model").state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("net."))
+    assert (out / "logs" / "scalars" / "refresh" / "loss.csv").read_text().count("\n") == 3

@@ -56,4 +56,22 @@ class SceneKeys:
 
 SCENE = SceneKeys()
 
+
+@dataclass(frozen=True)
+class PreferenceKeys:
+    """Keys added by preference mining and pair building (optional, outside the base schema).
+
+    Example:
+        >>> PREF.counterfactual
+        ('pref', 'counterfactual_future')
+    """
+
+    counterfactual: NestedKey = ("pref", "counterfactual_future")  # [L, 3] what the normal profile does
+    chosen: NestedKey = ("pref", "chosen")  # [L, 3] x_c, the preferred (style) trajectory
+    rejected: NestedKey = ("pref", "rejected")  # [L, 3] x_i, the semi-synthetic rejected trajectory
+    raw: NestedKey = ("pref", "raw")  # [L, 3] x_raw, the planner sample before the autoencoder
+
+
+PREF = PreferenceKeys()
+
 SOURCES = ("highway", "commonroad")

@@ -44,6 +44,11 @@ def stack_scenes(scenes: list[dict], schema: SceneSchema) -> TensorDict:
         arr = np.stack([np.asarray(s[key]) for s in scenes]) if scenes else np.zeros((0, *schema.shapes()[key]))
         td.set(key, torch.as_tensor(arr).to(dtypes[key]))
     td.set(SCENE.scene_id, torch.arange(len(scenes), dtype=torch.int64))
+    if scenes:  # optional extra keys (e.g. counterfactual futures) present in every scene
+        extra = set(scenes[0]) - set(schema.shapes())
+        for key in sorted(extra, key=str):
+            if all(key in s for s in scenes):
+                td.set(key, torch.as_tensor(np.stack([np.asarray(s[key]) for s in scenes])))
     return td
 
 

@@ -19,9 +19,9 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
-from trajhf_rl.data.recording import Lane, Recording, extract_scene, scene_frames_available
+from trajhf_rl.data.recording import Lane, Recording, extract_scene, scene_frames_available, wrap_angle
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.keys import SCENE
+from trajhf_rl.keys import PREF, SCENE
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +38,7 @@ class EpisodeSpec:
     style_index: int
     suite: ScenarioSuite
     prune: bool = True
+    counterfactual: StyleProfile | None = None  # also roll the same situation out with this profile
 
 
 def _lane_geometry(road, x_lo: float, x_hi: float) -> list[Lane]:
@@ -106,6 +107,11 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
     prune()
     ego_idx_key = id(ego)
     crashed_at = None
+    scene_frames = {
+        int(round((suite.warmup_s + i * suite.scene_stride_s) / dt)) for i in range(suite.scenes_per_episode)
+    }
+    counterfactuals: dict[int, np.ndarray] = {}
+    cf_cls = spec.counterfactual.vehicle_class() if spec.counterfactual is not None else None
     for f in range(n_frames):
         if f > 0:
             road.act()
@@ -113,6 +119,8 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
             if f % suite.simulation_frequency == 0:
                 prune()
         record(f)
+        if cf_cls is not None and f in scene_frames:
+            counterfactuals[f] = _counterfactual(road, ego, cf_cls, spec.counterfactual.target_speed, dt)
         x_lo, x_hi = min(x_lo, ego.position[0]), max(x_hi, ego.position[0])
         if ego.crashed and crashed_at is None:
             crashed_at = f
@@ -150,7 +158,27 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
         lanes=_lane_geometry(road, x_lo - 150.0, x_hi + 250.0),
     )
     rec.crashed_at = crashed_at  # type: ignore[attr-defined]
+    rec.counterfactuals = counterfactuals  # type: ignore[attr-defined]
     return rec
+
+
+def _counterfactual(road, ego, cls, target_speed: float, dt: float, horizon_s: float = 4.0) -> np.ndarray:
+    """The ego's next ``horizon_s`` seconds if it were driven by ``cls`` from now: [8, 3] world (x, y, heading)."""
+    import copy
+
+    idx = road.vehicles.index(ego)
+    twin = copy.deepcopy(road)
+    ego_c = twin.vehicles[idx]
+    ego_c.__class__ = cls
+    ego_c.target_speed = target_speed
+    stride = int(round(0.5 / dt))
+    out = []
+    for f in range(1, int(round(horizon_s / dt)) + 1):
+        twin.act()
+        twin.step(dt)
+        if f % stride == 0:
+            out.append((ego_c.position[0], ego_c.position[1], ego_c.heading))
+    return np.asarray(out)
 
 
 def episode_scenes(spec: EpisodeSpec, schema: SceneSchema) -> list[dict]:
@@ -164,6 +192,13 @@ def episode_scenes(spec: EpisodeSpec, schema: SceneSchema) -> list[dict]:
         if not scene_frames_available(rec, 0, f0, schema, min_history=schema.history):
             continue
         s = extract_scene(rec, 0, f0, schema)
+        if f0 in getattr(rec, "counterfactuals", {}):
+            cf = rec.counterfactuals[f0]
+            origin, h0 = rec.xy[0, f0], float(rec.heading[0, f0])
+            c, sn = np.cos(h0), np.sin(h0)
+            d = cf[:, :2] - origin
+            local = np.stack([d[:, 0] * c + d[:, 1] * sn, -d[:, 0] * sn + d[:, 1] * c, wrap_angle(cf[:, 2] - h0)], 1)
+            s[PREF.counterfactual] = local.astype(np.float32)
         s[SCENE.style] = np.int64(spec.style_index)
         s[SCENE.source] = np.int64(0)
         s[SCENE.recording_id] = np.int64(spec.episode)
@@ -215,6 +250,7 @@ def generate_highway(
     schema: SceneSchema | None = None,
     prune: bool = True,
     progress: bool = True,
+    counterfactual: StyleProfile | None = None,
 ) -> tuple[list[dict], dict]:
     """Generate at least ``num_scenes`` scenes (trimmed to exactly that many).
 
@@ -230,7 +266,13 @@ def generate_highway(
     choice = rng.choice(len(styles), size=n_eps, p=weights)
     specs = [
         EpisodeSpec(
-            episode=e, seed=seed * 1_000_003 + e, style=styles[c][0], style_index=int(c), suite=suite, prune=prune
+            episode=e,
+            seed=seed * 1_000_003 + e,
+            style=styles[c][0],
+            style_index=int(c),
+            suite=suite,
+            prune=prune,
+            counterfactual=counterfactual,
         )
         for e, c in enumerate(choice)
     ]
@@ -266,5 +308,6 @@ def generate_highway(
         "seed": seed,
         "episodes": len({int(s[SCENE.recording_id]) for s in scenes}),
         "pruned": prune,
+        "counterfactual": counterfactual.name if counterfactual is not None else None,
     }
     return scenes, meta

@@ -66,6 +66,7 @@ def cmd_data_highway(args: argparse.Namespace) -> int:
         raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
     schema = _schema(args)
     t = time.perf_counter()
+    cf = StyleProfile.load(args.counterfactual) if getattr(args, "counterfactual", None) else None
     scenes, meta = generate_highway(
         styles,
         suite,
@@ -75,6 +76,7 @@ def cmd_data_highway(args: argparse.Namespace) -> int:
         schema=schema,
         prune=not args.no_prune,
         progress=not args.quiet,
+        counterfactual=cf,
     )
     td = stack_scenes(scenes, schema)
     seconds = time.perf_counter() - t
@@ -126,7 +128,12 @@ def cmd_data_defaults(args: argparse.Namespace) -> int:
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
     jobs: list[tuple[str, object, dict]] = [
-        (f"highway-{style}", cmd_data_highway, {"style": style, "scenes": args.scenes}) for style in DEFAULT_STYLES
+        (
+            f"highway-{style}",
+            cmd_data_highway,
+            {"style": style, "scenes": args.scenes, "counterfactual": None if style == "normal" else "normal"},
+        )
+        for style in DEFAULT_STYLES
     ]
     if args.mixture_scenes > 0:
         jobs.append(
@@ -233,6 +240,11 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--workers", type=int, default=1)
     h.add_argument("--seed", type=int, default=0)
     h.add_argument("--no-prune", action="store_true", help="keep far vehicles (slower)")
+    h.add_argument(
+        "--counterfactual",
+        default=None,
+        help="also roll each scene out with this profile (e.g. normal; for preference mining)",
+    )
     _add_schema_args(h)
     h.set_defaults(func=cmd_data_highway)
 

@@ -220,6 +220,38 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_prefs_mine(args: argparse.Namespace) -> int:
+    import torch
+
+    from trajhf_rl.modules.planner import load_planner
+    from trajhf_rl.preferences.mining import mine_preferences
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    check_output_dir(out, overwrite=args.overwrite)
+    ds = SceneDataset(args.data)
+    source = ds.card.get("source")
+    scenes = ds.split(args.split)[:]
+    planner = load_planner(args.planner) if args.planner else None
+    kept, info = mine_preferences(scenes, args.style, source, planner, reject_below=args.reject_below, k=args.k)
+    if kept.batch_size[0] < 3:
+        raise DatasetError(f"only {kept.batch_size[0]} preference scenes survived the rules: {info['counts']}")
+    meta = {
+        "source": source,
+        "style": args.style,
+        "styles": [args.style],
+        "kind": "preference_scenes",
+        "mined_from": f"{args.data} [{args.split}]",
+        "planner": args.planner,
+        **info,
+    }
+    card = write_dataset(out, kept, schema=ds.schema, meta=meta, split_seed=args.seed, overwrite=args.overwrite)
+    print(f"wrote {out}: {card['num_scenes']} preference scenes ({args.style}, {source})")
+    for k, v in info["counts"].items():
+        print(f"  {k}: {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajhf-rl", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -272,6 +304,22 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--ngsim", default=None, help="folder of CommonRoad XML files to add as an 'ngsim' dataset")
     _add_schema_args(d)
     d.set_defaults(func=cmd_data_defaults)
+
+    pr = sub.add_parser("prefs", help="preference data").add_subparsers(dest="prefs_cmd", required=True)
+    pm = pr.add_parser("mine", help="mine the preference scenes D_p of a style from a dataset")
+    pm.add_argument("--style", required=True, choices=("aggressive", "defensive"))
+    pm.add_argument("--data", required=True, help="a dataset (highway with --counterfactual, or NGSIM)")
+    pm.add_argument("--split", default="train", help="which split to mine (default train: test scenes stay unseen)")
+    pm.add_argument("--planner", default=None, help="pretrained planner for model rejection (omit to skip it)")
+    pm.add_argument(
+        "--reject-below", type=float, default=0.3, help="drop scenes the planner covers (minADE@K below, m)"
+    )
+    pm.add_argument("--k", type=int, default=8)
+    pm.add_argument("--out", required=True)
+    pm.add_argument("--seed", type=int, default=0)
+    pm.add_argument("--threads", type=int, default=2)
+    pm.add_argument("--overwrite", action="store_true")
+    pm.set_defaults(func=cmd_prefs_mine)
 
     ev = sub.add_parser("eval", help="evaluate models").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("planner", help="open-loop metrics of a planner beside the baselines")

@@ -97,3 +97,35 @@ class NormalizedReward(nn.Module):
     @torch.no_grad()
     def forward(self, td: TensorDict) -> torch.Tensor:
         return (self.reward(td) - self.mean) / self.std
+
+
+class RewardModelReward(nn.Module):
+    """A trained Bradley-Terry reward model as the DenoisingEnv reward (batched, no grad).
+
+    ``normalize=True`` standardises the output with the mean and std fitted on the training
+    pairs (stored in the checkpoint).
+    """
+
+    def __init__(
+        self, model: nn.Module, *, normalize: bool = True, batch_size: int = 512, trajectory_key=TRAJECTORY_KEY
+    ):
+        super().__init__()
+        self.model, self.normalize, self.batch_size, self.trajectory_key = (
+            model.eval(),
+            normalize,
+            batch_size,
+            trajectory_key,
+        )
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        out = []
+        for i in range(0, td.batch_size[0], self.batch_size):
+            b = td[i : i + self.batch_size]
+            out.append(self.model(b, b.get(self.trajectory_key)))
+        r = torch.cat(out)
+        if self.normalize:
+            r = (r - self.model.reward_mean) / self.model.reward_std
+        return r

@@ -1,0 +1,25 @@
+# Semi-synthetic pairs and the Bradley-Terry reward model of one style.
+#   python recipes/reward_model/train.py planner=runs/pretrain-mix/model dp=data/dp/highway-aggressive out=runs/rm-aggressive
+planner: runs/pretrain/model        # pretrained planner: draws x_raw and initialises the encoders
+dp: data/dp/highway-aggressive      # preference scenes D_p (from `trajhf-rl prefs mine`), with train/val/test splits
+out: runs/reward-model
+seed: 0
+q: 3                                # planner samples per preference scene
+autoencoder:
+  enabled: true                     # false: x_i = x_raw (the ablation)
+  epochs: 100
+  lr: 1.0e-3
+  batch_size: 32
+  delta: 0.3
+reward_model:
+  dim: 64                           # must equal the planner's encoder width (encoders are copied)
+  heads: 4
+  hidden: 128
+  margin: 1.0
+  lr: 3.0e-4                        # the paper's 2e-5 is for its large model; see docs/reward_model.md
+  batch_size: 32
+  epochs: 30
+  patience: 5                       # early stopping on validation pairwise accuracy (then loss)
+logger: csv
+threads: 2
+progress: true

@@ -1,0 +1,170 @@
+"""Build the semi-synthetic pairs of a style and train its Bradley-Terry reward model.
+
+    python recipes/reward_model/train.py planner=DIR dp=DIR out=DIR [key=value ...]   (see config.yaml)
+
+Top to bottom: config -> planner and D_p -> q planner samples per scene (x_raw) -> the
+reconstruction autoencoder (fit on the train split) -> pairs (x_c, x_i) per split -> reward
+model (encoders copied from the planner) -> Bradley-Terry training with early stopping ->
+reward normalisation -> export ``out/model`` and ``out/results.json`` (accuracies, tell
+classifier before/after the autoencoder, calibration) and ``out/calibration.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from trajhf_rl.data.dataset import SceneDataset
+from trajhf_rl.evaluation.reward_eval import (
+    calibration,
+    motion_features,
+    pair_rewards,
+    pairwise_accuracy,
+    save_calibration_plot,
+    tell_classifier_accuracy,
+    velocity_features,
+)
+from trajhf_rl.keys import PREF, SCENE
+from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
+from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss
+from trajhf_rl.preferences.pairs import build_pairs, planner_samples, train_autoencoder
+from trajhf_rl.training.config import load_config
+from trajhf_rl.training.state import epoch_batches, make_logger, seed_everything
+
+DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    torch.set_num_threads(int(cfg["threads"]))
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    seed = int(cfg["seed"])
+    seed_everything(seed)
+    t0 = time.perf_counter()
+
+    planner = load_planner(cfg["planner"])
+    dp = SceneDataset(cfg["dp"])
+    splits = {s: dp.split(s)[:] for s in ("train", "val", "test")}
+    for s, td in splits.items():
+        if td.batch_size[0] == 0:
+            raise ValueError(f"{cfg['dp']}: split '{s}' is empty; mine more preference scenes")
+
+    # x_raw: q planner samples per scene; the autoencoder is fit on the train split
+    q = int(cfg["q"])
+    raw = {s: planner_samples(planner, td, q, seed=seed + i) for i, (s, td) in enumerate(splits.items())}
+    ac = cfg["autoencoder"]
+    ae, ae_hist = None, []
+    if ac["enabled"]:
+        n = splits["train"].batch_size[0]
+        x_c = splits["train"].get(SCENE.future)[torch.arange(n).repeat_interleave(q)]
+        ae, ae_hist = train_autoencoder(
+            raw["train"].reshape(n * q, *raw["train"].shape[2:]),
+            x_c,
+            epochs=int(ac["epochs"]),
+            lr=float(ac["lr"]),
+            batch_size=int(ac["batch_size"]),
+            delta=float(ac["delta"]),
+            seed=seed,
+            progress=cfg["progress"],
+        )
+        ae.eval()
+    pairs = {s: build_pairs(splits[s], raw[s], ae) for s in splits}
+
+    # reward model and its loss
+    rc = cfg["reward_model"]
+    model = RewardModel(
+        planner.schema,
+        RewardModelConfig(dim=int(rc["dim"]), heads=int(rc["heads"]), hidden=int(rc["hidden"])),
+        planner.config.encoder,
+    )
+    model.init_encoder_from(planner)
+    loss_fn = BradleyTerryLoss(model, margin=float(rc["margin"]))
+    opt = torch.optim.Adam(model.parameters(), lr=float(rc["lr"]))
+    logger = make_logger(cfg["logger"], out, "logs")
+    train = pairs["train"]
+    n_train = train.batch_size[0]
+    bs = min(int(rc["batch_size"]), n_train)
+    best, best_state, bad, step = (-1.0, float("inf")), None, 0, 0
+    for epoch in tqdm(range(int(rc["epochs"])), desc="reward model", disable=not cfg["progress"]):
+        model.train()
+        for idx in epoch_batches(n_train, bs, seed, epoch, drop_last=False):
+            out_td = loss_fn(train[idx])
+            loss = out_td["loss_bt"] + out_td["loss_margin"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            logger.log_metrics(
+                {"train/loss": loss.item(), "train/reward_accuracy": out_td["reward_accuracy"].item()}, step=step
+            )
+        with torch.no_grad():
+            model.eval()
+            val = loss_fn(pairs["val"])
+        score = (val["reward_accuracy"].item(), -(val["loss_bt"] + val["loss_margin"]).item())
+        logger.log_metrics({"eval/reward_accuracy": score[0], "eval/loss": -score[1]}, step=step)
+        if score > best:
+            best, bad = score, 0
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        else:
+            bad += 1
+            if bad >= int(rc["patience"]):
+                break
+    model.load_state_dict(best_state)
+    model.eval()
+    # normalisation statistics of the reward on the training pairs
+    r_c, r_i = pair_rewards(model, train)
+    r_all = torch.cat([r_c, r_i])
+    model.reward_mean.fill_(r_all.mean())
+    model.reward_std.fill_(r_all.std().clamp_min(1e-6))
+
+    # evaluation
+    res: dict = {
+        "pairs": {s: int(p.batch_size[0]) for s, p in pairs.items()},
+        "epochs_run": epoch + 1,
+        "best_val_accuracy": best[0],
+        "autoencoder_final_loss": ae_hist[-1] if ae_hist else None,
+    }
+    for s in ("train", "val", "test"):
+        res[f"{s}_accuracy"] = pairwise_accuracy(model, pairs[s])
+    cal = calibration(model, pairs["test"])
+    res["calibration"] = cal
+    save_calibration_plot(cal, out / "calibration.png", title=f"{Path(cfg['dp']).name} test pairs")
+
+    for name, fn in (("velocity", velocity_features), ("motion", motion_features)):
+        tr, te = pairs["train"], pairs["test"]
+        v_tr, v_te = tr.get(SCENE.ego_state)[:, 0], te.get(SCENE.ego_state)[:, 0]
+        for gen_key, label in ((PREF.raw, "raw"), (PREF.rejected, "autoencoded")):
+            res[f"tell_{name}_{label}"] = tell_classifier_accuracy(
+                fn(tr.get(PREF.chosen), v_tr),
+                fn(tr.get(gen_key), v_tr),
+                fn(te.get(PREF.chosen), v_te),
+                fn(te.get(gen_key), v_te),
+            )
+    res["seconds"] = time.perf_counter() - t0
+    model.save_pretrained(
+        out / "model",
+        extra={
+            "trained_on": str(cfg["dp"]),
+            "style": dp.card.get("style"),
+            "source": dp.card.get("source"),
+            "planner": str(cfg["planner"]),
+            "test_accuracy": res["test_accuracy"],
+        },
+    )
+    for s, p in pairs.items():
+        if not (out / "pairs" / s).exists():
+            p.memmap_(out / "pairs" / s)
+    (out / "results.json").write_text(json.dumps(res, indent=2))
+    return res
+
+
+if __name__ == "__main__":
+    r = main()
+    print(json.dumps({k: v for k, v in r.items() if k != "calibration"}, indent=2))

@@ -1,0 +1,116 @@
+"""The reward model r_phi(o, x): the planner's condition encoders over the scene, a trajectory
+encoder, cross-attention of the trajectory tokens to the scene tokens, and an MLP to a scalar.
+
+Checkpoints: ``model.safetensors`` + ``config.json`` (schema and version, sizes, and the
+reward normalisation statistics fitted on the training pairs), like the planner's.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from tensordict import TensorDict
+from torch import nn
+
+from trajhf_rl.data.schema import SCHEMA_VERSION, SceneSchema
+from trajhf_rl.modules.encoders import POS_SCALE, EncoderConfig, SceneEncoder
+from trajhf_rl.modules.planner import CheckpointError
+
+
+@dataclass
+class RewardModelConfig:
+    dim: int = 64
+    heads: int = 4
+    hidden: int = 128
+    horizon: int = 8
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class RewardModel(nn.Module):
+    """r_phi: (scenes [B], trajectories [B, L, >=2] metres) -> rewards [B].
+
+    Example:
+        >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
+        >>> rm = RewardModel(SceneSchema(), RewardModelConfig(dim=32, heads=2))
+        >>> rm(empty_scenes(3), torch.zeros(3, 8, 3)).shape
+        torch.Size([3])
+    """
+
+    def __init__(self, schema: SceneSchema, cfg: RewardModelConfig, encoder_cfg: EncoderConfig | None = None):
+        super().__init__()
+        self.schema, self.cfg = schema, cfg
+        self.encoder_cfg = encoder_cfg or EncoderConfig(dim=cfg.dim)
+        if self.encoder_cfg.dim != cfg.dim:
+            raise ValueError(f"encoder dim {self.encoder_cfg.dim} != reward model dim {cfg.dim}")
+        self.encoder = SceneEncoder(schema, self.encoder_cfg)
+        d = cfg.dim
+        self.traj = nn.Sequential(nn.Linear(6, d), nn.GELU(), nn.Linear(d, d))
+        self.wp_pos = nn.Parameter(torch.randn(cfg.horizon, d) * 0.02)
+        self.attn = nn.MultiheadAttention(d, cfg.heads, batch_first=True)
+        self.norm = nn.LayerNorm(d)
+        self.head = nn.Sequential(nn.Linear(2 * d, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 1))
+        self.register_buffer("reward_mean", torch.zeros(()))
+        self.register_buffer("reward_std", torch.ones(()))
+
+    def init_encoder_from(self, planner) -> None:
+        """Start from a pretrained planner's condition encoders (same schema and sizes)."""
+        self.encoder.load_state_dict(planner.encoder.state_dict())
+
+    def forward(self, scenes: TensorDict, traj: torch.Tensor, cond: TensorDict | None = None) -> torch.Tensor:
+        cond = self.encoder(scenes) if cond is None else cond
+        xy = traj[..., :2]
+        d = torch.diff(xy, dim=-2, prepend=torch.zeros_like(xy[..., :1, :]))
+        t = torch.arange(1, xy.shape[-2] + 1, dtype=xy.dtype, device=xy.device) / xy.shape[-2]
+        feat = torch.cat(
+            [xy / POS_SCALE, d / 10.0, t.expand(*xy.shape[:-1]).unsqueeze(-1), d.norm(dim=-1, keepdim=True) / 10.0], -1
+        )
+        h = self.traj(feat) + self.wp_pos  # [B, L, D]
+        a = self.attn(
+            h, cond.get("tokens"), cond.get("tokens"), key_padding_mask=~cond.get("mask"), need_weights=False
+        )[0]
+        h = self.norm(h + a)
+        pooled = torch.cat([h.mean(-2), cond.get("ego")], -1)
+        return self.head(pooled).squeeze(-1)
+
+    def save_pretrained(self, path: str | Path, extra: dict | None = None) -> Path:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        cfg = {
+            "trajhf_rl_model": "RewardModel",
+            "schema_version": SCHEMA_VERSION,
+            "schema": self.schema.to_dict(),
+            "reward_model": self.cfg.to_dict(),
+            "encoder": self.encoder_cfg.to_dict(),
+            **(extra or {}),
+        }
+        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(path / "model.safetensors.tmp"))
+        (path / "model.safetensors.tmp").replace(path / "model.safetensors")
+        (path / "config.json.tmp").write_text(json.dumps(cfg, indent=2))
+        (path / "config.json.tmp").replace(path / "config.json")
+        return path
+
+
+def load_reward_model(path: str | Path) -> RewardModel:
+    """Load a reward model written by ``save_pretrained``."""
+    path = Path(path)
+    f = path / "config.json"
+    if not f.is_file() or not (path / "model.safetensors").is_file():
+        raise CheckpointError(f"{path}: not a reward-model checkpoint (needs config.json and model.safetensors)")
+    cfg = json.loads(f.read_text())
+    if cfg.get("trajhf_rl_model") != "RewardModel":
+        raise CheckpointError(f"{f}: holds a {cfg.get('trajhf_rl_model')}, not a RewardModel")
+    if cfg.get("schema_version") != SCHEMA_VERSION:
+        raise CheckpointError(f"{f}: scene schema version {cfg.get('schema_version')}, expected {SCHEMA_VERSION}")
+    model = RewardModel(
+        SceneSchema.from_dict(cfg["schema"]),
+        RewardModelConfig(**cfg["reward_model"]),
+        EncoderConfig.from_dict(cfg["encoder"]),
+    )
+    model.load_state_dict(load_file(str(path / "model.safetensors")))
+    return model

@@ -1,0 +1,69 @@
+"""Bradley-Terry reward-model loss with a margin (METHOD.md section 5).
+
+``loss = -log sigmoid(r_c - r_i) + max(0, m - (r_c - r_i))`` with m = 1, averaged over pairs.
+TorchRL's ``RewardModelLoss`` has no margin term, hence this LossModule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+from trajhf_rl.keys import PREF
+
+
+class BradleyTerryLoss(LossModule):
+    """Pairs in, ``loss_bt`` (+ ``loss_margin``) out, with ``reward_accuracy`` and ``margin`` diagnostics.
+
+    The input TensorDict [B] holds the scene keys plus ``pref.chosen`` and ``pref.rejected``
+    trajectories [B, L, 3]; the scene is encoded once for both.
+
+    Example:
+        >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
+        >>> from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
+        >>> rm = RewardModel(SceneSchema(), RewardModelConfig(dim=32, heads=2))
+        >>> td = empty_scenes(4)
+        >>> td["pref", "chosen"], td["pref", "rejected"] = torch.zeros(4, 8, 3), torch.ones(4, 8, 3)
+        >>> out = BradleyTerryLoss(rm)(td)
+        >>> sorted(k for k in out.keys() if k.startswith("loss"))
+        ['loss_bt', 'loss_margin']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        chosen: tuple = PREF.chosen
+        rejected: tuple = PREF.rejected
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, reward_model, *, margin: float = 1.0):
+        super().__init__()
+        self._set_deprecated_ctor_keys()
+        self.reward_model, self.margin = reward_model, margin
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def rewards(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        cond = self.reward_model.encoder(td)
+        k = self.tensor_keys
+        return self.reward_model(td, td.get(k.chosen), cond), self.reward_model(td, td.get(k.rejected), cond)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        r_c, r_i = self.rewards(tensordict)
+        diff = r_c - r_i
+        return TensorDict(
+            {
+                "loss_bt": -F.logsigmoid(diff).mean(),
+                "loss_margin": F.relu(self.margin - diff).mean(),
+                "reward_accuracy": (diff > 0).float().mean().detach(),
+                "margin": diff.mean().detach(),
+                "reward_chosen": r_c.mean().detach(),
+                "reward_rejected": r_i.mean().detach(),
+            },
+            batch_size=[],
+        )

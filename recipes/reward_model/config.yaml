@@ -20,6 +20,8 @@ reward_model:
   batch_size: 32
   epochs: 30
   patience: 5                       # early stopping on validation pairwise accuracy (then loss)
+  freeze_encoder: false             # keep the planner's condition encoders fixed
+  weight_decay: 0.0
 logger: csv
 threads: 2
 progress: true

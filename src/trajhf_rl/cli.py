@@ -231,7 +231,10 @@ def cmd_prefs_mine(args: argparse.Namespace) -> int:
     check_output_dir(out, overwrite=args.overwrite)
     ds = SceneDataset(args.data)
     source = ds.card.get("source")
-    scenes = ds.split(args.split)[:]
+    if args.split == "all":
+        scenes = torch.cat([ds.split(s)[:] for s in ("train", "val", "test")])
+    else:
+        scenes = ds.split(args.split)[:]
     planner = load_planner(args.planner) if args.planner else None
     kept, info = mine_preferences(scenes, args.style, source, planner, reject_below=args.reject_below, k=args.k)
     if kept.batch_size[0] < 3:
@@ -309,7 +312,12 @@ def build_parser() -> argparse.ArgumentParser:
     pm = pr.add_parser("mine", help="mine the preference scenes D_p of a style from a dataset")
     pm.add_argument("--style", required=True, choices=("aggressive", "defensive"))
     pm.add_argument("--data", required=True, help="a dataset (highway with --counterfactual, or NGSIM)")
-    pm.add_argument("--split", default="train", help="which split to mine (default train: test scenes stay unseen)")
+    pm.add_argument(
+        "--split",
+        default="train",
+        choices=("train", "val", "test", "all"),
+        help="which split to mine (default train, so the dataset's test scenes stay unseen; 'all' for small sources)",
+    )
     pm.add_argument("--planner", default=None, help="pretrained planner for model rejection (omit to skip it)")
     pm.add_argument(
         "--reject-below", type=float, default=0.3, help="drop scenes the planner covers (minADE@K below, m)"

@@ -19,12 +19,14 @@ and the two futures are at least ``min_ade`` (1.0 m) apart on average.
 **NGSIM** (real driving, no counterfactual): percentile rules on the smoothed style statistics
 of the scenes with the ego moving (> 2 m/s), percentiles taken over the whole input set:
 
-- aggressive: headway <= P25 (``short_headway``), or speed relative to the surrounding traffic
-  >= P75 (``fast_for_traffic``), or mean |acceleration| >= P75 and RMS jerk >= P75
-  (``harsh_acceleration``), or a lane change into a gap <= P25 of the accepted gaps
+- aggressive: headway < P25 (``short_headway``), or speed relative to the surrounding traffic
+  > P75 (``fast_for_traffic``), or mean |acceleration| > P75 and RMS jerk > P75
+  (``harsh_acceleration``), or a lane change into a gap < P25 of the accepted gaps
   (``tight_lane_change``);
-- defensive: headway >= P75 (``long_headway``), or speed relative to traffic <= P25
+- defensive: headway > P75 (``long_headway``), or speed relative to traffic < P25
   (``slow_for_traffic``), provided no lane change into a gap below the median.
+
+(Strict inequalities, so a degenerate statistic, e.g. all zeros, selects nothing.)
 
 **Key frames** ("when the defining change begins, not before, not after it is under way"):
 
@@ -160,14 +162,14 @@ def ngsim_rules(scenes: TensorDict, style: str, *, min_speed: float = 2.0) -> tu
     }
     if sign > 0:
         rules = {
-            "short_headway": hw <= thr["headway_p25"],
-            "fast_for_traffic": rel >= thr["speed_rel_p75"],
-            "harsh_acceleration": (st["acc_abs"] >= thr["acc_abs_p75"]) & (st["jerk"] >= thr["jerk_p75"]),
-            "tight_lane_change": gap <= thr["gap_p25"],
+            "short_headway": hw < thr["headway_p25"],
+            "fast_for_traffic": rel > thr["speed_rel_p75"],
+            "harsh_acceleration": (st["acc_abs"] > thr["acc_abs_p75"]) & (st["jerk"] > thr["jerk_p75"]),
+            "tight_lane_change": gap < thr["gap_p25"],
         }
         veto = torch.zeros_like(moving)
     else:
-        rules = {"long_headway": hw >= thr["headway_p75"], "slow_for_traffic": rel <= thr["speed_rel_p25"]}
+        rules = {"long_headway": hw > thr["headway_p75"], "slow_for_traffic": rel < thr["speed_rel_p25"]}
         veto = gap < thr["gap_p50"]
     hit = torch.zeros_like(moving)
     for name, r in rules.items():

@@ -1,0 +1,91 @@
+import math
+
+import pytest
+import torch
+
+from trajhf_rl.data.schema import SceneSchema, empty_scenes
+from trajhf_rl.envs.rewards import RewardModelReward
+from trajhf_rl.modules.autoencoder import TrajectoryAutoencoder, autoencoder_loss, velocities
+from trajhf_rl.modules.planner import CheckpointError
+from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig, load_reward_model
+from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss
+from trajhf_rl.preferences.pairs import train_autoencoder
+
+
+def straight(v):
+    t = torch.arange(1, 9.0) * 0.5
+    return torch.stack([v * t, torch.zeros(8), torch.zeros(8)], -1)
+
+
+def test_autoencoder_loss_closed_form():
+    x_raw, x_c = straight(20.0)[None], straight(22.0)[None]
+    # identity reconstruction: only the style term remains, |mean v_i - mean v_c|^2 = 2^2 (std equal, 0)
+    assert autoencoder_loss(x_raw[..., :2], x_raw, x_c, delta=0.3).item() == pytest.approx(0.3 * 4.0, rel=1e-5)
+    assert autoencoder_loss(x_c[..., :2], x_raw, x_c, delta=0.0).item() == pytest.approx(
+        ((x_c - x_raw)[..., :2] ** 2).sum(-1).mean().item()
+    )
+
+
+def test_autoencoder_moves_velocity_statistics_toward_human():
+    torch.manual_seed(0)
+    v_raw = 20 + torch.randn(64)
+    x_raw = torch.stack([straight(float(v)) for v in v_raw])
+    x_c = torch.stack([straight(float(v) + 3.0) for v in v_raw])  # human drives 3 m/s faster
+    ae, hist = train_autoencoder(x_raw, x_c, epochs=200, seed=0)
+    assert hist[-1] < hist[0]
+    with torch.no_grad():
+        gap_before = (velocities(x_raw).mean(-2) - velocities(x_c).mean(-2)).norm(dim=-1).mean()
+        gap_after = (velocities(ae(x_raw)).mean(-2) - velocities(x_c).mean(-2)).norm(dim=-1).mean()
+    assert gap_after < 0.95 * gap_before  # the reconstruction term limits the shift by design
+    assert TrajectoryAutoencoder()(torch.zeros(2, 8, 2)).shape == (2, 8, 2)
+
+
+def tiny_rm():
+    torch.manual_seed(0)
+    return RewardModel(SceneSchema(), RewardModelConfig(dim=16, heads=2, hidden=32))
+
+
+def test_bradley_terry_closed_form():
+    class Fixed(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.encoder = lambda td: None
+
+        def forward(self, td, traj, cond=None):
+            return traj[:, 0, 0]  # reward = first x
+
+    td = empty_scenes(2)
+    td["pref", "chosen"] = torch.zeros(2, 8, 3)
+    td["pref", "rejected"] = torch.zeros(2, 8, 3)
+    td["pref", "chosen"][:, 0, 0] = torch.tensor([2.0, 0.5])  # r_c - r_i = 2, 0.5
+    out = BradleyTerryLoss(Fixed(), margin=1.0)(td)
+    exp_bt = (-math.log(1 / (1 + math.exp(-2.0))) - math.log(1 / (1 + math.exp(-0.5)))) / 2
+    assert out["loss_bt"].item() == pytest.approx(exp_bt, rel=1e-5)
+    assert out["loss_margin"].item() == pytest.approx((0 + 0.5) / 2)
+    assert out["reward_accuracy"].item() == 1.0
+
+
+def test_training_prefers_chosen_and_checkpoint_round_trip(tmp_path):
+    rm = tiny_rm()
+    td = empty_scenes(16)
+    td["ego", "state"][:, 0] = 25.0
+    td["pref", "chosen"] = torch.stack([straight(28.0)] * 16)
+    td["pref", "rejected"] = torch.stack([straight(22.0)] * 16)
+    loss = BradleyTerryLoss(rm)
+    opt = torch.optim.Adam(rm.parameters(), lr=3e-3)
+    for _ in range(30):
+        out = loss(td)
+        opt.zero_grad()
+        (out["loss_bt"] + out["loss_margin"]).backward()
+        opt.step()
+    assert loss(td)["reward_accuracy"].item() == 1.0 and loss(td)["margin"].item() > 1.0
+    rm.reward_mean.fill_(1.0)
+    rm.reward_std.fill_(2.0)
+    rm.save_pretrained(tmp_path / "rm")
+    back = load_reward_model(tmp_path / "rm")
+    td["trajectory"] = td["pref", "chosen"]
+    raw = back(td, td["trajectory"])
+    torch.testing.assert_close(RewardModelReward(back)(td), (raw - 1.0) / 2.0)
+    torch.testing.assert_close(RewardModelReward(back, normalize=False)(td), raw)
+    with pytest.raises(CheckpointError, match="not a reward-model checkpoint"):
+        load_reward_model(tmp_path)

@@ -44,6 +44,12 @@ def bare_rollout(
     return reward(rep)
 
 
+def timed_once(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint", required=True)
@@ -106,6 +112,25 @@ def main() -> None:
         opt.step()
         parts["backward"].append(time.perf_counter() - t)
     collector.shutdown()
+    # carrying the encodings per row (as a TensorDict entry would) vs one condition set per scene (the cache)
+    td0 = env.reset()
+    uid = td0["scene_uid"]
+    cond = cache.conditions(torch.unique(uid))
+    n = uid.shape[0]
+    x = td0["x_t"]
+    t = td0["t"]
+
+    @torch.no_grad()
+    def grouped():
+        return policy.module[0].module(x, t, uid)
+
+    @torch.no_grad()
+    def per_row():
+        rows = cond[torch.unique(uid, return_inverse=True)[1]]  # the tokens copied for every row
+        return planner.step_distribution(x.unsqueeze(1), t.reshape(n, 1), rows, 0.1)
+
+    t_grouped = min(timed_once(grouped) for _ in range(args.repeats))
+    t_rows = min(timed_once(per_row) for _ in range(args.repeats))
     med = {k: sorted(v)[len(v) // 2] for k, v in parts.items()}
     res = {
         "scenes": args.scenes,
@@ -117,10 +142,16 @@ def main() -> None:
         "overhead_ratio": col_s / bare_s,
         "iteration_breakdown_s": med,
         "iteration_s": sum(med.values()),
+        "policy_step_grouped_s": t_grouped,
+        "policy_step_per_row_s": t_rows,
     }
     print(
         f"rollout {args.scenes} scenes x K={args.k} x T={planner.T}: Collector {col_s * 1e3:.0f} ms, "
         f"bare torch loop {bare_s * 1e3:.0f} ms -> {col_s / bare_s:.2f}x"
+    )
+    print(
+        f"one policy step over {n} rows: conditions per scene (cache) {t_grouped * 1e3:.1f} ms, "
+        f"conditions carried per row {t_rows * 1e3:.1f} ms"
     )
     print(
         "DPGRPO iteration (median): "

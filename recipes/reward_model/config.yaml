@@ -16,11 +16,11 @@ reward_model:
   heads: 4
   hidden: 128
   margin: 1.0
-  lr: 3.0e-4                        # the paper's 2e-5 is for its large model; see docs/reward_model.md
+  lr: 1.0e-3                        # the paper's 2e-5 is for its large model; see docs/reward_model.md
   batch_size: 32
   epochs: 30
   patience: 5                       # early stopping on validation pairwise accuracy (then loss)
-  freeze_encoder: false             # keep the planner's condition encoders fixed
+  freeze_encoder: true              # keep the planner's condition encoders fixed (better on small D_p)
   weight_decay: 0.0
 logger: csv
 threads: 2

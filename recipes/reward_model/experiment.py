@@ -1,7 +1,10 @@
 """Preference mining and reward models for both styles and both sources, with the evaluations.
 
     python recipes/reward_model/experiment.py data=data planner_highway=runs/pretrain-mix/model \
-        planner_ngsim=runs/pretrain-ngsim/model out=runs/reward-models [threads=2]
+        planner_ngsim=runs/pretrain-ngsim/model out=runs/reward-models [profiles_data=DIR] [threads=2]
+
+``data`` holds highway-aggressive and highway-defensive (generated with ``--counterfactual normal``)
+and ngsim; ``profiles_data`` (default ``data``) the three highway profiles' datasets for the ranking.
 
 For style in (aggressive, defensive) and source in (highway, ngsim): mine D_p from the train
 split (``trajhf-rl prefs mine``), build pairs and train the reward model
@@ -51,6 +54,7 @@ def mean_reward(model, scenes: TensorDict, batch_size: int = 256) -> float:
 def main(argv: list[str] | None = None) -> dict:
     opts = dict(a.split("=", 1) for a in (sys.argv[1:] if argv is None else argv))
     data, out = Path(opts.get("data", "data")), Path(opts.get("out", "runs/reward-models"))
+    profiles = Path(opts.get("profiles_data", data))  # where highway-{aggressive,normal,defensive} test splits live
     planners = {
         "highway": opts.get("planner_highway", "runs/pretrain-mix/model"),
         "ngsim": opts.get("planner_ngsim", "runs/pretrain-ngsim/model"),
@@ -64,6 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
             name = f"{source}-{style}"
             dp = out / "dp" / name
             if not (dp / "card.json").exists():
+                split = "train" if source == "highway" else "all"  # NGSIM is small: mine every split
                 rc = cli(
                     [
                         "prefs",
@@ -72,6 +77,8 @@ def main(argv: list[str] | None = None) -> dict:
                         style,
                         "--data",
                         str(data / pattern.format(style=style)),
+                        "--split",
+                        split,
                         "--planner",
                         planners[source],
                         "--out",
@@ -101,7 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
     for style in STYLES:
         model = load_reward_model(out / "rm" / f"highway-{style}" / "model").eval()
         res["profile_rewards"][style] = {
-            prof: mean_reward(model, SceneDataset(data / f"highway-{prof}").split("test")[:])
+            prof: mean_reward(model, SceneDataset(profiles / f"highway-{prof}").split("test")[:])
             for prof in ("aggressive", "normal", "defensive")
         }
     (out / "results.json").write_text(json.dumps(res, indent=2))

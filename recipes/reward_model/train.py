@@ -89,8 +89,11 @@ def main(argv: list[str] | None = None) -> dict:
         for p in model.encoder.parameters():
             p.requires_grad_(False)
     loss_fn = BradleyTerryLoss(model, margin=float(rc["margin"]))
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=float(rc["lr"]),
-                           weight_decay=float(rc.get("weight_decay", 0.0)))
+    opt = torch.optim.Adam(
+        [p for p in model.parameters() if p.requires_grad],
+        lr=float(rc["lr"]),
+        weight_decay=float(rc.get("weight_decay", 0.0)),
+    )
     logger = make_logger(cfg["logger"], out, "logs")
     train = pairs["train"]
     n_train = train.batch_size[0]

@@ -362,8 +362,10 @@ def main(argv: list[str] | None = None) -> int:
         CheckpointError,
         ValueError,
         FileNotFoundError,
+        KeyError,
     ) as e:
-        print(f"trajhf-rl: error: {e}", file=sys.stderr)
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"trajhf-rl: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("trajhf-rl: interrupted; nothing partial was left behind", file=sys.stderr)

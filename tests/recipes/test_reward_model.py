@@ -1,0 +1,79 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from trajhf_rl.data.dataset import stack_scenes, write_dataset
+from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
+from trajhf_rl.modules.denoiser import DenoiserConfig
+from trajhf_rl.modules.encoders import EncoderConfig
+from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
+from trajhf_rl.modules.reward_model import load_reward_model
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _recipe():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rm_recipe", REPO / "recipes" / "reward_model" / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_reward_model_recipe(tmp_path, highway_scenes):
+    scenes = stack_scenes(highway_scenes[0], SceneSchema())
+    write_dataset(tmp_path / "dp", scenes, schema=SceneSchema(), meta={"source": "highway", "style": "aggressive"})
+    torch.manual_seed(0)
+    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
+    DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
+        tmp_path / "pre"
+    )
+    res = _recipe().main(
+        [
+            f"planner={tmp_path / 'pre'}",
+            f"dp={tmp_path / 'dp'}",
+            f"out={tmp_path / 'rm'}",
+            "reward_model.dim=16",
+            "reward_model.heads=2",
+            "reward_model.epochs=3",
+            "autoencoder.epochs=2",
+            "threads=1",
+            "progress=false",
+        ]
+    )
+    assert res["pairs"]["train"] == 3 * 12 or res["pairs"]["train"] > 0
+    for k in ("test_accuracy", "tell_velocity_raw", "tell_velocity_autoencoded", "tell_motion_raw"):
+        assert 0.0 <= res[k] <= 1.0
+    assert (tmp_path / "rm" / "calibration.png").is_file()
+    rm = load_reward_model(tmp_path / "rm" / "model")
+    assert float(rm.reward_std) > 0
+    assert json.loads((tmp_path / "rm" / "results.json").read_text())["epochs_run"] <= 3
+
+
+def test_mining_cli_needs_counterfactuals(tmp_path, highway_scenes):
+    scenes = stack_scenes(highway_scenes[0], SceneSchema())
+    write_dataset(tmp_path / "ds", scenes, schema=SceneSchema(), meta={"source": "highway", "style": "normal"})
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "trajhf_rl.cli",
+            "prefs",
+            "mine",
+            "--style",
+            "aggressive",
+            "--data",
+            str(tmp_path / "ds"),
+            "--out",
+            str(tmp_path / "dp"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 2 and "--counterfactual normal" in r.stderr and not (tmp_path / "dp").exists()

@@ -5,7 +5,8 @@ data: data/highway-aggressive       # style dataset: train split = RL scenes and
 out: runs/finetune
 seed: 0
 objective: grpo                     # grpo (this recipe); ppo | dpo | sl come with the objectives issue
-reward: ade                         # ade: -ADE to the style ground truth | style_rule: rule-based style reward
+reward: ade                         # ade: -ADE to the style ground truth | style_rule: rule-based style reward | rm: a reward model
+reward_model: null                  # for reward=rm: reward-model checkpoint folder (recipes/reward_model)
 style: aggressive                   # for reward=style_rule: aggressive | defensive
 grpo:
   iterations: 60                    # collector batches

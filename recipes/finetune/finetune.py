@@ -22,11 +22,12 @@ from tqdm.auto import tqdm
 
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
-from trajhf_rl.envs.rewards import NegativeADEReward, StyleRuleReward
+from trajhf_rl.envs.rewards import NegativeADEReward, RewardModelReward, StyleRuleReward
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.evaluation.rewards_eval import mean_reward
 from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
+from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 from trajhf_rl.training.config import load_config
 from trajhf_rl.training.state import (
@@ -46,7 +47,11 @@ def make_reward(cfg: dict):
         return NegativeADEReward()
     if cfg["reward"] == "style_rule":
         return StyleRuleReward(cfg["style"])
-    raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade' or 'style_rule')")
+    if cfg["reward"] == "rm":
+        if not cfg.get("reward_model"):
+            raise ValueError("reward=rm needs reward_model=<reward-model checkpoint folder>")
+        return RewardModelReward(load_reward_model(cfg["reward_model"]), normalize=True)
+    raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade', 'style_rule' or 'rm')")
 
 
 def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int | None = None) -> dict:

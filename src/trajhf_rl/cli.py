@@ -255,6 +255,22 @@ def cmd_prefs_mine(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pipeline(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    recipe = Path(__file__).resolve().parents[2] / "recipes" / "pipeline" / "pipeline.py"
+    if not recipe.is_file():
+        raise FileNotFoundError(
+            f"{recipe}: the pipeline recipe ships with the repository (install with pip install -e .)"
+        )
+    spec = importlib.util.spec_from_file_location("trajhf_pipeline", recipe)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = args.out or f"runs/pipeline-{args.style}"
+    mod.main([f"style={args.style}", f"out={out}", *args.overrides])
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="trajhf-rl", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -310,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     pr = sub.add_parser("prefs", help="preference data").add_subparsers(dest="prefs_cmd", required=True)
     pm = pr.add_parser("mine", help="mine the preference scenes D_p of a style from a dataset")
-    pm.add_argument("--style", required=True, choices=("aggressive", "defensive"))
+    pm.add_argument("--style", required=True, help="aggressive, defensive, or a profile in envs/styles")
     pm.add_argument("--data", required=True, help="a dataset (highway with --counterfactual, or NGSIM)")
     pm.add_argument(
         "--split",
@@ -328,6 +344,12 @@ def build_parser() -> argparse.ArgumentParser:
     pm.add_argument("--threads", type=int, default=2)
     pm.add_argument("--overwrite", action="store_true")
     pm.set_defaults(func=cmd_prefs_mine)
+
+    pl = sub.add_parser("pipeline", help="the whole pipeline for one style (data .. finetuning .. report)")
+    pl.add_argument("--style", required=True)
+    pl.add_argument("--out", default=None, help="run folder (default runs/pipeline-STYLE)")
+    pl.add_argument("overrides", nargs="*", help="config overrides key=value (recipes/pipeline/config.yaml)")
+    pl.set_defaults(func=cmd_pipeline)
 
     ev = sub.add_parser("eval", help="evaluate models").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("planner", help="open-loop metrics of a planner beside the baselines")

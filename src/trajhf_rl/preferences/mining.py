@@ -58,9 +58,24 @@ STYLES = ("aggressive", "defensive")
 
 
 def _check_style(style: str) -> float:
-    if style not in STYLES:
-        raise ValueError(f"preference mining knows {STYLES}, got {style!r}")
-    return 1.0 if style == "aggressive" else -1.0
+    """+1 for styles that drive faster / closer than normal (aggressive), -1 for the reverse.
+
+    A user style (a profile in ``envs/styles``) gets the direction of its desired speed against
+    the normal profile's (then of its time headway, reversed).
+    """
+    if style in STYLES:
+        return 1.0 if style == "aggressive" else -1.0
+    from trajhf_rl.data.profiles import ProfileError, StyleProfile
+
+    try:
+        prof, normal = StyleProfile.load(style), StyleProfile.load("normal")
+    except ProfileError as e:
+        raise ValueError(f"preference mining knows {STYLES} and the profiles in envs/styles; {e}") from e
+    if prof.target_speed != normal.target_speed:
+        return 1.0 if prof.target_speed > normal.target_speed else -1.0
+    if prof.time_wanted != normal.time_wanted:
+        return 1.0 if prof.time_wanted < normal.time_wanted else -1.0
+    raise ValueError(f"style {style!r} has the normal profile's speed and headway: nothing to mine against")
 
 
 def _hw(x: torch.Tensor, cap: float = 6.0) -> torch.Tensor:

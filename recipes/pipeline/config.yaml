@@ -1,0 +1,29 @@
+# The whole TrajHF pipeline for one driving style on generated highway data:
+#   trajhf-rl pipeline --style aggressive [--out DIR] [key=value ...]
+# Stages (each resumes; a finished stage is not redone): data, pretrain, mine, reward_model,
+# finetune, evaluate, report.
+style: aggressive                   # aggressive | defensive | a user style in envs/styles (the target)
+out: runs/pipeline-aggressive
+seed: 0
+threads: 2
+data:
+  mixture_scenes: 3000              # pretraining set: 70 % normal, 15 % aggressive, 15 % defensive
+  style_scenes: 2000                # target-style scenes (with the normal counterfactual, for mining)
+  normal_scenes: 500                # the normal test split
+  workers: 2
+pretrain:
+  steps: 2500
+mine:
+  reject_below: 0.3                 # model rejection: drop scenes the planner covers (minADE@8, m)
+reward_model:
+  epochs: 30
+finetune:
+  iterations: 80
+  num_scenes: 16
+  group_size: 8
+  lr: 3.0e-4
+  alpha: 0.1
+  refresh_steps: 50
+evaluate:
+  k: 8
+  max_scenes: 200                   # test scenes per split

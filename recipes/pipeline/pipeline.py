@@ -1,0 +1,279 @@
+"""The TrajHF pipeline for one style: data -> pretraining -> preference mining -> reward model ->
+DPGRPO finetuning -> evaluation -> report (Markdown + JSON + plots).
+
+    trajhf-rl pipeline --style aggressive [--out DIR] [key=value ...]
+    python recipes/pipeline/pipeline.py style=aggressive out=DIR [key=value ...]
+
+Every stage writes into ``out`` and is skipped when its output exists, so an interrupted run
+started again with the same command continues where it stopped (the training recipes inside
+resume from their own checkpoints).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from trajhf_rl.cli import MIXTURE
+from trajhf_rl.cli import main as cli
+from trajhf_rl.data.dataset import SceneDataset
+from trajhf_rl.data.style_stats import style_statistics
+from trajhf_rl.evaluation.boe import boe, style_oracle_judge
+from trajhf_rl.evaluation.planner_eval import evaluate_planner
+from trajhf_rl.evaluation.plots import save_scene_grid
+from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.training.config import load_config
+
+RECIPES = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
+METRICS = ("min_ade", "mean_ade", "min_fde", "mean_fde", "diversity", "em_ade", "em_fde")
+
+
+def _recipe(name: str):
+    path = RECIPES / name
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _stage(name: str, done: Path, fn, log: dict) -> None:
+    if done.exists():
+        log[name] = "kept"
+        return
+    t = time.perf_counter()
+    fn()
+    log[name] = f"{time.perf_counter() - t:.0f} s"
+    print(f"[pipeline] {name} done in {log[name]}", flush=True)
+
+
+def _cli(args: list[str]) -> None:
+    if cli(args) != 0:
+        raise RuntimeError(f"trajhf-rl {' '.join(args)} failed")
+
+
+@torch.no_grad()
+def _plans(planner, scenes, k: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    outs = [planner.plan(scenes[i : i + 64], k, generator=g, check=False) for i in range(0, scenes.batch_size[0], 64)]
+    return torch.cat([o.get("plan") for o in outs]), torch.cat([o.get("samples") for o in outs])
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    torch.set_num_threads(int(cfg["threads"]))
+    out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"])
+    out.mkdir(parents=True, exist_ok=True)
+    d, log = out / "data", {}
+    dc = cfg["data"]
+    common = ["--workers", str(dc["workers"]), "--quiet"]
+
+    def data():
+        if not (d / "mixture" / "card.json").exists():
+            _cli(
+                [
+                    "data",
+                    "highway",
+                    "--style",
+                    MIXTURE,
+                    "--scenes",
+                    str(dc["mixture_scenes"]),
+                    "--seed",
+                    str(seed + 1),
+                    "--out",
+                    str(d / "mixture"),
+                    *common,
+                ]
+            )
+        if not (d / style / "card.json").exists():
+            _cli(
+                [
+                    "data",
+                    "highway",
+                    "--style",
+                    style,
+                    "--scenes",
+                    str(dc["style_scenes"]),
+                    "--seed",
+                    str(seed + 2),
+                    "--counterfactual",
+                    "normal",
+                    "--out",
+                    str(d / style),
+                    *common,
+                ]
+            )
+        if not (d / "normal" / "card.json").exists():
+            _cli(
+                [
+                    "data",
+                    "highway",
+                    "--style",
+                    "normal",
+                    "--scenes",
+                    str(dc["normal_scenes"]),
+                    "--seed",
+                    str(seed + 3),
+                    "--out",
+                    str(d / "normal"),
+                    *common,
+                ]
+            )
+        (d / "done").write_text("ok")
+
+    _stage("data", d / "done", data, log)
+    pre = out / "pretrain"
+    _stage(
+        "pretrain",
+        pre / "model" / "config.json",
+        lambda: _recipe("pretrain/pretrain.py").main(
+            [
+                f"data={d / 'mixture'}",
+                f"out={pre}",
+                f"train.steps={cfg['pretrain']['steps']}",
+                f"train.num_threads={th}",
+                f"seed={seed}",
+                "progress=false",
+            ]
+        ),
+        log,
+    )
+    dp = out / "dp"
+    _stage(
+        "mine",
+        dp / "card.json",
+        lambda: _cli(
+            [
+                "prefs",
+                "mine",
+                "--style",
+                style,
+                "--data",
+                str(d / style),
+                "--planner",
+                str(pre / "model"),
+                "--out",
+                str(dp),
+                "--reject-below",
+                str(cfg["mine"]["reject_below"]),
+                "--threads",
+                th,
+            ]
+        ),
+        log,
+    )
+    rm = out / "reward_model"
+    _stage(
+        "reward_model",
+        rm / "results.json",
+        lambda: _recipe("reward_model/train.py").main(
+            [
+                f"planner={pre / 'model'}",
+                f"dp={dp}",
+                f"out={rm}",
+                f"reward_model.epochs={cfg['reward_model']['epochs']}",
+                f"threads={th}",
+                f"seed={seed}",
+                "progress=false",
+            ]
+        ),
+        log,
+    )
+    ft, fc = out / "finetune", cfg["finetune"]
+    _stage(
+        "finetune",
+        ft / "summary.json",
+        lambda: _recipe("finetune/finetune.py").main(
+            [
+                f"pretrained={pre / 'model'}",
+                f"data={dp}",
+                f"out={ft}",
+                "objective=grpo",
+                "reward=rm",
+                f"reward_model={rm / 'model'}",
+                f"grpo.iterations={fc['iterations']}",
+                f"grpo.num_scenes={fc['num_scenes']}",
+                f"grpo.group_size={fc['group_size']}",
+                f"grpo.lr={fc['lr']}",
+                f"grpo.alpha={fc['alpha']}",
+                f"refresh.steps={fc['refresh_steps']}",
+                f"threads={th}",
+                f"seed={seed}",
+                "progress=false",
+            ]
+        ),
+        log,
+    )
+
+    # evaluation: pretrained (w/o FT) vs DPGRPO on the style and the normal test splits
+    ec = cfg["evaluate"]
+    models = {"w/o FT": load_planner(pre / "model"), "DPGRPO": load_planner(ft / "model")}
+    results: dict = {"style": style, "stages": log, "splits": {}}
+    for split_name, ds_dir in ((style, d / style), ("normal", d / "normal")):
+        test = SceneDataset(ds_dir).split("test")[: int(ec["max_scenes"])]
+        row: dict = {}
+        plans = {}
+        for name, m in models.items():
+            batches = (test[i : i + 64] for i in range(0, test.batch_size[0], 64))
+            row[name] = evaluate_planner(m, batches, k=int(ec["k"]), seed=seed)
+            plans[name] = _plans(m, test, int(ec["k"]), seed)
+        h = style_oracle_judge(test, plans["DPGRPO"][0], plans["w/o FT"][0])
+        row["DPGRPO"]["boe_oracle"] = boe(h)["boe"]
+        gt_speed = style_statistics(test)["speed"]
+        row["speed_gt_mean"] = float(gt_speed.mean())
+        for name in models:
+            row[name]["speed_mean"] = float(style_statistics(test, plans[name][0])["speed"].mean())
+        results["splits"][split_name] = row
+        save_scene_grid(
+            test[:12],
+            out / "report" / f"samples_{split_name}_dpgrpo.png",
+            samples=plans["DPGRPO"][1][:12],
+            plans=plans["DPGRPO"][0][:12],
+        )
+    results["reward_model"] = {
+        k: v for k, v in json.loads((rm / "results.json").read_text()).items() if k != "calibration"
+    }
+    results["mining"] = SceneDataset(dp).card["counts"]
+    (out / "report").mkdir(exist_ok=True)
+    (out / "report" / "results.json").write_text(json.dumps(results, indent=2))
+    md = report_markdown(results)
+    (out / "report" / "results.md").write_text(md)
+    print(md)
+    return results
+
+
+def report_markdown(res: dict) -> str:
+    lines = [f"# TrajHF pipeline: style `{res['style']}`", ""]
+    for split, row in res["splits"].items():
+        lines += [
+            f"## {split} test split",
+            "",
+            "| model | minADE | meanADE | minFDE | meanFDE | Diversity | EM ADE | EM FDE | mean speed (GT "
+            f"{row['speed_gt_mean']:.2f}) | BOE vs w/o FT (oracle) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for name in ("w/o FT", "DPGRPO"):
+            r = row[name]
+            b = f"{r['boe_oracle']:.3f}" if "boe_oracle" in r else "-"
+            lines.append(
+                f"| {name} | " + " | ".join(f"{r[m]:.3f}" for m in METRICS) + f" | {r['speed_mean']:.2f} | {b} |"
+            )
+        lines.append("")
+    rm = res["reward_model"]
+    lines += [
+        f"Reward model: held-out pairwise accuracy {rm['test_accuracy']:.3f} on {rm['pairs']['test']} test pairs; "
+        f"D_p: {res['mining'].get('kept')} preference scenes.",
+        "",
+        "Stages: " + ", ".join(f"{k} {v}" for k, v in res["stages"].items()),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,63 @@
+"""BOE (better-or-equal rate) and automatic judges (METHOD.md section 8).
+
+Each evaluator says, per scene, model 1 better (+1), tie (0) or model 2 better (-1), blind to
+which model is which; ``BOE_m1 = |h >= 0| / |D|``, averaged over evaluators. Human judgments
+(the labeling tool) and automatic judges go through the same :func:`boe`.
+
+The *style-oracle judge* prefers the plan whose style statistics (mean speed and time headway)
+are closer to those of the scene's target-style ground truth:
+``d = |speed - speed_gt| / speed_scale + |headway - headway_gt| / headway_scale`` (headway
+without a leader counts as ``cap`` seconds); a difference within ``tie`` is a tie.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from trajhf_rl.data.style_stats import style_statistics
+
+
+def boe(judgments: torch.Tensor) -> dict:
+    """judgments [E, N] in {-1, 0, +1} (E evaluators, N scenes) -> BOE per evaluator and mean.
+
+    Example:
+        >>> boe(torch.tensor([[1, 0, -1, 1], [1, 1, 1, -1]]))["boe"]
+        0.75
+    """
+    if judgments.ndim == 1:
+        judgments = judgments.unsqueeze(0)
+    if not ((judgments == -1) | (judgments == 0) | (judgments == 1)).all():
+        raise ValueError("judgments must be -1, 0 or +1")
+    per = (judgments >= 0).float().mean(-1)
+    return {
+        "boe": float(per.mean()),
+        "per_evaluator": per.tolist(),
+        "scenes": int(judgments.shape[-1]),
+        "ties": float((judgments == 0).float().mean()),
+    }
+
+
+def style_oracle_judge(
+    scenes: TensorDict,
+    plan_1: torch.Tensor,
+    plan_2: torch.Tensor,
+    *,
+    speed_scale: float = 2.0,
+    headway_scale: float = 0.5,
+    cap: float = 6.0,
+    tie: float = 0.05,
+) -> torch.Tensor:
+    """+1 where plan_1 [N, L, 3] is closer in style to the ground truth, -1 where plan_2 is, 0 for ties."""
+
+    def dist(plan):
+        st, gt = style_statistics(scenes, plan), style_statistics(scenes)
+        hw = torch.nan_to_num(st["headway"], nan=cap).clamp(max=cap)
+        hw_gt = torch.nan_to_num(gt["headway"], nan=cap).clamp(max=cap)
+        return (st["speed"] - gt["speed"]).abs() / speed_scale + (hw - hw_gt).abs() / headway_scale
+
+    d1, d2 = dist(plan_1), dist(plan_2)
+    out = torch.zeros_like(d1, dtype=torch.long)
+    out[d1 < d2 - tie] = 1
+    out[d2 < d1 - tie] = -1
+    return out

@@ -30,3 +30,6 @@ checkpoint:
   every: 250                      # steps between resume checkpoints
 logger: csv                       # csv | tensorboard
 progress: true
+distributed:                      # used when started by torchrun (WORLD_SIZE > 1)
+  backend: null                   # null: nccl with CUDA, else gloo
+  timeout_s: 60                   # every collective and the rendezvous time out

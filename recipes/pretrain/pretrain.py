@@ -26,6 +26,7 @@ from trajhf_rl.modules.denoiser import DenoiserConfig
 from trajhf_rl.modules.encoders import EncoderConfig
 from trajhf_rl.modules.planner import PlannerConfig, make_planner
 from trajhf_rl.training.config import load_config
+from trajhf_rl.training.distributed import barrier, check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.state import (
     epoch_batches,
     load_state,
@@ -50,12 +51,29 @@ def planner_config(m: dict) -> PlannerConfig:
     )
 
 
+class _EpsLoss(torch.nn.Module):
+    """The training loss as a module's forward, so DistributedDataParallel can hook it."""
+
+    def __init__(self, planner, generator: torch.Generator):
+        super().__init__()
+        self.planner, self.generator = planner, generator
+
+    def forward(self, batch):
+        if self.planner.config.head == "diffusion":
+            return self.planner.eps_loss(batch, generator=self.generator).mean()
+        return self.planner.regression_loss(batch).mean()
+
+
 def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(int(cfg["train"]["num_threads"]))
+    dist_cfg = cfg.get("distributed") or {}
+    info = init_distributed(dist_cfg.get("backend"), float(dist_cfg.get("timeout_s", 60)))
+    check_divisible(int(cfg["train"]["batch_size"]), info)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
-    gen = seed_everything(int(cfg["seed"]))
+    seed_everything(int(cfg["seed"]))  # the same initial weights on every rank
+    gen = torch.Generator().manual_seed(int(cfg["seed"]) * 1000 + info.rank)  # per-rank noise
 
     # data and normaliser (fitted on the training split only)
     ds = SceneDataset(cfg["data"])
@@ -69,8 +87,12 @@ def main(argv: list[str] | None = None) -> dict:
     steps = int(tc["steps"])
     opt = torch.optim.AdamW(planner.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc["lr"], total_steps=steps, pct_start=0.1)
-    logger = make_logger(cfg["logger"], out, "logs")
-    (out / "config.resolved.json").write_text(json.dumps(cfg, indent=2))
+    logger = make_logger(cfg["logger"], out, "logs") if info.is_main else None
+    if info.is_main:
+        (out / "config.resolved.json").write_text(json.dumps(cfg, indent=2))
+    loss_module = _EpsLoss(planner, gen)
+    if info.enabled:
+        loss_module = torch.nn.parallel.DistributedDataParallel(loss_module)
 
     # resume
     step, epoch, batch_in_epoch = 0, 0, 0
@@ -81,9 +103,12 @@ def main(argv: list[str] | None = None) -> dict:
         sched.load_state_dict(state["scheduler"])
         gen.set_state(state["generator"])
         step, epoch, batch_in_epoch = state["step"], state["epoch"], state["batch_in_epoch"]
-        truncate_csv_logs(out / "logs", step)
+        if info.is_main:
+            truncate_csv_logs(out / "logs", step)
 
     def checkpoint() -> None:
+        if not info.is_main:  # written once, by rank 0
+            return
         save_state(
             out / "ckpt" / "last.pt",
             {
@@ -99,18 +124,20 @@ def main(argv: list[str] | None = None) -> dict:
 
     n_train = train.batch_size[0]
     bs = min(int(tc["batch_size"]), n_train)
-    bar = tqdm(total=steps, initial=step, desc=f"pretrain {cfg['model']['head']}", disable=not cfg["progress"])
+    bar = tqdm(
+        total=steps,
+        initial=step,
+        desc=f"pretrain {cfg['model']['head']}",
+        disable=not cfg["progress"] or not info.is_main,
+    )
     t_start, seen = time.perf_counter(), 0
     last_eval: dict = {}
     while step < steps:
         batches = epoch_batches(n_train, bs, int(cfg["seed"]), epoch)
         while batch_in_epoch < len(batches) and step < steps:
             planner.train()
-            batch = train[batches[batch_in_epoch]]
-            if cfg["model"]["head"] == "diffusion":
-                loss = planner.eps_loss(batch, generator=gen).mean()
-            else:
-                loss = planner.regression_loss(batch).mean()
+            batch = train[shard_batch(batches[batch_in_epoch], info)]
+            loss = loss_module(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(planner.parameters(), tc["grad_clip"])
@@ -119,8 +146,16 @@ def main(argv: list[str] | None = None) -> dict:
             step += 1
             batch_in_epoch += 1
             seen += bs
-            metrics = {"train/loss": loss.item(), "train/grad_norm": gnorm.item(), "train/lr": sched.get_last_lr()[0]}
-            if step % int(cfg["eval"]["every"]) == 0 or step == steps:
+            loss_value = loss.detach().clone()
+            if info.enabled:  # log the global-batch loss
+                torch.distributed.all_reduce(loss_value)
+                loss_value /= info.world_size
+            metrics = {
+                "train/loss": loss_value.item(),
+                "train/grad_norm": gnorm.item(),
+                "train/lr": sched.get_last_lr()[0],
+            }
+            if info.is_main and (step % int(cfg["eval"]["every"]) == 0 or step == steps):
                 res = evaluate_planner(
                     planner,
                     (val[i : i + 64] for i in range(0, val.batch_size[0], 64)),
@@ -132,7 +167,8 @@ def main(argv: list[str] | None = None) -> dict:
                 last_eval = {f"eval/{k}": v for k, v in res.items() if k != "scenes"}
                 metrics.update(last_eval)
             metrics["time/samples_per_s"] = seen / (time.perf_counter() - t_start)
-            logger.log_metrics(metrics, step=step)
+            if logger is not None:
+                logger.log_metrics(metrics, step=step)
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.4f}")
             if step % int(cfg["checkpoint"]["every"]) == 0:
@@ -141,7 +177,13 @@ def main(argv: list[str] | None = None) -> dict:
             epoch, batch_in_epoch = epoch + 1, 0
     bar.close()
     checkpoint()
-    planner.save_pretrained(out / "model", extra={"trained_on": str(cfg["data"]), "steps": steps})
+    barrier(info)
+    if not info.is_main:
+        cleanup(info)
+        return {"steps": steps, "rank": info.rank}
+    planner.save_pretrained(
+        out / "model", extra={"trained_on": str(cfg["data"]), "steps": steps, "world_size": info.world_size}
+    )
     summary = {
         "steps": steps,
         "parameters": planner.num_parameters(),
@@ -149,6 +191,7 @@ def main(argv: list[str] | None = None) -> dict:
         "train_samples_per_s": seen / max(time.perf_counter() - t_start, 1e-9),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    cleanup(info)
     return summary
 
 

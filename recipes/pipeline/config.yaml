@@ -21,9 +21,9 @@ finetune:
   iterations: 80
   num_scenes: 16
   group_size: 8
-  lr: 3.0e-4
-  alpha: 0.1
-  refresh_steps: 50
+  lr: 1.0e-4                        # with lr 3e-4 and alpha 0.1 the policy hacks the reward model (docs/pipeline.md)
+  alpha: 1.0                        # BC weight; the paper's 0.1 was measured against its much larger reward model data
+  refresh_steps: 0                  # 50 eps-MSE steps on D_p alone doubled meanADE in the measured run
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split

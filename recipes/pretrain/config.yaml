@@ -15,6 +15,7 @@ model:
   use_bev: true
   use_agents: true
   use_lanes: true
+  compile: false                  # torch.compile the denoiser (no speed-up measured on this CPU for small models)
 train:
   steps: 3000
   batch_size: 64
@@ -22,6 +23,8 @@ train:
   weight_decay: 1.0e-4
   grad_clip: 1.0
   num_threads: 2                  # torch threads
+  device: cpu                     # cpu | cuda | cuda:N | auto
+  amp: none                       # none | bf16 (autocast of the network forward; losses stay float32)
 eval:
   every: 500                      # steps between validations
   k: 8                            # samples per scene for minADE@K

@@ -51,6 +51,24 @@ def planner_config(m: dict) -> PlannerConfig:
     )
 
 
+def resolve_device(name: str, info) -> torch.device:
+    """``auto`` picks CUDA when present (one GPU per rank under torchrun), else the CPU."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"train.device={name} but CUDA is not available here")
+        return torch.device("cuda", info.local_rank) if name == "cuda" else torch.device(name)
+    return torch.device(name)
+
+
+def autocast(device: torch.device, amp: str):
+    """bf16 autocast for the network forward (``train.amp=bf16``); losses are taken in float32."""
+    if amp not in ("none", "bf16"):
+        raise ValueError(f"train.amp must be 'none' or 'bf16', got {amp!r}")
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp == "bf16")
+
+
 class _EpsLoss(torch.nn.Module):
     """The training loss as a module's forward, so DistributedDataParallel can hook it."""
 
@@ -73,7 +91,8 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     seed_everything(int(cfg["seed"]))  # the same initial weights on every rank
-    gen = torch.Generator().manual_seed(int(cfg["seed"]) * 1000 + info.rank)  # per-rank noise
+    device = resolve_device(cfg["train"].get("device", "cpu"), info)
+    gen = torch.Generator(device=device).manual_seed(int(cfg["seed"]) * 1000 + info.rank)  # per-rank noise
 
     # data and normaliser (fitted on the training split only)
     ds = SceneDataset(cfg["data"])
@@ -82,7 +101,9 @@ def main(argv: list[str] | None = None) -> dict:
     normalizer = ActionNormalizer.fit(trajectory_to_actions(train.get(SCENE.future).clone()))
 
     # model, optimiser, schedule
-    planner = make_planner(planner_config(cfg["model"]), ds.schema, normalizer)
+    planner = make_planner(planner_config(cfg["model"]), ds.schema, normalizer).to(device)
+    if cfg["model"].get("compile", False):
+        planner.net = torch.compile(planner.net)
     tc = cfg["train"]
     steps = int(tc["steps"])
     opt = torch.optim.AdamW(planner.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
@@ -136,8 +157,10 @@ def main(argv: list[str] | None = None) -> dict:
         batches = epoch_batches(n_train, bs, int(cfg["seed"]), epoch)
         while batch_in_epoch < len(batches) and step < steps:
             planner.train()
-            batch = train[shard_batch(batches[batch_in_epoch], info)]
-            loss = loss_module(batch)
+            batch = train[shard_batch(batches[batch_in_epoch], info)].to(device)
+            with autocast(device, cfg["train"].get("amp", "none")):
+                loss = loss_module(batch)
+            loss = loss.float()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(planner.parameters(), tc["grad_clip"])

@@ -42,7 +42,8 @@ def evaluate_planner(
     max_scenes: int | None = None,
 ) -> dict:
     """Average metrics of a planner (diffusion or regression) over scene batches."""
-    g = torch.Generator().manual_seed(seed)
+    device = next(planner.parameters()).device
+    g = torch.Generator(device=device).manual_seed(seed)
     rows: list[TensorDict] = []
     n = 0
     planner.eval()
@@ -52,6 +53,7 @@ def evaluate_planner(
         if max_scenes is not None:
             batch = batch[: max_scenes - n]
         n += batch.batch_size[0]
+        batch = batch.to(device)
         gt = batch.get(SCENE.future)
         kind = getattr(planner.config, "head", "diffusion")
         if kind == "diffusion":
@@ -66,7 +68,7 @@ def evaluate_planner(
             out = planner.plan(batch)
             sel = displacement_metrics(out.get("plan").unsqueeze(1), gt)
             m = TensorDict({"ade": sel.get("mean_ade"), "fde": sel.get("mean_fde")}, batch_size=sel.batch_size)
-        rows.append(m)
+        rows.append(m.cpu())
     return {"scenes": n, **_mean(rows)}
 
 

@@ -154,8 +154,8 @@ class DiffusionPlanner(_PlannerBase):
         self, x_t: torch.Tensor, t: torch.Tensor, cond: TensorDict, std_floor: float | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std of pi(x_{t-1} | x_t, o), each [B, K, L, 2]."""
-        eps = self.predict_eps(x_t, t, cond)
-        mean = self.schedule.reverse_mean(x_t, t, eps, clip_x0=self.config.clip_x0)
+        eps = self.predict_eps(x_t, t, cond).float()  # log-prob arithmetic stays float32 under autocast
+        mean = self.schedule.reverse_mean(x_t.float(), t, eps, clip_x0=self.config.clip_x0)
         std = self.schedule.step_std(t, floor=std_floor, like=mean)
         return mean, std
 
@@ -182,7 +182,7 @@ class DiffusionPlanner(_PlannerBase):
         eps = torch.randn(x0.shape, generator=generator, device=x0.device)
         x_t = self.schedule.q_sample(x0, t, eps)
         cond = self.encode(scenes) if cond is None else cond
-        return (self.predict_eps(x_t, t, cond) - eps).pow(2).mean((-1, -2, -3))
+        return (self.predict_eps(x_t, t, cond).float() - eps).pow(2).mean((-1, -2, -3))
 
     @torch.no_grad()
     def sample(
@@ -274,7 +274,7 @@ class RegressionPlanner(_PlannerBase):
 
     def regression_loss(self, scenes: TensorDict) -> torch.Tensor:
         """Per-scene MSE [B] between predicted and ground-truth normalised actions."""
-        return (self.predict_actions(scenes) - self.target_actions(scenes)).pow(2).mean((-1, -2))
+        return (self.predict_actions(scenes).float() - self.target_actions(scenes)).pow(2).mean((-1, -2))
 
     @torch.no_grad()
     def sample(self, scenes: TensorDict, k: int = 1, *, check: bool = True, **_) -> TensorDict:

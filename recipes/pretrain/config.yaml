@@ -12,6 +12,7 @@ model:
   schedule: cosine                # cosine | linear
   variance: posterior             # posterior | beta
   clip_x0: 5.0                    # clamp of the predicted x0, normalised units
+  bev_channels: [16, 32, 64]      # BEV CNN: one stride-2 stage per entry
   use_bev: true
   use_agents: true
   use_lanes: true

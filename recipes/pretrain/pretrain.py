@@ -42,7 +42,14 @@ DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 def planner_config(m: dict) -> PlannerConfig:
     return PlannerConfig(
         head=m["head"],
-        encoder=EncoderConfig(dim=m["dim"], use_bev=m["use_bev"], use_agents=m["use_agents"], use_lanes=m["use_lanes"]),
+        encoder=EncoderConfig(
+            dim=m["dim"],
+            use_bev=m["use_bev"],
+            use_agents=m["use_agents"],
+            use_lanes=m["use_lanes"],
+            bev_channels=tuple(m.get("bev_channels", (16, 32, 64))),
+            mlp_hidden=max(64, int(m["dim"])),
+        ),
         denoiser=DenoiserConfig(dim=m["dim"], depth=m["depth"], heads=m["heads"]),
         T=m["T"],
         schedule=m["schedule"],

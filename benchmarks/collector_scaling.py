@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors.distributed import DistributedCollector
 
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.envs.denoising import denoising_env_factory, make_policy
@@ -69,6 +70,19 @@ def main() -> None:
         )
         col.set_seed(0)
         res[f"{workers}_workers"] = rate(col, fpb, args.batches)
+    policy = make_policy(planner, SceneCache(store=store))
+    col = DistributedCollector(
+        [make_env] * 2,
+        policy,
+        frames_per_batch=2 * per_env,
+        total_frames=2 * per_env * (args.batches + 1),
+        launcher="mp",
+        backend="gloo",
+        sync=True,
+        tcp_port=10157,
+        collector_kwargs={"auto_register_policy_transforms": False},
+    )
+    res["distributed_2_workers"] = rate(col, 2 * per_env, args.batches)
     for k, v in res.items():
         print(f"{k}: {v:.0f} transitions/s ({v / planner.T:.0f} denoising chains/s)")
     if args.json:

@@ -30,6 +30,7 @@ from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 from trajhf_rl.training.config import load_config
+from trajhf_rl.training.distributed import average_gradients, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.state import (
     epoch_batches,
     load_state,
@@ -40,6 +41,13 @@ from trajhf_rl.training.state import (
 )
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
+
+
+class _NullLogger:
+    """What ranks other than 0 log to: nothing."""
+
+    def log_metrics(self, *args, **kwargs) -> None:
+        pass
 
 
 def make_reward(cfg: dict):
@@ -69,6 +77,7 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg["objective"] != "grpo":
         raise ValueError(f"this recipe runs objective=grpo, got {cfg['objective']!r}")
     torch.set_num_threads(int(cfg["threads"]))
+    info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 600)))
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     seed = int(cfg["seed"])
@@ -97,7 +106,7 @@ def main(argv: list[str] | None = None) -> dict:
         group_size=int(gc["group_size"]),
         shared_noise=bool(gc["shared_noise"]),
         cache=cache,
-        seed=seed,
+        seed=seed + 1000 * info.rank,  # every rank collects its own scenes and noise
     )
     policy = make_policy(
         planner, cache, std_floor=float(gc["std_floor"]), train_encoder=bool(gc["train_encoder"]), spec=env.action_spec
@@ -108,11 +117,11 @@ def main(argv: list[str] | None = None) -> dict:
         alpha=float(gc["alpha"]),
         clip_epsilon=gc["clip_epsilon"],
         bc_chains=int(gc["bc_chains"]),
-        generator=torch.Generator().manual_seed(seed + 7),
+        generator=torch.Generator().manual_seed(seed + 7 + info.rank),
     )
     params = [p for p in planner.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=float(gc["lr"]))
-    logger = make_logger(cfg["logger"], out, "logs")
+    logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
     (out / "config.resolved.json").write_text(json.dumps(cfg, indent=2))
 
     # resume
@@ -126,13 +135,16 @@ def main(argv: list[str] | None = None) -> dict:
         env.source.generator.set_state(state["source_rng"])
         loss_fn.generator.set_state(state["loss_rng"])
         it, stage, refresh_step, before = state["iteration"], state["stage"], state["refresh_step"], state["before"]
-        truncate_csv_logs(out / "logs", it + refresh_step)
-    else:
+        if info.is_main:
+            truncate_csv_logs(out / "logs", it + refresh_step)
+    elif info.is_main:  # evaluations run on rank 0 (the others wait at their first gradient all-reduce)
         before = evaluate(planner, val, reward, cfg)
         logger.log_metrics(before, step=0)
         before.update(evaluate(planner, test, reward, cfg, "test", cfg["eval"]["test_max_scenes"]))
 
     def checkpoint() -> None:
+        if not info.is_main:
+            return
         save_state(
             out / "ckpt" / "last.pt",
             {
@@ -158,7 +170,7 @@ def main(argv: list[str] | None = None) -> dict:
             total_frames=frames * (iterations - it),
             auto_register_policy_transforms=False,
         )
-        bar = tqdm(total=iterations, initial=it, desc="dpgrpo", disable=not cfg["progress"])
+        bar = tqdm(total=iterations, initial=it, desc="dpgrpo", disable=not cfg["progress"] or not info.is_main)
         t_collect = time.perf_counter()
         for batch in collector:
             m: dict = {"time/collect": time.perf_counter() - t_collect}
@@ -173,12 +185,13 @@ def main(argv: list[str] | None = None) -> dict:
                 t0 = time.perf_counter()
                 opt.zero_grad(set_to_none=True)
                 total.backward()
+                average_gradients(params, info)
                 torch.nn.utils.clip_grad_norm_(params, float(gc["grad_clip"]))
                 opt.step()
                 m["time/backward"] = time.perf_counter() - t0
             it += 1
             m.update({f"train/{k}": v.item() for k, v in losses.items()})
-            if it % int(cfg["eval"]["every"]) == 0 or it == iterations:
+            if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == iterations):
                 m.update(evaluate(planner, val, reward, cfg))
             logger.log_metrics(m, step=it)
             bar.update(1)
@@ -199,17 +212,22 @@ def main(argv: list[str] | None = None) -> dict:
         ropt = torch.optim.Adam(params, lr=float(rc["lr"]))
         g = torch.Generator().manual_seed(seed + 11 + refresh_step)
         bs = min(int(rc["batch_size"]), train.batch_size[0])
+        bs -= bs % info.world_size
         order = [b for e in range(n_refresh) for b in epoch_batches(train.batch_size[0], bs, seed, e)]
         for step in range(refresh_step, n_refresh):
             planner.train()
-            loss = planner.eps_loss(train[order[step]], generator=g).mean()
+            loss = planner.eps_loss(train[shard_batch(order[step], info)], generator=g).mean()
             ropt.zero_grad(set_to_none=True)
             loss.backward()
+            average_gradients(params, info)
             ropt.step()
             logger.log_metrics({"refresh/loss": loss.item()}, step=iterations + step + 1)
         refresh_step = n_refresh
     stage = "done"
     checkpoint()
+    if not info.is_main:
+        cleanup(info)
+        return {"rank": info.rank, "iterations": iterations}
     after = evaluate(planner, val, reward, cfg)
     after.update(evaluate(planner, test, reward, cfg, "test", cfg["eval"]["test_max_scenes"]))
     logger.log_metrics({k.replace("eval/", "final/"): v for k, v in after.items()}, step=iterations + n_refresh)
@@ -224,6 +242,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     summary = {"before": before, "after": after, "iterations": iterations, "refresh_steps": n_refresh}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    cleanup(info)
     return summary
 
 

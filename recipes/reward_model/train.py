@@ -35,6 +35,7 @@ from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
 from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss
 from trajhf_rl.preferences.pairs import build_pairs, planner_samples, train_autoencoder
 from trajhf_rl.training.config import load_config
+from trajhf_rl.training.distributed import average_gradients, check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.state import epoch_batches, make_logger, seed_everything
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
@@ -43,6 +44,8 @@ DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(int(cfg["threads"]))
+    info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 300)))
+    check_divisible(int(cfg["reward_model"]["batch_size"]), info)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     seed = int(cfg["seed"])
@@ -94,28 +97,31 @@ def main(argv: list[str] | None = None) -> dict:
         lr=float(rc["lr"]),
         weight_decay=float(rc.get("weight_decay", 0.0)),
     )
-    logger = make_logger(cfg["logger"], out, "logs")
+    logger = make_logger(cfg["logger"], out, "logs") if info.is_main else None
     train = pairs["train"]
     n_train = train.batch_size[0]
     bs = min(int(rc["batch_size"]), n_train)
     best, best_state, bad, step = (-1.0, float("inf")), None, 0, 0
     for epoch in tqdm(range(int(rc["epochs"])), desc="reward model", disable=not cfg["progress"]):
         model.train()
-        for idx in epoch_batches(n_train, bs, seed, epoch, drop_last=False):
-            out_td = loss_fn(train[idx])
+        for idx in epoch_batches(n_train, bs, seed, epoch, drop_last=info.enabled):
+            out_td = loss_fn(train[shard_batch(idx, info)])  # every rank builds the same pairs; each takes a shard
             loss = out_td["loss_bt"] + out_td["loss_margin"]
             opt.zero_grad()
             loss.backward()
+            average_gradients(model.parameters(), info)
             opt.step()
             step += 1
-            logger.log_metrics(
-                {"train/loss": loss.item(), "train/reward_accuracy": out_td["reward_accuracy"].item()}, step=step
-            )
+            if logger is not None:
+                logger.log_metrics(
+                    {"train/loss": loss.item(), "train/reward_accuracy": out_td["reward_accuracy"].item()}, step=step
+                )
         with torch.no_grad():
             model.eval()
             val = loss_fn(pairs["val"])
         score = (val["reward_accuracy"].item(), -(val["loss_bt"] + val["loss_margin"]).item())
-        logger.log_metrics({"eval/reward_accuracy": score[0], "eval/loss": -score[1]}, step=step)
+        if logger is not None:
+            logger.log_metrics({"eval/reward_accuracy": score[0], "eval/loss": -score[1]}, step=step)
         if score > best:
             best, bad = score, 0
             best_state = {k: v.clone() for k, v in model.state_dict().items()}
@@ -155,6 +161,10 @@ def main(argv: list[str] | None = None) -> dict:
                 fn(te.get(gen_key), v_te),
             )
     res["seconds"] = time.perf_counter() - t0
+    res["world_size"] = info.world_size
+    if not info.is_main:  # the model, pairs and results are written once, by rank 0
+        cleanup(info)
+        return res
     model.save_pretrained(
         out / "model",
         extra={
@@ -169,6 +179,7 @@ def main(argv: list[str] | None = None) -> dict:
         if not (out / "pairs" / s).exists():
             p.memmap_(out / "pairs" / s)
     (out / "results.json").write_text(json.dumps(res, indent=2))
+    cleanup(info)
     return res
 
 

@@ -127,3 +127,31 @@ def test_multiprocess_collector_and_loss_in_main(scenes, tmp_path):
         out = loss(batch)
         assert torch.isfinite(out["loss_rl"]) and out["loss_bc"].requires_grad
     col.shutdown()
+
+
+def test_torch_distributed_collector(scenes, tmp_path):
+    """TorchRL's DistributedCollector (torch.distributed, gloo, local processes) runs the DenoisingEnv."""
+    from torchrl.collectors.distributed import DistributedCollector
+
+    from trajhf_rl.data.dataset import SceneDataset, write_dataset
+    from trajhf_rl.envs.denoising import denoising_env_factory
+
+    planner = tiny_planner(scenes)
+    planner.save_pretrained(tmp_path / "model")
+    write_dataset(tmp_path / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
+    make_env = denoising_env_factory(tmp_path / "model", tmp_path / "ds", num_scenes=2, group_size=4)
+    policy = make_policy(planner, SceneCache(store=SceneDataset(tmp_path / "ds").split("train")))
+    col = DistributedCollector(
+        [make_env, make_env],
+        policy,
+        frames_per_batch=2 * 80,
+        total_frames=2 * 80 * 2,
+        launcher="mp",
+        backend="gloo",
+        sync=True,
+        tcp_port=10141,
+        collector_kwargs={"auto_register_policy_transforms": False},
+    )
+    shapes = [tuple(b.batch_size) for b in col]
+    col.shutdown()
+    assert shapes == [(2, 8, 10), (2, 8, 10)]

@@ -130,3 +130,81 @@ def test_shards():
         shard_batch(torch.arange(7), info)
     with pytest.raises(DistributedConfigError, match="train.batch_size 9"):
         check_divisible(9, info)
+
+
+def test_two_process_reward_model_and_finetuning(dataset, tmp_path):
+    """The reward-model and finetune recipes run under torchrun too; rank 0 writes the one output."""
+    import torch
+
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
+    from trajhf_rl.modules.denoiser import DenoiserConfig
+    from trajhf_rl.modules.encoders import EncoderConfig
+    from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
+    from trajhf_rl.modules.reward_model import load_reward_model
+
+    scenes = SceneDataset(dataset).split("train")[:]
+    torch.manual_seed(0)
+    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
+    DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
+        tmp_path / "pre"
+    )
+    rm_recipe = REPO / "recipes" / "reward_model" / "train.py"
+    r = subprocess.run(
+        [
+            TORCHRUN,
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29535",
+            str(rm_recipe),
+            f"planner={tmp_path / 'pre'}",
+            f"dp={dataset}",
+            f"out={tmp_path / 'rm'}",
+            "reward_model.dim=16",
+            "reward_model.heads=2",
+            "reward_model.epochs=2",
+            "reward_model.batch_size=8",
+            "autoencoder.epochs=2",
+            "threads=1",
+            "progress=false",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert load_reward_model(tmp_path / "rm" / "model") is not None
+    ft_recipe = REPO / "recipes" / "finetune" / "finetune.py"
+    r = subprocess.run(
+        [
+            TORCHRUN,
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29536",
+            str(ft_recipe),
+            f"pretrained={tmp_path / 'pre'}",
+            f"data={dataset}",
+            f"out={tmp_path / 'ft'}",
+            "reward=rm",
+            f"reward_model={tmp_path / 'rm' / 'model'}",
+            "grpo.iterations=2",
+            "grpo.num_scenes=2",
+            "grpo.group_size=4",
+            "refresh.steps=2",
+            "refresh.batch_size=4",
+            "eval.every=2",
+            "eval.k=2",
+            "eval.max_scenes=4",
+            "eval.test_max_scenes=4",
+            "threads=1",
+            "progress=false",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(p.name for p in (tmp_path / "ft" / "ckpt").iterdir()) == ["last.pt"]
+    assert load_planner(tmp_path / "ft" / "model").num_parameters() > 0

@@ -1,0 +1,92 @@
+"""PPO on the denoising MDP (after Wang et al. 2024, METHOD.md section 7): TorchRL's ``ClipPPOLoss``
+with a learned critic V(scene, x_t, t), GAE over the T steps, and a KL penalty toward the frozen
+reference policy (closed form for the equal-std Gaussians of the reverse step).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictParams
+from torch import nn
+from torchrl.objectives import ClipPPOLoss, LossModule
+from torchrl.objectives.value import GAE
+
+from trajhf_rl.envs.denoising import PlannerStep
+from trajhf_rl.modules.denoiser import timestep_embedding
+
+
+class DenoisingCritic(nn.Module):
+    """V(scene, x_t, t): the planner's (frozen, cached) scene conditions, the flattened noisy
+    actions and a step embedding through an MLP. (x_t [..., L, 2], t [..., 1], scene_uid [...]) -> [..., 1]."""
+
+    def __init__(self, step: PlannerStep, hidden: int = 128):
+        super().__init__()
+        self.step = step
+        d = step.planner.config.denoiser.dim
+        n = step.planner.config.denoiser.horizon * 2
+        self.net = nn.Sequential(
+            nn.Linear(d + n + d, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, 1)
+        )
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, scene_uid: torch.Tensor) -> torch.Tensor:
+        lead = x_t.shape[:-2]
+        uid = scene_uid.reshape(-1)
+        uniq, inv = torch.unique(uid, return_inverse=True)
+        with torch.no_grad():
+            ego = self.step.conditions(uniq).get("ego")[inv].detach()
+        temb = timestep_embedding(t.reshape(-1).float(), ego.shape[-1])
+        v = self.net(torch.cat([ego, x_t.reshape(-1, x_t.shape[-2] * x_t.shape[-1]), temb], -1))
+        return v.reshape(*lead, 1)
+
+
+def make_critic(policy, hidden: int = 128) -> TensorDictModule:
+    """The critic as a TensorDictModule writing ``state_value``."""
+    step = policy.module[0].module
+    return TensorDictModule(DenoisingCritic(step, hidden), in_keys=["x_t", "t", "scene_uid"], out_keys=["state_value"])
+
+
+class PPOWithReferenceKL(LossModule):
+    """ClipPPOLoss + ``loss_kl_ref = kl_coef * KL(pi_theta || pi_ref)``; GAE over the denoising steps.
+
+    Call :meth:`compute_advantage` on a collected batch [N, T] first (writes ``advantage`` and
+    ``value_target``), then the loss.
+    """
+
+    def __init__(
+        self,
+        policy,
+        critic,
+        *,
+        clip_epsilon: float = 0.2,
+        kl_coef: float = 0.1,
+        gamma: float = 0.99,
+        lmbda: float = 0.95,
+    ):
+        super().__init__()
+        self.ppo = ClipPPOLoss(policy, critic, clip_epsilon=clip_epsilon, entropy_bonus=False, normalize_advantage=True)
+        self.gae = GAE(gamma=gamma, lmbda=lmbda, value_network=critic, average_gae=False, deactivate_vmap=True)
+        self.policy, self.kl_coef = policy, kl_coef
+        self.planner = policy.module[0].module.planner
+        self.ref_params = TensorDictParams(TensorDict.from_module(self.planner).detach().clone(), no_convert=True)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @torch.no_grad()
+    def compute_advantage(self, batch: TensorDictBase) -> TensorDictBase:
+        return self.gae(batch)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = tensordict.reshape(-1)
+        out = self.ppo(td.clone(False))
+        obs = td.select("x_t", "t", "scene_uid")
+        with torch.no_grad(), self.ref_params.to_module(self.planner):
+            ref_loc = self.policy.get_dist(obs.clone()).mean
+        dist = self.policy.get_dist(obs.clone())
+        scale = dist.base_dist.scale.detach()
+        kl = ((dist.mean - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2)).mean()
+        result = TensorDict({k: v for k, v in out.items()}, batch_size=[])
+        result.set("loss_kl_ref", self.kl_coef * kl)
+        result.set("kl_ref", kl.detach())
+        return result

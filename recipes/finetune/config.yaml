@@ -4,7 +4,7 @@ pretrained: runs/pretrain/model     # planner checkpoint folder (model.safetenso
 data: data/highway-aggressive       # style dataset: train split = RL scenes and D_p for the refresh; val split = validation
 out: runs/finetune
 seed: 0
-objective: grpo                     # grpo (this recipe); ppo | dpo | sl come with the objectives issue
+objective: grpo                     # grpo | ppo | dpo | sl: the only change between the objectives
 reward: ade                         # ade: -ADE to the style ground truth | style_rule: rule-based style reward | rm: a reward model
 reward_model: null                  # for reward=rm: reward-model checkpoint folder (recipes/reward_model)
 style: aggressive                   # for reward=style_rule: aggressive | defensive
@@ -17,11 +17,22 @@ grpo:
   alpha: 0.1                        # BC weight
   clip_epsilon: null                # ratio clip (needed for epochs > 1)
   epochs: 1
-  lr: 1.0e-4
+  lr: 1.0e-4                        # the learning rate of every objective
   std_floor: 0.1                    # std floor of the policy (normalised units)
   bc_chains: 1
   train_encoder: false              # finetune the denoiser only (encoders frozen)
   grad_clip: 1.0
+ppo:                                # objective=ppo: ClipPPOLoss + critic + GAE + KL to the reference (uses grpo.* for the collector, lr, gamma)
+  clip_epsilon: 0.2
+  kl_coef: 0.1
+  lmbda: 0.95
+offline:                            # objective=sl (eps-MSE on D_p) and objective=dpo (Diffusion-DPO on pairs)
+  steps: 200
+  batch_size: 32
+dpo:
+  beta: 50.0                        # retuned for 16-dimensional trajectories (images use 2500-5000)
+  pairs: null                       # a pairs folder (e.g. a reward-model run's pairs/train); null: x_c vs q planner samples
+  q: 3
 refresh:
   steps: 50                         # supervised eps-MSE refresh on D_p after RL (0: skip)
   batch_size: 64

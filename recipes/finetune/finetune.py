@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
@@ -28,7 +29,11 @@ from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.evaluation.rewards_eval import mean_reward
 from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
+from trajhf_rl.objectives.ddpm import DDPMLoss
+from trajhf_rl.objectives.dpo import DiffusionDPOLoss
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
+from trajhf_rl.objectives.ppo import PPOWithReferenceKL, make_critic
+from trajhf_rl.preferences.pairs import build_pairs, planner_samples
 from trajhf_rl.training.config import load_config
 from trajhf_rl.training.distributed import average_gradients, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.state import (
@@ -41,6 +46,43 @@ from trajhf_rl.training.state import (
 )
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
+
+
+OBJECTIVES = ("grpo", "ppo", "dpo", "sl")
+
+
+def offline_stage(cfg, objective, planner, train, params, opt, info, logger, it, steps, seed, checkpoint, evaluate_fn):
+    """SL (eps-MSE on the style scenes D_p) or Diffusion-DPO (on preference pairs) for ``steps`` steps."""
+    oc = cfg["offline"]
+    g = torch.Generator().manual_seed(seed + 13)
+    if objective == "sl":
+        loss_fn, data = DDPMLoss(planner, generator=g), train
+    else:
+        if cfg["dpo"].get("pairs"):
+            data = TensorDict.load_memmap(cfg["dpo"]["pairs"])
+        else:  # pairs from D_p: the style trajectory beats a pretrained-planner sample
+            data = build_pairs(train, planner_samples(planner, train, int(cfg["dpo"]["q"]), seed=seed), None)
+        loss_fn = DiffusionDPOLoss(planner, beta=float(cfg["dpo"]["beta"]), generator=g)
+    n = data.batch_size[0]
+    bs = min(int(oc["batch_size"]), n)
+    bs -= bs % info.world_size
+    order = [b for e in range(steps) for b in epoch_batches(n, bs, seed, e)]
+    for step in tqdm(range(it, steps), desc=objective, disable=not cfg["progress"] or not info.is_main):
+        planner.train()
+        out = loss_fn(data[shard_batch(order[step], info)])
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        average_gradients(params, info)
+        opt.step()
+        it = step + 1
+        m = {f"train/{k}": v.item() for k, v in out.items()}
+        if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == steps):
+            m.update(evaluate_fn())
+        logger.log_metrics(m, step=it)
+        if it % int(cfg["checkpoint"]["every"]) == 0:
+            checkpoint()
+    return it
 
 
 class _NullLogger:
@@ -74,8 +116,9 @@ def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
-    if cfg["objective"] != "grpo":
-        raise ValueError(f"this recipe runs objective=grpo, got {cfg['objective']!r}")
+    objective = cfg["objective"]
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     torch.set_num_threads(int(cfg["threads"]))
     info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 600)))
     out = Path(cfg["out"])
@@ -120,6 +163,18 @@ def main(argv: list[str] | None = None) -> dict:
         generator=torch.Generator().manual_seed(seed + 7 + info.rank),
     )
     params = [p for p in planner.parameters() if p.requires_grad]
+    if objective == "ppo":
+        pc = cfg["ppo"]
+        critic = make_critic(policy)
+        ppo_loss = PPOWithReferenceKL(
+            policy,
+            critic,
+            clip_epsilon=float(pc["clip_epsilon"]),
+            kl_coef=float(pc["kl_coef"]),
+            gamma=float(gc["gamma"]),
+            lmbda=float(pc["lmbda"]),
+        )
+        params = params + list(critic.parameters())
     opt = torch.optim.Adam(params, lr=float(gc["lr"]))
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
     (out / "config.resolved.json").write_text(json.dumps(cfg, indent=2))
@@ -134,6 +189,8 @@ def main(argv: list[str] | None = None) -> dict:
         env.rng.set_state(state["env_rng"])
         env.source.generator.set_state(state["source_rng"])
         loss_fn.generator.set_state(state["loss_rng"])
+        if objective == "ppo" and state.get("critic") is not None:
+            critic.load_state_dict(state["critic"])
         it, stage, refresh_step, before = state["iteration"], state["stage"], state["refresh_step"], state["before"]
         if info.is_main:
             truncate_csv_logs(out / "logs", it + refresh_step)
@@ -153,6 +210,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "env_rng": env.rng.get_state(),
                 "source_rng": env.source.generator.get_state(),
                 "loss_rng": loss_fn.generator.get_state(),
+                "critic": critic.state_dict() if objective == "ppo" else None,
                 "iteration": it,
                 "stage": stage,
                 "refresh_step": refresh_step,
@@ -160,9 +218,25 @@ def main(argv: list[str] | None = None) -> dict:
             },
         )
 
-    iterations = int(gc["iterations"])
+    iterations = int(gc["iterations"]) if objective in ("grpo", "ppo") else int(cfg["offline"]["steps"])
     frames = env.batch_size[0] * env.T
-    if stage == "rl" and it < iterations:
+    if stage == "rl" and it < iterations and objective in ("dpo", "sl"):
+        it = offline_stage(
+            cfg,
+            objective,
+            planner,
+            train,
+            params,
+            opt,
+            info,
+            logger,
+            it,
+            iterations,
+            seed,
+            lambda: (checkpoint(), None)[1],
+            lambda: evaluate(planner, val, reward, cfg),
+        )
+    if stage == "rl" and it < iterations and objective in ("grpo", "ppo"):
         collector = Collector(
             env,
             policy,
@@ -170,17 +244,20 @@ def main(argv: list[str] | None = None) -> dict:
             total_frames=frames * (iterations - it),
             auto_register_policy_transforms=False,
         )
-        bar = tqdm(total=iterations, initial=it, desc="dpgrpo", disable=not cfg["progress"] or not info.is_main)
+        bar = tqdm(total=iterations, initial=it, desc=objective, disable=not cfg["progress"] or not info.is_main)
         t_collect = time.perf_counter()
         for batch in collector:
             m: dict = {"time/collect": time.perf_counter() - t_collect}
             t0 = time.perf_counter()
-            advantage(batch)
+            if objective == "grpo":
+                advantage(batch)
+            else:
+                ppo_loss.compute_advantage(batch)
             m["time/advantage"] = time.perf_counter() - t0
             for _ in range(int(gc["epochs"])):
                 t0 = time.perf_counter()
-                losses = loss_fn(batch)
-                total = losses["loss_rl"] + losses["loss_bc"]
+                losses = loss_fn(batch) if objective == "grpo" else ppo_loss(batch)
+                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
                 m["time/loss"] = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 opt.zero_grad(set_to_none=True)
@@ -191,6 +268,7 @@ def main(argv: list[str] | None = None) -> dict:
                 m["time/backward"] = time.perf_counter() - t0
             it += 1
             m.update({f"train/{k}": v.item() for k, v in losses.items()})
+            m["train/reward_mean"] = batch.get(("next", "reward"))[..., -1, 0].mean().item()
             if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == iterations):
                 m.update(evaluate(planner, val, reward, cfg))
             logger.log_metrics(m, step=it)
@@ -207,7 +285,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     # supervised refresh: eps-MSE on the preference scenes (the style train split)
     rc = cfg["refresh"]
-    n_refresh = int(rc["steps"])
+    n_refresh = int(rc["steps"]) if objective in ("grpo", "ppo") else 0  # the refresh follows RL only
     if stage == "refresh" and refresh_step < n_refresh:
         ropt = torch.optim.Adam(params, lr=float(rc["lr"]))
         g = torch.Generator().manual_seed(seed + 11 + refresh_step)
@@ -235,12 +313,18 @@ def main(argv: list[str] | None = None) -> dict:
         out / "model",
         extra={
             "finetuned_from": str(cfg["pretrained"]),
-            "objective": "grpo",
+            "objective": objective,
             "reward": cfg["reward"],
             "data": str(cfg["data"]),
         },
     )
-    summary = {"before": before, "after": after, "iterations": iterations, "refresh_steps": n_refresh}
+    summary = {
+        "objective": objective,
+        "before": before,
+        "after": after,
+        "iterations": iterations,
+        "refresh_steps": n_refresh,
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     cleanup(info)
     return summary

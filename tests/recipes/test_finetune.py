@@ -94,8 +94,8 @@ def test_killed_finetune_resumes_and_finishes(setup, tmp_path, run_and_kill):
 
 
 def test_bad_objective_and_reward(setup, tmp_path):
-    with pytest.raises(ValueError, match="objective=grpo"):
-        _recipe().main([*args(setup, tmp_path / "x"), "objective=ppo"])
+    with pytest.raises(ValueError, match="objective must be one of"):
+        _recipe().main([*args(setup, tmp_path / "x"), "objective=a2c"])
     with pytest.raises(ValueError, match="unknown reward"):
         _recipe().main([*args(setup, tmp_path / "y"), "reward=speed"])
 
@@ -108,3 +108,16 @@ def test_refresh_runs_without_rl_iterations(setup, tmp_path):
     after = load_planner(out / "model").state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("net."))
     assert (out / "logs" / "scalars" / "refresh" / "loss.csv").read_text().count("\n") == 3
+
+
+@pytest.mark.parametrize("objective", ["ppo", "dpo", "sl"])
+def test_other_objectives_are_one_config_change(setup, tmp_path, objective):
+    out = tmp_path / objective
+    before = load_planner(setup / "pre").state_dict()
+    summary = _recipe().main(
+        [*args(setup, out, iters=2), f"objective={objective}", "offline.steps=3", "offline.batch_size=4"]
+    )
+    assert summary["objective"] == objective and "test/min_ade" in summary["after"]
+    after = load_planner(out / "model").state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("net."))
+    assert json.loads((out / "model" / "config.json").read_text())["objective"] == objective

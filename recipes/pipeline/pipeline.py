@@ -21,12 +21,13 @@ import torch
 
 from trajhf_rl.cli import MIXTURE
 from trajhf_rl.cli import main as cli
-from trajhf_rl.data.dataset import SceneDataset
+from trajhf_rl.data.dataset import SceneDataset, write_dataset
 from trajhf_rl.data.style_stats import style_statistics
-from trajhf_rl.evaluation.boe import boe, style_oracle_judge
+from trajhf_rl.evaluation.boe import boe, reward_model_judge, style_oracle_judge
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.evaluation.plots import save_scene_grid
 from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.training.config import load_config
 
 RECIPES = Path(__file__).resolve().parents[1]
@@ -184,6 +185,27 @@ def main(argv: list[str] | None = None) -> dict:
         ),
         log,
     )
+    # the judge: a second reward model, another seed and another split of D_p than the one used for RL
+    dpj, rmj = out / "dp_judge", out / "judge_model"
+
+    def judge():
+        if not (dpj / "card.json").exists():
+            src = SceneDataset(dp)
+            scenes = torch.cat([src.split(s)[:] for s in ("train", "val", "test")])
+            write_dataset(dpj, scenes, schema=src.schema, meta={**src.card, "judge_of": str(dp)}, split_seed=seed + 100)
+        _recipe("reward_model/train.py").main(
+            [
+                f"planner={pre / 'model'}",
+                f"dp={dpj}",
+                f"out={rmj}",
+                f"reward_model.epochs={cfg['reward_model']['epochs']}",
+                f"threads={th}",
+                f"seed={seed + 100}",
+                "progress=false",
+            ]
+        )
+
+    _stage("judge_model", rmj / "results.json", judge, log)
     ft, fc = out / "finetune", cfg["finetune"]
     _stage(
         "finetune",
@@ -213,6 +235,7 @@ def main(argv: list[str] | None = None) -> dict:
     # evaluation: pretrained (w/o FT) vs DPGRPO on the style and the normal test splits
     ec = cfg["evaluate"]
     models = {"w/o FT": load_planner(pre / "model"), "DPGRPO": load_planner(ft / "model")}
+    judge_model = load_reward_model(rmj / "model")
     results: dict = {"style": style, "stages": log, "splits": {}}
     for split_name, ds_dir in ((style, d / style), ("normal", d / "normal")):
         test = SceneDataset(ds_dir).split("test")[: int(ec["max_scenes"])]
@@ -224,6 +247,8 @@ def main(argv: list[str] | None = None) -> dict:
             plans[name] = _plans(m, test, int(ec["k"]), seed)
         h = style_oracle_judge(test, plans["DPGRPO"][0], plans["w/o FT"][0])
         row["DPGRPO"]["boe_oracle"] = boe(h)["boe"]
+        h_rm = reward_model_judge(judge_model, test, plans["DPGRPO"][0], plans["w/o FT"][0])
+        row["DPGRPO"]["boe_rm_judge"] = boe(h_rm)["boe"]
         gt_speed = style_statistics(test)["speed"]
         row["speed_gt_mean"] = float(gt_speed.mean())
         for name in models:
@@ -254,14 +279,15 @@ def report_markdown(res: dict) -> str:
             f"## {split} test split",
             "",
             "| model | minADE | meanADE | minFDE | meanFDE | Diversity | EM ADE | EM FDE | mean speed (GT "
-            f"{row['speed_gt_mean']:.2f}) | BOE vs w/o FT (oracle) |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            f"{row['speed_gt_mean']:.2f}) | BOE vs w/o FT (oracle) | BOE (reward-model judge) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name in ("w/o FT", "DPGRPO"):
             r = row[name]
             b = f"{r['boe_oracle']:.3f}" if "boe_oracle" in r else "-"
+            bj = f"{r['boe_rm_judge']:.3f}" if "boe_rm_judge" in r else "-"
             lines.append(
-                f"| {name} | " + " | ".join(f"{r[m]:.3f}" for m in METRICS) + f" | {r['speed_mean']:.2f} | {b} |"
+                f"| {name} | " + " | ".join(f"{r[m]:.3f}" for m in METRICS) + f" | {r['speed_mean']:.2f} | {b} | {bj} |"
             )
         lines.append("")
     rm = res["reward_model"]

@@ -38,6 +38,7 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     assert set(res["splits"]) == {"aggressive", "normal"}
     for split in res["splits"].values():
         assert {"w/o FT", "DPGRPO"} <= set(split) and 0 <= split["DPGRPO"]["boe_oracle"] <= 1
+        assert 0 <= split["DPGRPO"]["boe_rm_judge"] <= 1
     assert (out / "report" / "results.md").read_text().startswith("# TrajHF pipeline")
     again = _recipe().main(["style=aggressive", f"out={out}", *tiny])
     assert all(v == "kept" for v in again["stages"].values())

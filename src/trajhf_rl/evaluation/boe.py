@@ -61,3 +61,25 @@ def style_oracle_judge(
     out[d1 < d2 - tie] = 1
     out[d2 < d1 - tie] = -1
     return out
+
+
+@torch.no_grad()
+def reward_model_judge(
+    model, scenes: TensorDict, plan_1: torch.Tensor, plan_2: torch.Tensor, *, tie: float = 0.0, batch_size: int = 256
+) -> torch.Tensor:
+    """+1 where a reward model scores plan_1 higher (by more than ``tie``), -1 where plan_2, 0 otherwise.
+
+    Use a model trained on another seed and split than the reward model the policy was optimised
+    against, so the judge is not the objective.
+    """
+    model.eval()
+    diffs = []
+    for i in range(0, scenes.batch_size[0], batch_size):
+        s = scenes[i : i + batch_size]
+        cond = model.encoder(s)
+        diffs.append(model(s, plan_1[i : i + batch_size], cond) - model(s, plan_2[i : i + batch_size], cond))
+    d = torch.cat(diffs)
+    out = torch.zeros_like(d, dtype=torch.long)
+    out[d > tie] = 1
+    out[d < -tie] = -1
+    return out

@@ -384,10 +384,8 @@ def main(argv: list[str] | None = None) -> int:
         CheckpointError,
         ValueError,
         FileNotFoundError,
-        KeyError,
     ) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"trajhf-rl: error: {msg}", file=sys.stderr)
+        print(f"trajhf-rl: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("trajhf-rl: interrupted; nothing partial was left behind", file=sys.stderr)

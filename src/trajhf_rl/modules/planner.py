@@ -10,26 +10,21 @@ next stage loads a model without the training config: ``load_planner(folder)``.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 from torch import nn
 
-from trajhf_rl.data.schema import SCHEMA_VERSION, SceneSchema, validate
+from trajhf_rl.data.schema import SceneSchema, validate
 from trajhf_rl.diffusion.actions import ActionNormalizer, actions_to_trajectory, trajectory_to_actions, with_heading
 from trajhf_rl.diffusion.schedule import DDPMSchedule, gaussian_log_prob
 from trajhf_rl.keys import SCENE
+from trajhf_rl.modules.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from trajhf_rl.modules.denoiser import DenoiserConfig, MultiConditionalDenoiser
 from trajhf_rl.modules.em import EMConfig, em_aggregate
 from trajhf_rl.modules.encoders import EncoderConfig, SceneEncoder
-
-
-class CheckpointError(ValueError):
-    """A checkpoint folder is missing, of another schema version, or inconsistent."""
 
 
 @dataclass
@@ -103,22 +98,14 @@ class _PlannerBase(nn.Module):
     # -- checkpoints --------------------------------------------------------------------------
     def save_pretrained(self, path: str | Path, extra: dict | None = None) -> Path:
         """Write ``model.safetensors`` + ``config.json`` into ``path`` (atomically per file)."""
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
         cfg = {
             "trajhf_rl_model": type(self).__name__,
-            "schema_version": SCHEMA_VERSION,
             "schema": self.schema.to_dict(),
             "planner": self.config.to_dict(),
             "normalizer": self.normalizer.to_dict(),
             **(extra or {}),
         }
-        tmp = path / "model.safetensors.tmp"
-        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp))
-        tmp.replace(path / "model.safetensors")
-        (path / "config.json.tmp").write_text(json.dumps(cfg, indent=2))
-        (path / "config.json.tmp").replace(path / "config.json")
-        return path
+        return save_checkpoint(path, self.state_dict(), cfg)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -302,15 +289,8 @@ def make_planner(config: PlannerConfig, schema: SceneSchema, normalizer: ActionN
 def load_planner(path: str | Path, map_location: str = "cpu") -> _PlannerBase:
     """Load a planner written by ``save_pretrained`` (no training config needed)."""
     path = Path(path)
+    cfg, state = read_checkpoint(path, "planner")
     cfg_file, weights = path / "config.json", path / "model.safetensors"
-    if not cfg_file.is_file() or not weights.is_file():
-        raise CheckpointError(f"{path}: not a planner checkpoint (needs config.json and model.safetensors)")
-    cfg = json.loads(cfg_file.read_text())
-    if cfg.get("schema_version") != SCHEMA_VERSION:
-        raise CheckpointError(
-            f"{cfg_file}: checkpoint for scene schema version {cfg.get('schema_version')}, this trajhf-rl uses "
-            f"{SCHEMA_VERSION}; retrain or convert it"
-        )
     try:
         normalizer = ActionNormalizer.from_dict(cfg["normalizer"])
     except (KeyError, ValueError) as e:
@@ -319,7 +299,7 @@ def load_planner(path: str | Path, map_location: str = "cpu") -> _PlannerBase:
         model = make_planner(PlannerConfig.from_dict(cfg["planner"]), SceneSchema.from_dict(cfg["schema"]), normalizer)
     except ValueError as e:
         raise CheckpointError(f"{cfg_file}: {e}") from e
-    state = load_file(str(weights), device=map_location)
+    state = {k: v.to(map_location) for k, v in state.items()}
     for key in ("normalizer.mean", "normalizer.std"):
         if key in state and not torch.allclose(state[key], getattr(model.normalizer, key.split(".")[1]), atol=1e-6):
             raise CheckpointError(f"{path}: the normaliser in config.json does not match the one in model.safetensors")

@@ -7,18 +7,16 @@ reward normalisation statistics fitted on the training pairs), like the planner'
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 from torch import nn
 
-from trajhf_rl.data.schema import SCHEMA_VERSION, SceneSchema
+from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.modules.checkpoint import read_checkpoint, save_checkpoint
 from trajhf_rl.modules.encoders import POS_SCALE, EncoderConfig, SceneEncoder
-from trajhf_rl.modules.planner import CheckpointError
 
 
 @dataclass
@@ -79,38 +77,23 @@ class RewardModel(nn.Module):
         return self.head(pooled).squeeze(-1)
 
     def save_pretrained(self, path: str | Path, extra: dict | None = None) -> Path:
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
         cfg = {
             "trajhf_rl_model": "RewardModel",
-            "schema_version": SCHEMA_VERSION,
             "schema": self.schema.to_dict(),
             "reward_model": self.cfg.to_dict(),
             "encoder": self.encoder_cfg.to_dict(),
             **(extra or {}),
         }
-        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(path / "model.safetensors.tmp"))
-        (path / "model.safetensors.tmp").replace(path / "model.safetensors")
-        (path / "config.json.tmp").write_text(json.dumps(cfg, indent=2))
-        (path / "config.json.tmp").replace(path / "config.json")
-        return path
+        return save_checkpoint(path, self.state_dict(), cfg)
 
 
 def load_reward_model(path: str | Path) -> RewardModel:
     """Load a reward model written by ``save_pretrained``."""
-    path = Path(path)
-    f = path / "config.json"
-    if not f.is_file() or not (path / "model.safetensors").is_file():
-        raise CheckpointError(f"{path}: not a reward-model checkpoint (needs config.json and model.safetensors)")
-    cfg = json.loads(f.read_text())
-    if cfg.get("trajhf_rl_model") != "RewardModel":
-        raise CheckpointError(f"{f}: holds a {cfg.get('trajhf_rl_model')}, not a RewardModel")
-    if cfg.get("schema_version") != SCHEMA_VERSION:
-        raise CheckpointError(f"{f}: scene schema version {cfg.get('schema_version')}, expected {SCHEMA_VERSION}")
+    cfg, state = read_checkpoint(path, "reward-model", expected_model="RewardModel")
     model = RewardModel(
         SceneSchema.from_dict(cfg["schema"]),
         RewardModelConfig(**cfg["reward_model"]),
         EncoderConfig.from_dict(cfg["encoder"]),
     )
-    model.load_state_dict(load_file(str(path / "model.safetensors")))
+    model.load_state_dict(state)
     return model

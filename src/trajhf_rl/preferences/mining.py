@@ -57,6 +57,13 @@ from trajhf_rl.keys import PREF, SCENE
 STYLES = ("aggressive", "defensive")
 
 
+class MissingCounterfactualError(KeyError, ValueError):
+    """Highway mining needs the ``pref.counterfactual_future`` key: a missing key, and bad input."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
 def _check_style(style: str) -> float:
     """+1 for styles that drive faster / closer than normal (aggressive), -1 for the reverse.
 
@@ -94,7 +101,7 @@ def highway_rules(
     """Preference-scenario and key-frame masks for highway scenes with counterfactual futures."""
     sign = _check_style(style)
     if PREF.counterfactual not in scenes.keys(include_nested=True):
-        raise KeyError(
+        raise MissingCounterfactualError(
             "highway preference mining needs counterfactual futures ('pref.counterfactual_future'): "
             "generate the scenes with `trajhf-rl data highway ... --counterfactual normal`"
         )

@@ -1,0 +1,46 @@
+"""Checkpoint folders shared by every model: ``model.safetensors`` + ``config.json``, written
+atomically per file, read back with the schema version checked."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from trajhf_rl.data.schema import SCHEMA_VERSION
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder is missing, of another schema version, or inconsistent."""
+
+
+def save_checkpoint(path: str | Path, state_dict: dict[str, torch.Tensor], config: dict) -> Path:
+    """Write the weights and ``config`` (plus the scene schema version) into the folder ``path``."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    tmp = path / "model.safetensors.tmp"
+    save_file({k: v.contiguous() for k, v in state_dict.items()}, str(tmp))
+    tmp.replace(path / "model.safetensors")
+    cfg = {"schema_version": SCHEMA_VERSION, **config}
+    (path / "config.json.tmp").write_text(json.dumps(cfg, indent=2))
+    (path / "config.json.tmp").replace(path / "config.json")
+    return path
+
+
+def read_checkpoint(path: str | Path, kind: str, expected_model: str | None = None) -> tuple[dict, dict]:
+    """The config and weights of a checkpoint folder; errors name the file and what was wrong."""
+    path = Path(path)
+    cfg_file, weights = path / "config.json", path / "model.safetensors"
+    if not cfg_file.is_file() or not weights.is_file():
+        raise CheckpointError(f"{path}: not a {kind} checkpoint (needs config.json and model.safetensors)")
+    cfg = json.loads(cfg_file.read_text())
+    if expected_model is not None and cfg.get("trajhf_rl_model") != expected_model:
+        raise CheckpointError(f"{cfg_file}: holds a {cfg.get('trajhf_rl_model')}, not a {expected_model}")
+    if cfg.get("schema_version") != SCHEMA_VERSION:
+        raise CheckpointError(
+            f"{cfg_file}: checkpoint for scene schema version {cfg.get('schema_version')}, this trajhf-rl uses "
+            f"{SCHEMA_VERSION}; retrain or convert it"
+        )
+    return cfg, load_file(str(weights))

@@ -18,3 +18,11 @@ def test_strict_overrides_name_the_key(tmp_path):
         load_config(p, ["train.lr"])
     with pytest.raises(ConfigError, match="config file not found"):
         load_config(tmp_path / "nope.yaml")
+
+
+def test_load_recipe_names_the_missing_file():
+    from trajhf_rl.training.recipes import load_recipe
+
+    assert hasattr(load_recipe("pretrain/pretrain"), "main")
+    with pytest.raises(FileNotFoundError, match="no such recipe"):
+        load_recipe("nope/nope")

@@ -1,7 +1,6 @@
 """GPU readiness. The ``gpu`` tests run where CUDA exists and skip cleanly elsewhere; the bf16 path
 is also exercised on the CPU (autocast supports bf16 there)."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -13,6 +12,7 @@ from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
 from trajhf_rl.modules.denoiser import DenoiserConfig
 from trajhf_rl.modules.encoders import EncoderConfig
 from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig, load_planner
+from trajhf_rl.training.recipes import load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -32,10 +32,7 @@ TINY = [
 
 
 def _recipe():
-    spec = importlib.util.spec_from_file_location("pretrain_gpu", REPO / "recipes" / "pretrain" / "pretrain.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_recipe("pretrain/pretrain")
 
 
 @pytest.fixture(scope="module")

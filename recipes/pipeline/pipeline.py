@@ -11,7 +11,6 @@ resume from their own checkpoints).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 import time
@@ -29,18 +28,10 @@ from trajhf_rl.evaluation.plots import save_scene_grid
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.training.config import load_config
+from trajhf_rl.training.recipes import load_recipe
 
-RECIPES = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 METRICS = ("min_ade", "mean_ade", "min_fde", "mean_fde", "diversity", "em_ade", "em_fde")
-
-
-def _recipe(name: str):
-    path = RECIPES / name
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _stage(name: str, done: Path, fn, log: dict) -> None:
@@ -132,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
     _stage(
         "pretrain",
         pre / "model" / "config.json",
-        lambda: _recipe("pretrain/pretrain.py").main(
+        lambda: load_recipe("pretrain/pretrain").main(
             [
                 f"data={d / 'mixture'}",
                 f"out={pre}",
@@ -172,7 +163,7 @@ def main(argv: list[str] | None = None) -> dict:
     _stage(
         "reward_model",
         rm / "results.json",
-        lambda: _recipe("reward_model/train.py").main(
+        lambda: load_recipe("reward_model/train").main(
             [
                 f"planner={pre / 'model'}",
                 f"dp={dp}",
@@ -193,7 +184,7 @@ def main(argv: list[str] | None = None) -> dict:
             src = SceneDataset(dp)
             scenes = torch.cat([src.split(s)[:] for s in ("train", "val", "test")])
             write_dataset(dpj, scenes, schema=src.schema, meta={**src.card, "judge_of": str(dp)}, split_seed=seed + 100)
-        _recipe("reward_model/train.py").main(
+        load_recipe("reward_model/train").main(
             [
                 f"planner={pre / 'model'}",
                 f"dp={dpj}",
@@ -210,7 +201,7 @@ def main(argv: list[str] | None = None) -> dict:
     _stage(
         "finetune",
         ft / "summary.json",
-        lambda: _recipe("finetune/finetune.py").main(
+        lambda: load_recipe("finetune/finetune").main(
             [
                 f"pretrained={pre / 'model'}",
                 f"data={dp}",

@@ -17,7 +17,6 @@ Finished steps are not redone.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -30,16 +29,14 @@ from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.evaluation.reward_eval import pairwise_accuracy
 from trajhf_rl.keys import SCENE
 from trajhf_rl.modules.reward_model import load_reward_model
+from trajhf_rl.training.recipes import load_recipe
 
 STYLES = ("aggressive", "defensive")
 SOURCES = {"highway": "highway-{style}", "ngsim": "ngsim"}
 
 
 def _train_recipe():
-    spec = importlib.util.spec_from_file_location("rm_train", Path(__file__).with_name("train.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_recipe("reward_model/train")
 
 
 @torch.no_grad()

@@ -256,16 +256,9 @@ def cmd_prefs_mine(args: argparse.Namespace) -> int:
 
 
 def cmd_pipeline(args: argparse.Namespace) -> int:
-    import importlib.util
+    from trajhf_rl.training.recipes import load_recipe
 
-    recipe = Path(__file__).resolve().parents[2] / "recipes" / "pipeline" / "pipeline.py"
-    if not recipe.is_file():
-        raise FileNotFoundError(
-            f"{recipe}: the pipeline recipe ships with the repository (install with pip install -e .)"
-        )
-    spec = importlib.util.spec_from_file_location("trajhf_pipeline", recipe)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_recipe("pipeline/pipeline")
     out = args.out or f"runs/pipeline-{args.style}"
     mod.main([f"style={args.style}", f"out={out}", *args.overrides])
     return 0

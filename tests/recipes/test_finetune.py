@@ -11,6 +11,7 @@ from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
 from trajhf_rl.modules.denoiser import DenoiserConfig
 from trajhf_rl.modules.encoders import EncoderConfig
 from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig, load_planner
+from trajhf_rl.training.recipes import load_recipe
 
 REPO = Path(__file__).resolve().parents[2]
 RECIPE = REPO / "recipes" / "finetune" / "finetune.py"
@@ -50,12 +51,7 @@ def args(root, out, iters=4):
 
 
 def _recipe():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("finetune_recipe", RECIPE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_recipe("finetune/finetune")
 
 
 def test_finetune_runs_logs_and_keeps_pretrained(setup, tmp_path):

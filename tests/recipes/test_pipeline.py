@@ -1,6 +1,8 @@
 import json
 from pathlib import Path
 
+from trajhf_rl.training.recipes import load_recipe
+
 REPO = Path(__file__).resolve().parents[2]
 
 TINY = [
@@ -22,12 +24,7 @@ TINY = [
 
 
 def _recipe():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("pipeline_recipe", REPO / "recipes" / "pipeline" / "pipeline.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_recipe("pipeline/pipeline")
 
 
 def test_pipeline_end_to_end_and_resume(tmp_path):

@@ -7,6 +7,7 @@ from safetensors.torch import load_file
 
 from trajhf_rl.data.dataset import stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.training.recipes import load_recipe
 
 REPO = Path(__file__).resolve().parents[2]
 RECIPE = REPO / "recipes" / "pretrain" / "pretrain.py"
@@ -33,12 +34,7 @@ def dataset(tmp_path_factory, highway_scenes):
 
 
 def _load_recipe():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("pretrain_recipe", RECIPE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_recipe("pretrain/pretrain")
 
 
 @pytest.mark.parametrize("head", ["diffusion", "regression"])

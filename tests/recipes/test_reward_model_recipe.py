@@ -12,17 +12,13 @@ from trajhf_rl.modules.denoiser import DenoiserConfig
 from trajhf_rl.modules.encoders import EncoderConfig
 from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
 from trajhf_rl.modules.reward_model import load_reward_model
+from trajhf_rl.training.recipes import load_recipe
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def _recipe():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("rm_recipe", REPO / "recipes" / "reward_model" / "train.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_recipe("reward_model/train")
 
 
 def test_reward_model_recipe(tmp_path, highway_scenes):

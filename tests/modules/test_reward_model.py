@@ -87,5 +87,7 @@ def test_training_prefers_chosen_and_checkpoint_round_trip(tmp_path):
     raw = back(td, td["trajectory"])
     torch.testing.assert_close(RewardModelReward(back)(td), (raw - 1.0) / 2.0)
     torch.testing.assert_close(RewardModelReward(back, normalize=False)(td), raw)
+    td["scene_uid"] = torch.arange(16) // 4  # groups of 4 rows share a scene: encoded once, same rewards
+    torch.testing.assert_close(RewardModelReward(back, normalize=False)(td), raw, atol=1e-5, rtol=1e-5)
     with pytest.raises(CheckpointError, match="not a reward-model checkpoint"):
         load_reward_model(tmp_path)

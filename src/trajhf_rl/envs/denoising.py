@@ -34,7 +34,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor
 
-from trajhf_rl.envs.rewards import TRAJECTORY_KEY
+from trajhf_rl.envs.rewards import SCENE_UID_KEY, TRAJECTORY_KEY
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import DiffusionPlanner
 
@@ -200,6 +200,7 @@ class DenoisingEnv(EnvBase):
         """Reward [N] of denoised actions x0 [N, L, 2] (normalised) for the cached scenes."""
         td = self.cache.scenes(scene_uid).clone()
         td.set(TRAJECTORY_KEY, self.planner.actions_to_plans(x0))
+        td.set(SCENE_UID_KEY, scene_uid)  # lets a learned reward encode each scene once, not K times
         return self.reward_fn(td).float()
 
 

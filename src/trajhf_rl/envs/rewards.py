@@ -16,6 +16,7 @@ from trajhf_rl.data.style_stats import style_statistics
 from trajhf_rl.keys import SCENE
 
 TRAJECTORY_KEY = "trajectory"
+SCENE_UID_KEY = "scene_uid"  # optional: rows sharing it are the same scene (the K samples of a group)
 
 
 class NegativeADEReward(nn.Module):
@@ -124,7 +125,12 @@ class RewardModelReward(nn.Module):
         out = []
         for i in range(0, td.batch_size[0], self.batch_size):
             b = td[i : i + self.batch_size]
-            out.append(self.model(b, b.get(self.trajectory_key)))
+            cond = None
+            if SCENE_UID_KEY in b.keys():  # encode each scene once and share it across its samples
+                uniq, inv = torch.unique(b.get(SCENE_UID_KEY), return_inverse=True)
+                first = torch.zeros(len(uniq), dtype=torch.long).scatter_(0, inv, torch.arange(len(inv)))
+                cond = self.model.encoder(b[first])[inv]
+            out.append(self.model(b, b.get(self.trajectory_key), cond))
         r = torch.cat(out)
         if self.normalize:
             r = (r - self.model.reward_mean) / self.model.reward_std

@@ -26,7 +26,7 @@ from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
 from trajhf_rl.envs.rewards import NegativeADEReward, RewardModelReward, StyleRuleReward
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
-from trajhf_rl.evaluation.rewards_eval import mean_reward
+from trajhf_rl.evaluation.rewards_eval import mean_reward_of_samples
 from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.objectives.ddpm import DDPMLoss
@@ -107,10 +107,16 @@ def make_reward(cfg: dict):
 def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int | None = None) -> dict:
     n = min(int(max_scenes or cfg["eval"]["max_scenes"]), scenes.batch_size[0])
     sub = scenes[:n]
+    outs: list = []
     res = evaluate_planner(
-        planner, (sub[i : i + 64] for i in range(0, n, 64)), k=int(cfg["eval"]["k"]), seed=0, with_diversity=False
+        planner,
+        (sub[i : i + 64] for i in range(0, n, 64)),
+        k=int(cfg["eval"]["k"]),
+        seed=0,
+        with_diversity=False,
+        outputs=outs,
     )
-    res["reward_mean"] = mean_reward(planner, sub, reward, k=int(cfg["eval"]["k"]), seed=0)
+    res["reward_mean"] = mean_reward_of_samples(sub, torch.cat([o.get("samples") for o in outs]), reward)
     return {f"{prefix}/{k}": v for k, v in res.items() if k != "scenes"}
 
 

@@ -49,13 +49,6 @@ def _cli(args: list[str]) -> None:
         raise RuntimeError(f"trajhf-rl {' '.join(args)} failed")
 
 
-@torch.no_grad()
-def _plans(planner, scenes, k: int, seed: int):
-    g = torch.Generator().manual_seed(seed)
-    outs = [planner.plan(scenes[i : i + 64], k, generator=g, check=False) for i in range(0, scenes.batch_size[0], 64)]
-    return torch.cat([o.get("plan") for o in outs]), torch.cat([o.get("samples") for o in outs])
-
-
 def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(int(cfg["threads"]))
@@ -234,8 +227,9 @@ def main(argv: list[str] | None = None) -> dict:
         plans = {}
         for name, m in models.items():
             batches = (test[i : i + 64] for i in range(0, test.batch_size[0], 64))
-            row[name] = evaluate_planner(m, batches, k=int(ec["k"]), seed=seed)
-            plans[name] = _plans(m, test, int(ec["k"]), seed)
+            outs: list = []
+            row[name] = evaluate_planner(m, batches, k=int(ec["k"]), seed=seed, outputs=outs)
+            plans[name] = (torch.cat([o.get("plan") for o in outs]), torch.cat([o.get("samples") for o in outs]))
         h = style_oracle_judge(test, plans["DPGRPO"][0], plans["w/o FT"][0])
         row["DPGRPO"]["boe_oracle"] = boe(h)["boe"]
         h_rm = reward_model_judge(judge_model, test, plans["DPGRPO"][0], plans["w/o FT"][0])

@@ -40,8 +40,13 @@ def evaluate_planner(
     with_diversity: bool = True,
     progress: bool = False,
     max_scenes: int | None = None,
+    outputs: list[TensorDict] | None = None,
 ) -> dict:
-    """Average metrics of a planner (diffusion or regression) over scene batches."""
+    """Average metrics of a planner (diffusion or regression) over scene batches.
+
+    ``outputs``: a list that receives each batch's planner output (``samples``, ``plan``), so a
+    caller that also needs the plans (judges, rewards, plots) does not sample them again.
+    """
     device = next(planner.parameters()).device
     g = torch.Generator(device=device).manual_seed(seed)
     rows: list[TensorDict] = []
@@ -69,6 +74,8 @@ def evaluate_planner(
             sel = displacement_metrics(out.get("plan").unsqueeze(1), gt)
             m = TensorDict({"ade": sel.get("mean_ade"), "fde": sel.get("mean_fde")}, batch_size=sel.batch_size)
         rows.append(m.cpu())
+        if outputs is not None:
+            outputs.append(out.select("samples", "plan").cpu())
     return {"scenes": n, **_mean(rows)}
 
 

@@ -112,6 +112,7 @@ class DPGRPOLoss(LossModule):
         t: str = "t"
         scene_uid: str = "scene_uid"
         reward: tuple = ("next", "reward")
+        done: tuple = ("next", "done")
 
     default_keys = _AcceptedKeys
 
@@ -204,7 +205,7 @@ class DPGRPOLoss(LossModule):
             out.set("loss_bc", torch.zeros((), requires_grad=False))
         scale = dist.base_dist.scale.detach()
         kl = ((dist.mean.detach() - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2))
-        r = td.get(k.reward).reshape(-1)
+        r = td.get(k.reward).reshape(-1)[td.get(k.done).reshape(-1)]  # terminal rewards (0 is a valid reward)
         out.update(
             {
                 "clip_fraction": clip_fraction.detach(),
@@ -213,8 +214,8 @@ class DPGRPOLoss(LossModule):
                 "log_prob": lp.detach().mean(),
                 "advantage_mean": adv.mean(),
                 "advantage_std": adv.std(),
-                "reward_mean": r[r != 0].mean() if (r != 0).any() else r.mean(),
-                "reward_std": r[r != 0].std() if (r != 0).sum() > 1 else torch.zeros(()),
+                "reward_mean": r.mean() if r.numel() else torch.zeros(()),
+                "reward_std": r.std() if r.numel() > 1 else torch.zeros(()),
             }
         )
         return out

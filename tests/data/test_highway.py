@@ -64,3 +64,24 @@ def test_merge_suite_runs():
         [(StyleProfile.load("normal"), 1.0)], ScenarioSuite.load("merge"), 2, seed=0, progress=False
     )
     validate(stack_scenes(sc, SceneSchema()))
+
+
+def test_counterfactual_with_the_same_profile_reproduces_the_future():
+    from trajhf_rl.keys import PREF
+
+    same = StyleProfile.load("aggressive")
+    sc, meta = generate_highway(
+        [(same, 1.0)], ScenarioSuite.load("highway"), 4, seed=0, progress=False, counterfactual=same
+    )
+    for s in sc:
+        np.testing.assert_array_equal(s[SCENE.future], s[PREF.counterfactual])
+    other, _ = generate_highway(
+        [(same, 1.0)],
+        ScenarioSuite.load("highway"),
+        4,
+        seed=0,
+        progress=False,
+        counterfactual=StyleProfile.load("normal"),
+    )
+    assert all(np.abs(a[SCENE.future] - b[PREF.counterfactual]).max() > 1.0 for a, b in zip(sc, other, strict=True))
+    assert meta["counterfactual"] == "aggressive"

@@ -17,7 +17,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from trajhf_rl.data.recording import Lane, Recording, extract_scene, moving_average, scene_frames_available
+from trajhf_rl.data.recording import (
+    Lane,
+    Recording,
+    extract_scene,
+    moving_average,
+    resample_polyline,
+    scene_frames_available,
+)
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.keys import SCENE
 
@@ -76,16 +83,11 @@ def _position(el: ET.Element | None, where: str) -> tuple[float, float]:
 
 
 def _resample_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right bounds with the same number of points (the longer count)."""
     if len(a) == len(b):
         return a, b
     n = max(len(a), len(b))
-
-    def rs(p: np.ndarray) -> np.ndarray:
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-        t = np.linspace(0, s[-1], n)
-        return np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], 1)
-
-    return rs(a), rs(b)
+    return resample_polyline(a, n), resample_polyline(b, n)
 
 
 def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:

@@ -19,7 +19,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
-from trajhf_rl.data.recording import Lane, Recording, extract_scene, scene_frames_available, wrap_angle
+from trajhf_rl.data.recording import Lane, Recording, extract_scene, scene_frames_available, to_ego_frame, wrap_angle
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.keys import PREF, SCENE
 
@@ -195,9 +195,7 @@ def episode_scenes(spec: EpisodeSpec, schema: SceneSchema) -> list[dict]:
         if f0 in getattr(rec, "counterfactuals", {}):
             cf = rec.counterfactuals[f0]
             origin, h0 = rec.xy[0, f0], float(rec.heading[0, f0])
-            c, sn = np.cos(h0), np.sin(h0)
-            d = cf[:, :2] - origin
-            local = np.stack([d[:, 0] * c + d[:, 1] * sn, -d[:, 0] * sn + d[:, 1] * c, wrap_angle(cf[:, 2] - h0)], 1)
+            local = np.concatenate([to_ego_frame(cf[:, :2], origin, h0), wrap_angle(cf[:, 2:3] - h0)], 1)
             s[PREF.counterfactual] = local.astype(np.float32)
         s[SCENE.style] = np.int64(spec.style_index)
         s[SCENE.source] = np.int64(0)

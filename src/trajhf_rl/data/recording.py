@@ -74,13 +74,15 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _to_frame(p: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
+def to_ego_frame(p: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
+    """Points [..., 2] in the frame at ``origin`` with x along ``heading``."""
     c, s = np.cos(heading), np.sin(heading)
     d = p - origin
     return np.stack([d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c], axis=-1)
 
 
-def _resample(poly: np.ndarray, n: int) -> np.ndarray:
+def resample_polyline(poly: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points evenly spaced by arc length along a polyline [S, 2]."""
     seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     if s[-1] < 1e-6:
@@ -93,7 +95,7 @@ def _densify(poly: np.ndarray, step: float) -> np.ndarray:
     seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
     total = float(seg.sum())
     n = max(2, int(np.ceil(total / step)) + 1)
-    return _resample(poly, n)
+    return resample_polyline(poly, n)
 
 
 def _longest_run(inside: np.ndarray) -> slice | None:
@@ -143,7 +145,7 @@ def _fill_box(schema: SceneSchema, cells: np.ndarray, x: float, y: float, h: flo
         return np.zeros(0, dtype=int)
     rr, cc = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
     flat = (rr * r.cols + cc).ravel()
-    local = _to_frame(cells[flat], np.array([x, y]), h)
+    local = to_ego_frame(cells[flat], np.array([x, y]), h)
     inside = (np.abs(local[:, 0]) <= ln / 2) & (np.abs(local[:, 1]) <= wd / 2)
     return flat[inside]
 
@@ -233,14 +235,14 @@ def extract_scene(
     for i in range(schema.history):
         f = f0 - (schema.history - i) * stride
         if f >= 0 and rec.valid[ego, f]:
-            hist[i, :2] = _to_frame(rec.xy[ego, f], origin, h0)
+            hist[i, :2] = to_ego_frame(rec.xy[ego, f], origin, h0)
             hist[i, 2] = wrap_angle(rec.heading[ego, f] - h0)
             hmask[i] = True
     out[SCENE.ego_history] = hist
     out[SCENE.ego_history_mask] = hmask
     ff = f0 + stride * np.arange(1, schema.future + 1)
     fut = np.zeros((schema.future, 3), dtype=np.float32)
-    fut[:, :2] = _to_frame(rec.xy[ego, ff], origin, h0)
+    fut[:, :2] = to_ego_frame(rec.xy[ego, ff], origin, h0)
     fut[:, 2] = wrap_angle(rec.heading[ego, ff] - h0)
     out[SCENE.future] = fut
     # neighbours: valid at f0, nearest first
@@ -255,7 +257,7 @@ def extract_scene(
     raster_agents = np.zeros((0, 5))
     raster_speed = np.zeros(0)
     if len(others):
-        rel = _to_frame(rec.xy[others, f0], origin, h0)
+        rel = to_ego_frame(rec.xy[others, f0], origin, h0)
         dist = np.linalg.norm(rel, axis=1)
         keep = dist <= neighbour_range
         others, rel, dist = others[keep], rel[keep], dist[keep]
@@ -271,7 +273,7 @@ def extract_scene(
         amask[:k] = True
         ffc = np.clip(ff, 0, rec.num_frames - 1)
         fv = rec.valid[sel][:, ffc] & (ff < rec.num_frames)[None]
-        afut[:k] = np.where(fv[..., None], _to_frame(rec.xy[sel][:, ffc], origin, h0), 0.0)
+        afut[:k] = np.where(fv[..., None], to_ego_frame(rec.xy[sel][:, ffc], origin, h0), 0.0)
         afmask[:k] = fv
         raster_agents = np.concatenate([pose[:k], size[:k]], axis=1)
         raster_speed = rec.speed[sel, f0]
@@ -284,7 +286,7 @@ def extract_scene(
     raster_lanes = []
     for lane in rec.lanes:
         left, right = lane.bounds()
-        c = _to_frame(lane.centre, origin, h0)
+        c = to_ego_frame(lane.centre, origin, h0)
         inside = (
             (c[:, 0] >= x_min - margin)
             & (c[:, 0] <= x_max + margin)
@@ -296,7 +298,7 @@ def extract_scene(
         # keep one point either side of the box so segments cross its edge
         idx = np.flatnonzero(inside)
         lo, hi = max(idx[0] - 1, 0), min(idx[-1] + 2, len(c))
-        cl, ll, rr = c[lo:hi], _to_frame(left[lo:hi], origin, h0), _to_frame(right[lo:hi], origin, h0)
+        cl, ll, rr = c[lo:hi], to_ego_frame(left[lo:hi], origin, h0), to_ego_frame(right[lo:hi], origin, h0)
         if len(cl) < 2:
             continue
         raster_lanes.append((cl, ll, rr))
@@ -312,7 +314,7 @@ def extract_scene(
     lmask = np.zeros((p, s), bool)
     lwidth = np.zeros(p, np.float32)
     for i, (_, seg, w) in enumerate(cand[:p]):
-        lanes[i] = _resample(seg, s)
+        lanes[i] = resample_polyline(seg, s)
         lmask[i] = True
         lwidth[i] = w
     out[SCENE.lanes], out[SCENE.lanes_mask], out[SCENE.lane_width] = lanes, lmask, lwidth

@@ -96,3 +96,131 @@ def test_pretrain_recipe_on_cuda_bf16_compiled(dataset, tmp_path):
         ]
     )
     assert load_planner(tmp_path / "cuda" / "model").num_parameters() > 0
+
+
+# --- finetuning and the reward model: the same recipes with device/amp from configuration ---
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, highway_scenes):
+    """A tiny pretrained planner and a style dataset for the finetune and reward-model recipes."""
+    root = tmp_path_factory.mktemp("gpu-ft")
+    scenes = stack_scenes(highway_scenes[0], SceneSchema())
+    write_dataset(root / "ds", scenes, schema=SceneSchema(), meta={"source": "highway", "style": "aggressive"})
+    _planner(scenes, "cpu").save_pretrained(root / "pre")
+    return root
+
+
+def _ft_args(root, out, *extra):
+    return [
+        f"pretrained={root / 'pre'}",
+        f"data={root / 'ds'}",
+        f"out={out}",
+        "grpo.iterations=2",
+        "grpo.num_scenes=2",
+        "grpo.group_size=4",
+        "refresh.steps=2",
+        "refresh.batch_size=4",
+        "offline.steps=2",
+        "offline.batch_size=4",
+        "eval.every=2",
+        "eval.k=2",
+        "eval.max_scenes=4",
+        "eval.test_max_scenes=4",
+        "threads=1",
+        "progress=false",
+        *extra,
+    ]
+
+
+def _rm_args(root, out, *extra):
+    return [
+        f"planner={root / 'pre'}",
+        f"dp={root / 'ds'}",
+        f"out={out}",
+        "reward_model.dim=16",
+        "reward_model.heads=2",
+        "reward_model.epochs=2",
+        "autoencoder.epochs=2",
+        "threads=1",
+        "progress=false",
+        *extra,
+    ]
+
+
+def test_policy_under_bf16_returns_float32_distribution(tiny_run):
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
+    from trajhf_rl.envs.rewards import NegativeADEReward
+
+    planner = load_planner(tiny_run / "pre")
+    env = DenoisingEnv(
+        planner, SceneDataset(tiny_run / "ds").split("train"), NegativeADEReward(), num_scenes=2, group_size=2
+    )
+    policy = make_policy(planner, env.cache, amp="bf16")
+    td = policy(env.reset())
+    assert td["loc"].dtype == torch.float32 and td["action_log_prob"].dtype == torch.float32
+    ref = make_policy(planner, env.cache)(td.clone())
+    assert (td["loc"] - ref["loc"]).abs().mean() < 0.05  # bf16 close to float32 on average (8-bit mantissa)
+
+
+@pytest.mark.parametrize("objective", ["grpo", "dpo"])
+def test_finetune_recipe_with_bf16_on_cpu(tiny_run, tmp_path, objective):
+    s = load_recipe("finetune/finetune").main(
+        _ft_args(tiny_run, tmp_path / objective, f"objective={objective}", "amp=bf16")
+    )
+    assert all(torch.isfinite(torch.tensor(v)) for k, v in s["after"].items() if k.endswith("min_ade"))
+
+
+def test_reward_model_recipe_with_bf16_on_cpu(tiny_run, tmp_path):
+    res = load_recipe("reward_model/train").main(_rm_args(tiny_run, tmp_path / "rm", "amp=bf16"))
+    assert 0.0 <= res["test_accuracy"] <= 1.0
+
+
+def test_bad_device_and_amp_values_are_refused(tiny_run, tmp_path):
+    ft = load_recipe("finetune/finetune")
+    with pytest.raises(ValueError, match="amp must be one of"):
+        ft.main(_ft_args(tiny_run, tmp_path / "a", "amp=fp8"))
+    with pytest.raises(ValueError, match="device must be"):
+        ft.main(_ft_args(tiny_run, tmp_path / "b", "device=tpu"))
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="CUDA is not available"):
+            load_recipe("reward_model/train").main(_rm_args(tiny_run, tmp_path / "c", "device=cuda"))
+
+
+@pytest.mark.gpu
+@cuda
+def test_denoising_env_specs_on_cuda(tiny_run):
+    from torchrl.envs.utils import check_env_specs
+
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.envs.denoising import DenoisingEnv
+    from trajhf_rl.envs.rewards import NegativeADEReward
+
+    planner = load_planner(tiny_run / "pre").to("cuda")
+    env = DenoisingEnv(
+        planner, SceneDataset(tiny_run / "ds").split("train"), NegativeADEReward(), num_scenes=2, group_size=2
+    )
+    assert env.device.type == "cuda"
+    check_env_specs(env)
+    assert env.rollout(planner.T, break_when_any_done=False)["next", "reward"].is_cuda
+
+
+@pytest.mark.gpu
+@cuda
+@pytest.mark.parametrize("objective", ["grpo", "ppo", "dpo", "sl"])
+def test_reward_model_then_finetune_on_cuda_bf16(tiny_run, tmp_path, objective):
+    load_recipe("reward_model/train").main(_rm_args(tiny_run, tmp_path / "rm", "device=cuda", "amp=bf16"))
+    s = load_recipe("finetune/finetune").main(
+        _ft_args(
+            tiny_run,
+            tmp_path / "ft",
+            f"objective={objective}",
+            "reward=rm",
+            f"reward_model={tmp_path / 'rm' / 'model'}",
+            "device=cuda",
+            "amp=bf16",
+        )
+    )
+    assert "test/min_ade" in s["after"]
+    assert load_planner(tmp_path / "ft" / "model").num_parameters() > 0  # loads on the CPU

@@ -44,6 +44,8 @@ eval:
   test_max_scenes: 1000             # test scenes for the before/after evaluation
 checkpoint:
   every: 10
+device: cpu                         # cpu | cuda | cuda:N | auto: planner, env, reward model and losses
+amp: none                           # none | bf16: autocast of the denoiser forwards; log-probs, advantages and losses stay float32
 logger: csv
 threads: 2
 progress: true

@@ -35,6 +35,7 @@ from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 from trajhf_rl.objectives.ppo import PPOWithReferenceKL, make_critic
 from trajhf_rl.preferences.pairs import build_pairs, planner_samples
 from trajhf_rl.training.config import load_config
+from trajhf_rl.training.device import autocast, check_amp, resolve_device
 from trajhf_rl.training.distributed import average_gradients, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.state import (
     epoch_batches,
@@ -54,7 +55,8 @@ OBJECTIVES = ("grpo", "ppo", "dpo", "sl")
 def offline_stage(cfg, objective, planner, train, params, opt, info, logger, it, steps, seed, checkpoint, evaluate_fn):
     """SL (eps-MSE on the style scenes D_p) or Diffusion-DPO (on preference pairs) for ``steps`` steps."""
     oc = cfg["offline"]
-    g = torch.Generator().manual_seed(seed + 13)
+    device = next(planner.parameters()).device
+    g = torch.Generator(device=device).manual_seed(seed + 13)
     if objective == "sl":
         loss_fn, data = DDPMLoss(planner, generator=g), train
     else:
@@ -69,7 +71,8 @@ def offline_stage(cfg, objective, planner, train, params, opt, info, logger, it,
     order = [b for e in range(steps) for b in epoch_batches(n, bs, seed, e)]
     for step in tqdm(range(it, steps), desc=objective, disable=not cfg["progress"] or not info.is_main):
         planner.train()
-        out = loss_fn(data[shard_batch(order[step], info)])
+        with autocast(device, cfg["amp"]):
+            out = loss_fn(data[shard_batch(order[step], info)].to(device))
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         opt.zero_grad(set_to_none=True)
         total.backward()
@@ -92,7 +95,7 @@ class _NullLogger:
         pass
 
 
-def make_reward(cfg: dict):
+def make_reward(cfg: dict, device: torch.device | None = None):
     if cfg["reward"] == "ade":
         return NegativeADEReward()
     if cfg["reward"] == "style_rule":
@@ -100,7 +103,7 @@ def make_reward(cfg: dict):
     if cfg["reward"] == "rm":
         if not cfg.get("reward_model"):
             raise ValueError("reward=rm needs reward_model=<reward-model checkpoint folder>")
-        return RewardModelReward(load_reward_model(cfg["reward_model"]), normalize=True)
+        return RewardModelReward(load_reward_model(cfg["reward_model"]).to(device or "cpu"), normalize=True)
     raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade', 'style_rule' or 'rm')")
 
 
@@ -134,14 +137,16 @@ def main(argv: list[str] | None = None) -> dict:
     gc = cfg["grpo"]
 
     # models and data
-    planner = load_planner(cfg["pretrained"])
+    device = resolve_device(cfg.get("device", "cpu"), info.local_rank)
+    amp = check_amp(cfg.get("amp", "none"))
+    planner = load_planner(cfg["pretrained"]).to(device)
     if not isinstance(planner, DiffusionPlanner):
         raise ValueError(f"{cfg['pretrained']}: DPGRPO needs a diffusion planner, got {type(planner).__name__}")
     ds = SceneDataset(cfg["data"])
     if ds.schema != planner.schema:
         raise ValueError(f"{cfg['data']}: scene schema differs from the planner's")
     train, val, test = ds.split("train"), ds.split("val"), ds.split("test")
-    reward = make_reward(cfg)
+    reward = make_reward(cfg, device)
     for p in planner.encoder.parameters():
         p.requires_grad_(bool(gc["train_encoder"]))
 
@@ -156,9 +161,15 @@ def main(argv: list[str] | None = None) -> dict:
         shared_noise=bool(gc["shared_noise"]),
         cache=cache,
         seed=seed + 1000 * info.rank,  # every rank collects its own scenes and noise
+        device=device,
     )
     policy = make_policy(
-        planner, cache, std_floor=float(gc["std_floor"]), train_encoder=bool(gc["train_encoder"]), spec=env.action_spec
+        planner,
+        cache,
+        std_floor=float(gc["std_floor"]),
+        train_encoder=bool(gc["train_encoder"]),
+        spec=env.action_spec,
+        amp=amp,
     )
     advantage = GroupRelativeAdvantage(gamma=float(gc["gamma"]))
     loss_fn = DPGRPOLoss(
@@ -166,12 +177,12 @@ def main(argv: list[str] | None = None) -> dict:
         alpha=float(gc["alpha"]),
         clip_epsilon=gc["clip_epsilon"],
         bc_chains=int(gc["bc_chains"]),
-        generator=torch.Generator().manual_seed(seed + 7 + info.rank),
+        generator=torch.Generator(device=device).manual_seed(seed + 7 + info.rank),
     )
     params = [p for p in planner.parameters() if p.requires_grad]
     if objective == "ppo":
         pc = cfg["ppo"]
-        critic = make_critic(policy)
+        critic = make_critic(policy).to(device)
         ppo_loss = PPOWithReferenceKL(
             policy,
             critic,
@@ -294,13 +305,14 @@ def main(argv: list[str] | None = None) -> dict:
     n_refresh = int(rc["steps"]) if objective in ("grpo", "ppo") else 0  # the refresh follows RL only
     if stage == "refresh" and refresh_step < n_refresh:
         ropt = torch.optim.Adam(params, lr=float(rc["lr"]))
-        g = torch.Generator().manual_seed(seed + 11 + refresh_step)
+        g = torch.Generator(device=device).manual_seed(seed + 11 + refresh_step)
         bs = min(int(rc["batch_size"]), train.batch_size[0])
         bs -= bs % info.world_size
         order = [b for e in range(n_refresh) for b in epoch_batches(train.batch_size[0], bs, seed, e)]
         for step in range(refresh_step, n_refresh):
             planner.train()
-            loss = planner.eps_loss(train[shard_batch(order[step], info)], generator=g).mean()
+            with autocast(device, amp):
+                loss = planner.eps_loss(train[shard_batch(order[step], info)].to(device), generator=g).mean()
             ropt.zero_grad(set_to_none=True)
             loss.backward()
             average_gradients(params, info)

@@ -26,6 +26,8 @@ from trajhf_rl.modules.denoiser import DenoiserConfig
 from trajhf_rl.modules.encoders import EncoderConfig
 from trajhf_rl.modules.planner import PlannerConfig, make_planner
 from trajhf_rl.training.config import load_config
+from trajhf_rl.training.device import autocast as _autocast
+from trajhf_rl.training.device import resolve_device as _resolve_device
 from trajhf_rl.training.distributed import barrier, check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.state import (
     epoch_batches,
@@ -60,20 +62,12 @@ def planner_config(m: dict) -> PlannerConfig:
 
 def resolve_device(name: str, info) -> torch.device:
     """``auto`` picks CUDA when present (one GPU per rank under torchrun), else the CPU."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise RuntimeError(f"train.device={name} but CUDA is not available here")
-        return torch.device("cuda", info.local_rank) if name == "cuda" else torch.device(name)
-    return torch.device(name)
+    return _resolve_device(name, info.local_rank, key="train.device")
 
 
 def autocast(device: torch.device, amp: str):
     """bf16 autocast for the network forward (``train.amp=bf16``); losses are taken in float32."""
-    if amp not in ("none", "bf16"):
-        raise ValueError(f"train.amp must be 'none' or 'bf16', got {amp!r}")
-    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp == "bf16")
+    return _autocast(device, amp, key="train.amp")
 
 
 class _EpsLoss(torch.nn.Module):

@@ -22,6 +22,8 @@ reward_model:
   patience: 5                       # early stopping on validation pairwise accuracy (then loss)
   freeze_encoder: true              # keep the planner's condition encoders fixed (better on small D_p)
   weight_decay: 0.0
+device: cpu                         # cpu | cuda | cuda:N | auto (planner sampling and reward-model training)
+amp: none                           # none | bf16 (autocast of the forwards; the Bradley-Terry loss in float32)
 logger: csv
 threads: 2
 progress: true

@@ -35,6 +35,7 @@ from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
 from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss
 from trajhf_rl.preferences.pairs import build_pairs, planner_samples, train_autoencoder
 from trajhf_rl.training.config import load_config
+from trajhf_rl.training.device import autocast, check_amp, resolve_device
 from trajhf_rl.training.distributed import average_gradients, check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.state import epoch_batches, make_logger, seed_everything
 
@@ -52,7 +53,9 @@ def main(argv: list[str] | None = None) -> dict:
     seed_everything(seed)
     t0 = time.perf_counter()
 
-    planner = load_planner(cfg["planner"])
+    device = resolve_device(cfg.get("device", "cpu"), info.local_rank)
+    amp = check_amp(cfg.get("amp", "none"))
+    planner = load_planner(cfg["planner"]).to(device)
     dp = SceneDataset(cfg["dp"])
     splits = {s: dp.split(s)[:] for s in ("train", "val", "test")}
     for s, td in splits.items():
@@ -88,6 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
         planner.config.encoder,
     )
     model.init_encoder_from(planner)
+    model.to(device)
     if rc.get("freeze_encoder", False):
         for p in model.encoder.parameters():
             p.requires_grad_(False)
@@ -105,7 +109,9 @@ def main(argv: list[str] | None = None) -> dict:
     for epoch in tqdm(range(int(rc["epochs"])), desc="reward model", disable=not cfg["progress"]):
         model.train()
         for idx in epoch_batches(n_train, bs, seed, epoch, drop_last=info.enabled):
-            out_td = loss_fn(train[shard_batch(idx, info)])  # every rank builds the same pairs; each takes a shard
+            batch = train[shard_batch(idx, info)].to(device)  # every rank builds the same pairs; each takes a shard
+            with autocast(device, amp):
+                out_td = loss_fn(batch)
             loss = out_td["loss_bt"] + out_td["loss_margin"]
             opt.zero_grad()
             loss.backward()
@@ -118,7 +124,8 @@ def main(argv: list[str] | None = None) -> dict:
                 )
         with torch.no_grad():
             model.eval()
-            val = loss_fn(pairs["val"])
+            with autocast(device, amp):
+                val = loss_fn(pairs["val"].to(device))
         score = (val["reward_accuracy"].item(), -(val["loss_bt"] + val["loss_margin"]).item())
         if logger is not None:
             logger.log_metrics({"eval/reward_accuracy": score[0], "eval/loss": -score[1]}, step=step)
@@ -130,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
             if bad >= int(rc["patience"]):
                 break
     model.load_state_dict(best_state)
-    model.eval()
+    model.cpu().eval()  # normalisation, evaluation and export on the CPU (small)
     # normalisation statistics of the reward on the training pairs
     r_c, r_i = pair_rewards(model, train)
     r_all = torch.cat([r_c, r_i])

@@ -37,6 +37,7 @@ from torchrl.modules import ProbabilisticActor
 from trajhf_rl.envs.rewards import SCENE_UID_KEY, TRAJECTORY_KEY
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import DiffusionPlanner
+from trajhf_rl.training.device import autocast, check_amp
 
 
 class TrajectoryNormal(D.Independent):
@@ -115,9 +116,12 @@ class DenoisingEnv(EnvBase):
         shared_noise: bool = True,
         cache: SceneCache | None = None,
         seed: int = 0,
+        device: torch.device | str | None = None,
     ):
         n = num_scenes * group_size
-        super().__init__(batch_size=torch.Size([n]), device="cpu")
+        if device is None:  # where the planner lives
+            device = next(planner.parameters()).device
+        super().__init__(batch_size=torch.Size([n]), device=device)
         self.planner, self.reward_fn = planner, reward
         self.num_scenes, self.group_size, self.shared_noise = num_scenes, group_size, shared_noise
         self.cache = cache if cache is not None else SceneCache()
@@ -156,30 +160,34 @@ class DenoisingEnv(EnvBase):
                 raise RuntimeError("DenoisingEnv resets all rows together (every chain has exactly T steps)")
         b, k, n = self.num_scenes, self.group_size, self.batch_size[0]
         scenes, ids = self.source(b)
+        scenes = scenes.to(self.device)
         with torch.no_grad():
             cond = self.planner.encode(scenes)
         uids = self.cache.add(scenes, cond, ids)
         self._uids = uids.repeat_interleave(k)
         self._groups += b
         shape = (b, 1 if self.shared_noise else k, self.horizon, 2)
+        # the noise is drawn on the CPU generator whatever the device: the same seed gives the same chains
         x = torch.randn(shape, generator=self.rng).expand(b, k, self.horizon, 2).reshape(n, self.horizon, 2).clone()
+        dev = self.device
         return TensorDict(
             {
-                "x_t": x,
-                "t": torch.full((n, 1), self.T, dtype=torch.int64),
-                "scene_uid": self._uids.clone(),
-                "group_id": (self._group_base + self._groups - b + torch.arange(b)).repeat_interleave(k),
-                "done": torch.zeros(n, 1, dtype=torch.bool),
-                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+                "x_t": x.to(dev),
+                "t": torch.full((n, 1), self.T, dtype=torch.int64, device=dev),
+                "scene_uid": self._uids.to(dev),
+                "group_id": (self._group_base + self._groups - b + torch.arange(b)).repeat_interleave(k).to(dev),
+                "done": torch.zeros(n, 1, dtype=torch.bool, device=dev),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool, device=dev),
             },
             batch_size=self.batch_size,
+            device=dev,
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
         t = tensordict.get("t") - 1
         done = t == 0
-        reward = torch.zeros(t.shape, dtype=torch.float32)
+        reward = torch.zeros(t.shape, dtype=torch.float32, device=t.device)
         if done.any():
             reward = self.reward_of(tensordict.get("scene_uid"), action).unsqueeze(-1) * done
         return TensorDict(
@@ -193,12 +201,13 @@ class DenoisingEnv(EnvBase):
                 "terminated": done.clone(),
             },
             batch_size=self.batch_size,
+            device=self.device,
         )
 
     @torch.no_grad()
     def reward_of(self, scene_uid: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
         """Reward [N] of denoised actions x0 [N, L, 2] (normalised) for the cached scenes."""
-        td = self.cache.scenes(scene_uid).clone()
+        td = self.cache.scenes(scene_uid).to(x0.device).clone()
         td.set(TRAJECTORY_KEY, self.planner.actions_to_plans(x0))
         td.set(SCENE_UID_KEY, scene_uid)  # lets a learned reward encode each scene once, not K times
         return self.reward_fn(td).float()
@@ -213,23 +222,38 @@ class PlannerStep(nn.Module):
     """
 
     def __init__(
-        self, planner: DiffusionPlanner, cache: SceneCache, *, std_floor: float = 0.1, train_encoder: bool = False
+        self,
+        planner: DiffusionPlanner,
+        cache: SceneCache,
+        *,
+        std_floor: float = 0.1,
+        train_encoder: bool = False,
+        amp: str = "none",
     ):
         super().__init__()
         self.planner, self.cache = planner, cache
         self.std_floor, self.train_encoder = std_floor, train_encoder
+        self.amp = check_amp(amp)
 
     def conditions(self, uids: torch.Tensor) -> TensorDict:
+        dev = next(self.planner.parameters()).device
         if self.train_encoder and torch.is_grad_enabled():
-            return self.planner.encode(self.cache.scenes(uids))
+            return self.planner.encode(self.cache.scenes(uids).to(dev))
         cond = self.cache.conditions(uids)
         if cond is None:  # e.g. a policy in another process than the env: encode once, then cache
             with torch.no_grad():
-                cond = self.planner.encode(self.cache.scenes(uids))
+                cond = self.planner.encode(self.cache.scenes(uids).to(dev))
             self.cache.put_conditions(uids, cond)
-        return cond
+        return cond.to(dev)
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, scene_uid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with autocast(x_t.device, self.amp):
+            mean, std = self._forward(x_t, t, scene_uid)
+        return mean.float(), std.float()  # the distribution and its log-prob stay in float32
+
+    def _forward(
+        self, x_t: torch.Tensor, t: torch.Tensor, scene_uid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         lead = x_t.shape[:-2]
         x = x_t.reshape(-1, *x_t.shape[-2:])
         tt = t.reshape(-1)
@@ -254,10 +278,19 @@ class PlannerStep(nn.Module):
 
 
 def make_policy(
-    planner: DiffusionPlanner, cache: SceneCache, *, std_floor: float = 0.1, train_encoder: bool = False, spec=None
+    planner: DiffusionPlanner,
+    cache: SceneCache,
+    *,
+    std_floor: float = 0.1,
+    train_encoder: bool = False,
+    spec=None,
+    amp: str = "none",
 ) -> ProbabilisticActor:
-    """The planner step as a ``ProbabilisticActor`` over ``TrajectoryNormal`` (log-prob under ``action_log_prob``)."""
-    step = PlannerStep(planner, cache, std_floor=std_floor, train_encoder=train_encoder)
+    """The planner step as a ``ProbabilisticActor`` over ``TrajectoryNormal`` (log-prob under ``action_log_prob``).
+
+    ``amp="bf16"`` runs the denoiser under bf16 autocast; loc and scale come back in float32.
+    """
+    step = PlannerStep(planner, cache, std_floor=std_floor, train_encoder=train_encoder, amp=amp)
     module = TensorDictModule(step, in_keys=["x_t", "t", "scene_uid"], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,

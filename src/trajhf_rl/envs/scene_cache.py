@@ -64,6 +64,7 @@ class SceneCache:
         self.add(self.scenes(uids), cond, uids)
 
     def _gather(self, uids: torch.Tensor, which: int) -> TensorDict | None:
+        uids = uids.cpu()  # ids may arrive on the env's device; the index and the store are on the CPU
         locs = [self._index.get(u) for u in uids.tolist()]
         if any(loc is None for loc in locs):
             if which == 2:
@@ -75,7 +76,7 @@ class SceneCache:
         keys = {loc[0] for loc in locs}
         if len(keys) == 1:
             src = self._batches[keys.pop()][which]
-            return None if src is None else src[torch.tensor([loc[1] for loc in locs])]
+            return None if src is None else src[torch.tensor([loc[1] for loc in locs], device=src.device)]
         pieces = []
         for k, row in locs:
             src = self._batches[k][which]

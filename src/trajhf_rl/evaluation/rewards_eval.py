@@ -14,4 +14,7 @@ def mean_reward_of_samples(scenes: TensorDict, samples: torch.Tensor, reward) ->
     b, k = samples.shape[:2]
     rep = scenes[torch.arange(b).repeat_interleave(k)].clone()
     rep.set(TRAJECTORY_KEY, samples.reshape(b * k, *samples.shape[2:]))
+    params = list(reward.parameters()) if isinstance(reward, torch.nn.Module) else []
+    if params:  # a learned reward scores on its own device
+        rep = rep.to(params[0].device)
     return float(reward(rep).float().mean())

@@ -55,6 +55,7 @@ class BradleyTerryLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         r_c, r_i = self.rewards(tensordict)
+        r_c, r_i = r_c.float(), r_i.float()  # the loss in float32 when the model ran under bf16 autocast
         diff = r_c - r_i
         return TensorDict(
             {

@@ -55,8 +55,8 @@ class DiffusionDPOLoss(LossModule):
         x_w = p.normalizer.normalize(trajectory_to_actions(tensordict.get(k.chosen))).unsqueeze(1)
         x_l = p.normalizer.normalize(trajectory_to_actions(tensordict.get(k.rejected))).unsqueeze(1)
         b = x_w.shape[0]
-        t = torch.randint(1, p.T + 1, (b, 1), generator=self.generator)
-        eps = torch.randn(x_w.shape, generator=self.generator)
+        t = torch.randint(1, p.T + 1, (b, 1), generator=self.generator, device=x_w.device)
+        eps = torch.randn(x_w.shape, generator=self.generator, device=x_w.device)
         xw_t, xl_t = p.schedule.q_sample(x_w, t, eps), p.schedule.q_sample(x_l, t, eps)
         with torch.no_grad(), self.ref_params.to_module(p):
             cond_ref = p.encode(tensordict)

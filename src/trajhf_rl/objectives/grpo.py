@@ -70,14 +70,15 @@ class GroupRelativeAdvantage(nn.Module):
             raise ValueError(f"expected a batch [..., N, T] of complete chains, got batch_size {tuple(td.batch_size)}")
         lead, T = tuple(td.batch_size[:-1]), td.batch_size[-1]
         n = int(torch.tensor(lead).prod())
-        r = td.get(self.reward_key).reshape(n, T).sum(-1)
+        r = td.get(self.reward_key).reshape(n, T).sum(-1).float()  # advantage arithmetic in float32
+        dev = r.device
         g = td.get(self.group_key).reshape(n, T)[:, 0]
         uniq, inv = torch.unique(g, return_inverse=True)
-        cnt = torch.zeros(len(uniq)).index_add_(0, inv, torch.ones(n))
-        mean = torch.zeros(len(uniq)).index_add_(0, inv, r) / cnt
-        var = torch.zeros(len(uniq)).index_add_(0, inv, (r - mean[inv]) ** 2) / (cnt - 1).clamp_min(1)
+        cnt = torch.zeros(len(uniq), device=dev).index_add_(0, inv, torch.ones(n, device=dev))
+        mean = torch.zeros(len(uniq), device=dev).index_add_(0, inv, r) / cnt
+        var = torch.zeros(len(uniq), device=dev).index_add_(0, inv, (r - mean[inv]) ** 2) / (cnt - 1).clamp_min(1)
         a = (r - mean[inv]) / (var.sqrt()[inv] + self.eps)
-        disc = self.gamma ** torch.arange(T - 1, -1, -1, dtype=torch.float32)
+        disc = self.gamma ** torch.arange(T - 1, -1, -1, dtype=torch.float32, device=dev)
         td.set(self.advantage_key, (a[:, None] * disc[None]).reshape(*lead, T, 1))
         td.set("return", r.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
         return td
@@ -138,7 +139,7 @@ class DPGRPOLoss(LossModule):
         self.planner: DiffusionPlanner = step.planner
         self.alpha, self.clip_epsilon, self.bc_chains = alpha, clip_epsilon, bc_chains
         self.log_prob_reduction = log_prob_reduction
-        self.generator = generator or torch.Generator().manual_seed(0)
+        self.generator = generator or torch.Generator(device=next(self.planner.parameters()).device).manual_seed(0)
         ref = TensorDict.from_module(self.planner).detach().clone()
         self.ref_params = TensorDictParams(ref, no_convert=True)
 
@@ -169,7 +170,7 @@ class DPGRPOLoss(LossModule):
         chain = out.get("chain")  # [U, C, T+1, L, 2]
         u, c, tp1 = chain.shape[:3]
         T = tp1 - 1
-        steps = torch.arange(T, 0, -1)
+        steps = torch.arange(T, 0, -1, device=chain.device)
         x_t = chain[:, :, :-1].reshape(-1, *chain.shape[-2:])
         act = chain[:, :, 1:].reshape(-1, *chain.shape[-2:])
         t = steps.view(1, 1, T).expand(u, c, T).reshape(-1, 1)
@@ -192,7 +193,7 @@ class DPGRPOLoss(LossModule):
         ratio = log_ratio.exp()
         if self.clip_epsilon is None:
             loss_rl = -(self._scale(lp) * adv).mean()
-            clip_fraction = torch.zeros(())
+            clip_fraction = torch.zeros((), device=lp.device)
         else:
             clipped = ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon)
             loss_rl = -torch.min(ratio * adv, clipped * adv).mean()
@@ -202,7 +203,7 @@ class DPGRPOLoss(LossModule):
             bc_lp = self._dist(bc.select(k.x_t, k.t, k.scene_uid)).log_prob(bc.get(k.action))
             out.set("loss_bc", -self.alpha * self._scale(bc_lp).mean())
         else:
-            out.set("loss_bc", torch.zeros((), requires_grad=False))
+            out.set("loss_bc", torch.zeros((), device=lp.device))
         scale = dist.base_dist.scale.detach()
         kl = ((dist.mean.detach() - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2))
         r = td.get(k.reward).reshape(-1)[td.get(k.done).reshape(-1)]  # terminal rewards (0 is a valid reward)
@@ -214,8 +215,8 @@ class DPGRPOLoss(LossModule):
                 "log_prob": lp.detach().mean(),
                 "advantage_mean": adv.mean(),
                 "advantage_std": adv.std(),
-                "reward_mean": r.mean() if r.numel() else torch.zeros(()),
-                "reward_std": r.std() if r.numel() > 1 else torch.zeros(()),
+                "reward_mean": r.mean() if r.numel() else torch.zeros((), device=lp.device),
+                "reward_std": r.std() if r.numel() > 1 else torch.zeros((), device=lp.device),
             }
         )
         return out

@@ -18,10 +18,11 @@ from trajhf_rl.modules.autoencoder import TrajectoryAutoencoder, autoencoder_los
 
 @torch.no_grad()
 def planner_samples(planner, scenes: TensorDict, q: int = 3, *, seed: int = 0, batch_size: int = 64) -> torch.Tensor:
-    """x_raw: q planner samples per scene, [N, q, L, 3] metres."""
-    g = torch.Generator().manual_seed(seed)
+    """x_raw: q planner samples per scene, [N, q, L, 3] metres (on the CPU, sampled on the planner's device)."""
+    dev = next(planner.parameters()).device
+    g = torch.Generator(device=dev).manual_seed(seed)
     out = [
-        planner.sample(scenes[i : i + batch_size], q, generator=g, check=False).get("samples")
+        planner.sample(scenes[i : i + batch_size].to(dev), q, generator=g, check=False).get("samples").cpu()
         for i in range(0, scenes.batch_size[0], batch_size)
     ]
     return torch.cat(out)

@@ -7,7 +7,8 @@ out: runs/pipeline-aggressive
 seed: 0
 threads: 2
 data:
-  mixture_scenes: 3000              # pretraining set: 70 % normal, 15 % aggressive, 15 % defensive
+  mixture: null                     # pretraining styles, e.g. normal:0.7,aggressive:0.15,defensive:0.15 (null: that default)
+  mixture_scenes: 3000              # pretraining set size
   style_scenes: 2000                # target-style scenes (with the normal counterfactual, for mining)
   normal_scenes: 500                # the normal test split
   workers: 2

@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
                     "data",
                     "highway",
                     "--style",
-                    MIXTURE,
+                    str(dc.get("mixture") or MIXTURE),
                     "--scenes",
                     str(dc["mixture_scenes"]),
                     "--seed",

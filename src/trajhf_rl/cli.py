@@ -220,6 +220,54 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
+    import torch
+
+    from trajhf_rl.evaluation.closed_loop_eval import closed_loop_table, evaluate_closed_loop, save_closed_loop_plot
+
+    torch.set_num_threads(args.threads)
+    named = {}
+    for item in args.checkpoint:
+        name, _, path = item.rpartition("=") if "=" in item else (Path(item).parent.name or item, "", item)
+        if not (Path(path) / "config.json").is_file():
+            raise FileNotFoundError(f"--checkpoint {item}: no planner checkpoint (config.json) in {path}")
+        named[name] = path
+    results, runs = {}, {}
+    for name, path in named.items():
+        r = evaluate_closed_loop(
+            path,
+            episodes=args.episodes,
+            suite=args.suite,
+            replan_hz=args.replan_hz,
+            duration_s=args.duration,
+            seed=args.seed,
+            k=args.k,
+            workers=args.workers,
+            progress=not args.quiet,
+            name=name,
+        )
+        runs[name] = r.pop("logs")
+        results[name] = r
+    out = {"suite": args.suite, "episodes": args.episodes, "replan_hz": args.replan_hz, "planners": results}
+    if args.out:
+        od = Path(args.out)
+        od.mkdir(parents=True, exist_ok=True)
+        (od / "closed_loop.json").write_text(json.dumps(out, indent=2))
+        (od / "closed_loop.md").write_text(closed_loop_table({n: r["summary"] for n, r in results.items()}) + "\n")
+        out["plot"] = str(save_closed_loop_plot(runs, od / "closed_loop_distributions.png"))
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(
+        f"closed loop on {args.suite}: {args.episodes} episodes, replanning at {args.replan_hz} Hz, "
+        f"{args.duration} s each"
+    )
+    print(closed_loop_table({n: r["summary"] for n, r in results.items()}))
+    if "plot" in out:
+        print(f"plot: {out['plot']}")
+    return 0
+
+
 def cmd_prefs_mine(args: argparse.Namespace) -> int:
     import torch
 
@@ -359,6 +407,25 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--json", action="store_true")
     ep.add_argument("--quiet", action="store_true")
     ep.set_defaults(func=cmd_eval_planner)
+    cl = ev.add_parser("closed-loop", help="drive highway-env with a planner in the loop; PDMS-style score")
+    cl.add_argument(
+        "--checkpoint",
+        required=True,
+        action="append",
+        help="planner checkpoint folder, or NAME=FOLDER; repeat to compare planners on the same seeds",
+    )
+    cl.add_argument("--episodes", type=int, default=50)
+    cl.add_argument("--suite", default="highway", help="scenario suite in envs/suites")
+    cl.add_argument("--replan-hz", type=float, default=2.0, help="replanning frequency (1-2 Hz)")
+    cl.add_argument("--duration", type=float, default=20.0, help="planner-driven seconds per episode")
+    cl.add_argument("--seed", type=int, default=0, help="first episode seed (episodes use seed .. seed+N-1)")
+    cl.add_argument("--k", type=int, default=8, help="samples per plan (EM-aggregated)")
+    cl.add_argument("--workers", type=int, default=1, help="episode worker processes")
+    cl.add_argument("--threads", type=int, default=1)
+    cl.add_argument("--out", default=None, help="folder for closed_loop.json/.md and the distributions plot")
+    cl.add_argument("--json", action="store_true")
+    cl.add_argument("--quiet", action="store_true")
+    cl.set_defaults(func=cmd_eval_closed_loop)
     return p
 
 

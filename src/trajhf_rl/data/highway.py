@@ -41,7 +41,7 @@ class EpisodeSpec:
     counterfactual: StyleProfile | None = None  # also roll the same situation out with this profile
 
 
-def _lane_geometry(road, x_lo: float, x_hi: float) -> list[Lane]:
+def lane_geometry(road, x_lo: float, x_hi: float) -> list[Lane]:
     lanes = []
     for lane in road.network.lanes_list():
         if lane.length > 2000:  # long straight lanes: sample the episode's window only
@@ -155,7 +155,7 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
         acc=acc[perm],
         valid=valid[perm],
         size=size[perm],
-        lanes=_lane_geometry(road, x_lo - 150.0, x_hi + 250.0),
+        lanes=lane_geometry(road, x_lo - 150.0, x_hi + 250.0),
     )
     rec.crashed_at = crashed_at  # type: ignore[attr-defined]
     rec.counterfactuals = counterfactuals  # type: ignore[attr-defined]

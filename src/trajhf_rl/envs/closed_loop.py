@@ -1,0 +1,521 @@
+"""Closed-loop driving in highway-env with a planner in the loop.
+
+At every replanning step (``replan_hz``, 1-2 Hz) the ego's surroundings are cut into a scene
+in the planner's schema (the same :func:`~trajhf_rl.data.recording.extract_scene` as the
+datasets, over the last 2 s of recorded tracks), the planner plans 4 s ahead, and a
+:class:`PlanTracker` (pure pursuit on the planned path, a speed loop on the planned speed
+profile, jerk- and steering-rate limits) tracks the plan at the simulation frequency until the
+next replan. Every simulation frame is logged (:class:`EpisodeLog`) for the PDMS-style score
+in :mod:`trajhf_rl.evaluation.pdms`.
+
+The first ``suite.warmup_s`` seconds the ego is driven by the ``normal`` IDM/MOBIL profile
+(this gives the planner its 2 s of history). The reference driver of the EP sub-score is the
+same profile driving the same seeded episode the whole time (:func:`reference_rollout`), so
+planner and reference are identical until the planner takes over.
+
+Episodes are seeded: the same seed gives the same traffic, and with a deterministic planner
+(fixed sampling generator) the same episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from trajhf_rl.data.dataset import stack_scenes
+from trajhf_rl.data.highway import lane_geometry
+from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+from trajhf_rl.data.recording import Recording, extract_scene, wrap_angle
+from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.keys import SCENE
+
+TTC_HORIZONS = (0.3, 0.6, 0.9)  # s, constant-velocity projections (NAVSIM)
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def box_corners(x, y, heading, length, width) -> np.ndarray:
+    """Corners [..., 4, 2] of oriented boxes centred at (x, y)."""
+    x, y, h = np.asarray(x, float), np.asarray(y, float), np.asarray(heading, float)
+    length, width = np.asarray(length, float), np.asarray(width, float)
+    c, s = np.cos(h), np.sin(h)
+    dx = np.stack([length / 2, length / 2, -length / 2, -length / 2], -1)
+    dy = np.stack([width / 2, -width / 2, -width / 2, width / 2], -1)
+    dx, dy = np.broadcast_to(dx, (*h.shape, 4)), np.broadcast_to(dy, (*h.shape, 4))
+    px = x[..., None] + dx * c[..., None] - dy * s[..., None]
+    py = y[..., None] + dx * s[..., None] + dy * c[..., None]
+    return np.stack([px, py], -1)
+
+
+def boxes_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis test between oriented rectangles a [4, 2] and b [N, 4, 2] -> [N] bool.
+
+    Example:
+        >>> a = box_corners(0.0, 0.0, 0.0, 4.0, 2.0)
+        >>> b = box_corners(np.array([3.0, 5.0]), np.zeros(2), np.zeros(2), 4.0, 2.0)
+        >>> boxes_intersect(a, b).tolist()
+        [True, False]
+    """
+    b = np.asarray(b, float).reshape(-1, 4, 2)
+    if len(b) == 0:
+        return np.zeros(0, bool)
+    a = np.broadcast_to(np.asarray(a, float), b.shape)
+    hit = np.ones(len(b), bool)
+    for poly in (a, b):
+        for i in range(2):  # two edge normals per rectangle
+            edge = poly[:, i + 1] - poly[:, i]
+            axis = np.stack([-edge[:, 1], edge[:, 0]], -1)
+            pa = np.einsum("nkd,nd->nk", a, axis)
+            pb = np.einsum("nkd,nd->nk", b, axis)
+            hit &= (pa.max(1) >= pb.min(1)) & (pb.max(1) >= pa.min(1))
+    return hit
+
+
+# ----------------------------------------------------------------------------- controller
+
+
+@dataclass
+class PlanTracker:
+    """Tracks a plan (ego-frame poses at 0.5 s) with pure pursuit and a speed loop.
+
+    Steering follows the kinematic bicycle of highway-env (yaw rate = v sin(beta) / (L/2),
+    beta = atan(tan(delta) / 2)); acceleration = ``kp`` * (planned speed - speed), clipped to
+    [``acc_min``, ``acc_max``] and rate-limited (``jerk_up`` when rising, ``jerk_down`` when falling).
+
+    Example:
+        >>> tr = PlanTracker()
+        >>> plan = np.stack([np.arange(1, 9) * 10.0, np.zeros(8), np.zeros(8)], 1)  # 20 m/s straight
+        >>> tr.set_plan(plan, np.zeros(2), 0.0, 0.0)
+        >>> a = tr.command(np.zeros(2), 0.0, 15.0, 0.0, 0.1)
+        >>> round(a["steering"], 3), a["acceleration"] > 0
+        (0.0, True)
+    """
+
+    lookahead_s: float = 1.0
+    min_lookahead_m: float = 4.0
+    kp: float = 1.0
+    acc_min: float = -6.0
+    acc_max: float = 3.0
+    jerk_up: float = 4.0
+    jerk_down: float = 10.0
+    max_steering: float = 0.4
+    steering_rate: float = 0.5  # rad/s
+    wheelbase: float = 5.0  # highway-env's vehicle length
+    dt_plan: float = 0.5
+    _world: np.ndarray | None = field(default=None, repr=False)
+    _speeds: np.ndarray | None = field(default=None, repr=False)
+    _acc: float = 0.0
+    _steer: float = 0.0
+
+    def set_plan(self, plan: np.ndarray, origin: np.ndarray, heading: float, speed: float) -> None:
+        """A new plan [L, >=2] in the ego frame at pose (origin, heading), with the speed now."""
+        c, s = np.cos(heading), np.sin(heading)
+        p = np.asarray(plan, float)[:, :2]
+        world = np.stack([origin[0] + c * p[:, 0] - s * p[:, 1], origin[1] + s * p[:, 0] + c * p[:, 1]], 1)
+        self._world = np.concatenate([np.asarray(origin, float)[None], world])  # t = 0, 0.5, ..., L * 0.5
+        seg = np.linalg.norm(np.diff(self._world, axis=0), axis=1) / self.dt_plan
+        self._speeds = np.concatenate([[speed], seg])  # speed at t = 0 and averages over each segment
+
+    def _point(self, t: float) -> np.ndarray:
+        ts = np.arange(len(self._world)) * self.dt_plan
+        if t >= ts[-1]:  # extrapolate along the last segment
+            d = self._world[-1] - self._world[-2]
+            return self._world[-1] + d * (t - ts[-1]) / self.dt_plan
+        return np.array([np.interp(t, ts, self._world[:, 0]), np.interp(t, ts, self._world[:, 1])])
+
+    def _speed(self, t: float) -> float:
+        ts = (np.arange(len(self._speeds)) - 0.5).clip(min=0) * self.dt_plan  # segment means sit mid-segment
+        return float(np.interp(t, ts, self._speeds))
+
+    def command(self, pos: np.ndarray, heading: float, speed: float, tau: float, dt: float) -> dict:
+        """The action {acceleration, steering} at time ``tau`` since the plan was set."""
+        if self._world is None:
+            raise RuntimeError("PlanTracker.command before set_plan")
+        la = max(self.lookahead_s, self.min_lookahead_m / max(speed, 1e-3))
+        target = self._point(tau + la)
+        d = target - pos
+        ld = max(float(np.hypot(*d)), 1e-3)
+        alpha = float(wrap_angle(np.arctan2(d[1], d[0]) - heading))
+        kappa = 2.0 * np.sin(alpha) / ld
+        beta = np.arcsin(np.clip(kappa * self.wheelbase / 2.0, -1.0, 1.0))
+        delta = float(np.clip(np.arctan(2.0 * np.tan(beta)), -self.max_steering, self.max_steering))
+        step = self.steering_rate * dt
+        self._steer = float(np.clip(delta, self._steer - step, self._steer + step))
+        v_target = self._speed(tau + 0.5)
+        a = float(np.clip(self.kp * (v_target - speed), self.acc_min, self.acc_max))
+        self._acc = float(np.clip(a, self._acc - self.jerk_down * dt, self._acc + self.jerk_up * dt))
+        return {"acceleration": self._acc, "steering": self._steer}
+
+
+# ----------------------------------------------------------------------------- episode log
+
+
+@dataclass
+class EpisodeLog:
+    """Per-frame record of one closed-loop episode (F frames at ``dt``; the planner drives from
+    ``start_frame``; ``plan_frames`` are the replanning frames).
+
+    Arrays: ``ego`` [F, 5] (x, y, heading, speed, acceleration), ``offroad`` [F] (a corner off every
+    lane), ``ttc_violation`` [F] (the constant-velocity projection 0.3/0.6/0.9 s ahead hits an agent
+    in front), ``collision`` [F] (at fault), ``collision_any`` [F], ``headway`` [F] s (NaN without
+    a leader in the lane within 100 m), ``reference_x`` [F] progress of the reference driver.
+    """
+
+    seed: int
+    suite: str
+    dt: float
+    start_frame: int
+    plan_frames: list[int]
+    ego: np.ndarray
+    offroad: np.ndarray
+    ttc_violation: np.ndarray
+    collision: np.ndarray
+    collision_any: np.ndarray
+    headway: np.ndarray
+    reference_x: np.ndarray
+    plans: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.ego.shape[0])
+
+
+# ----------------------------------------------------------------------------- the env
+
+
+def _make_env(suite: ScenarioSuite, seed: int):
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    cfg = dict(suite.config)
+    cfg["simulation_frequency"] = suite.simulation_frequency
+    cfg["policy_frequency"] = 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make(suite.env_id, config=cfg, render_mode=None)
+        env.reset(seed=seed)
+    return env
+
+
+def _leader_headway(road, ego, max_gap: float = 100.0) -> float:
+    try:
+        front, _ = road.neighbour_vehicles(ego, ego.lane_index)
+    except (KeyError, ValueError):
+        return float("nan")
+    if front is None:
+        return float("nan")
+    lane = road.network.get_lane(ego.lane_index)
+    gap = lane.local_coordinates(front.position)[0] - lane.local_coordinates(ego.position)[0]
+    gap -= (front.LENGTH + ego.LENGTH) / 2
+    if gap > max_gap:
+        return float("nan")
+    return float(max(gap, 0.0) / max(ego.speed, 0.1))
+
+
+def _offroad(road, ego) -> bool:
+    corners = box_corners(ego.position[0], ego.position[1], ego.heading, ego.LENGTH, ego.WIDTH)
+    lanes = road.network.lanes_list()
+    return not all(any(lane.on_lane(c, margin=0.0) for lane in lanes) for c in corners)
+
+
+def _ttc_violation(road, ego) -> bool:
+    others = [v for v in road.vehicles if v is not ego]
+    if not others:
+        return False
+    pos = np.array([v.position for v in others])
+    hd = np.array([v.heading for v in others])
+    sp = np.array([v.speed for v in others])
+    size = np.array([(v.LENGTH, v.WIDTH) for v in others])
+    c, s = np.cos(ego.heading), np.sin(ego.heading)
+    rel = pos - ego.position
+    ahead = rel[:, 0] * c + rel[:, 1] * s > 0  # agents in front of the ego
+    near = np.hypot(rel[:, 0], rel[:, 1]) < 60.0
+    sel = ahead & near
+    if not sel.any():
+        return False
+    for tau in TTC_HORIZONS:
+        e = box_corners(
+            ego.position[0] + ego.speed * c * tau,
+            ego.position[1] + ego.speed * s * tau,
+            ego.heading,
+            ego.LENGTH,
+            ego.WIDTH,
+        )
+        o = box_corners(
+            pos[sel, 0] + sp[sel] * np.cos(hd[sel]) * tau,
+            pos[sel, 1] + sp[sel] * np.sin(hd[sel]) * tau,
+            hd[sel],
+            size[sel, 0],
+            size[sel, 1],
+        )
+        if boxes_intersect(e, o).any():
+            return True
+    return False
+
+
+def _at_fault(road, ego) -> bool:
+    """A collision counts against the ego unless it was hit from behind in its own lane (rear-ended)."""
+    c, s = np.cos(ego.heading), np.sin(ego.heading)
+    for v in road.vehicles:
+        if v is ego or not v.crashed:
+            continue
+        rel = v.position - ego.position
+        lon, lat = rel[0] * c + rel[1] * s, -rel[0] * s + rel[1] * c
+        if np.hypot(*rel) > 2 * ego.LENGTH:
+            continue
+        if not (lon < -ego.LENGTH / 2 and abs(lat) < ego.WIDTH):
+            return True
+    return False
+
+
+class ClosedLoopDriving:
+    """A highway-env episode whose ego follows plans: ``reset(seed)`` -> scene, ``step(plan)`` -> scene.
+
+    Args:
+        schema: the planner's scene schema (``planner.schema``).
+        suite: scenario suite name or :class:`ScenarioSuite` (``envs/suites``).
+        replan_hz: replanning frequency (1 or 2 Hz; the plan is tracked in between).
+        duration_s: planner-driven seconds per episode (after the warm-up).
+        warmup_profile: the IDM/MOBIL profile that drives the warm-up and the reference.
+
+    Example:
+        >>> env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=1.0)  # doctest: +SKIP
+        >>> scene = env.reset(seed=0)  # a [1] scene TensorDict  # doctest: +SKIP
+        >>> while not env.done:  # doctest: +SKIP
+        ...     scene = env.step(planner.plan(scene, 8)["plan"][0].numpy())
+        >>> log = env.log()  # per-frame EpisodeLog for trajhf_rl.evaluation.pdms  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        schema: SceneSchema,
+        suite: str | ScenarioSuite = "highway",
+        *,
+        replan_hz: float = 2.0,
+        duration_s: float = 20.0,
+        warmup_profile: str = "normal",
+        tracker: PlanTracker | None = None,
+    ):
+        self.schema = schema
+        self.suite = suite if isinstance(suite, ScenarioSuite) else ScenarioSuite.load(suite)
+        self.freq = int(self.suite.simulation_frequency)
+        self.dt = 1.0 / self.freq
+        if not 0 < replan_hz <= self.freq or (self.freq / replan_hz) % 1:
+            raise ValueError(f"replan_hz={replan_hz} must divide the simulation frequency {self.freq} Hz")
+        self.replan_every = int(round(self.freq / replan_hz))
+        self.duration_frames = int(round(duration_s * self.freq))
+        self.profile = StyleProfile.load(warmup_profile)
+        self.tracker_template = tracker or PlanTracker()
+        self.stride = int(round(schema.dt / self.dt))
+        self._window = schema.history * self.stride + 1
+        self.done = True
+
+    # -- simulation helpers
+    def _prune(self) -> None:
+        p = self.suite.prune
+        if not p:
+            return
+        ex = self.ego.position[0]
+        self.road.vehicles = [
+            v for v in self.road.vehicles if v is self.ego or (-p["behind"] <= v.position[0] - ex <= p["ahead"])
+        ]
+
+    def _record(self) -> None:
+        f = self.frame
+        for v in self.road.vehicles:
+            k = id(v)
+            if k not in self._tracks:
+                self._tracks[k] = {"size": (float(v.LENGTH), float(v.WIDTH)), "rows": {}}
+            acc = float(v.action.get("acceleration", 0.0)) if isinstance(v.action, dict) else 0.0
+            self._tracks[k]["rows"][f] = (v.position[0], v.position[1], v.heading, v.speed, acc)
+        old = f - self._window
+        for k in list(self._tracks):
+            self._tracks[k]["rows"].pop(old, None)
+            if not self._tracks[k]["rows"]:
+                del self._tracks[k]
+        e = self.ego
+        self._log["ego"].append(
+            (e.position[0], e.position[1], e.heading, e.speed, float(e.action.get("acceleration", 0.0)))
+        )
+        self._log["offroad"].append(_offroad(self.road, e))
+        self._log["ttc"].append(_ttc_violation(self.road, e))
+        self._log["collision_any"].append(bool(e.crashed))
+        self._log["collision"].append(bool(e.crashed) and _at_fault(self.road, e))
+        self._log["headway"].append(_leader_headway(self.road, e))
+
+    def _advance(self) -> None:
+        self.road.act()
+        self.road.step(self.dt)
+        self.frame += 1
+        if self.frame % self.freq == 0:
+            self._prune()
+        self._record()
+
+    def _scene(self) -> TensorDict:
+        f0 = self.frame
+        lo = f0 - self._window + 1
+        nf = self._window + self.schema.future * self.stride  # the future is padding (invalid)
+        keys = [id(self.ego)] + [k for k in self._tracks if k != id(self.ego)]
+        a = len(keys)
+        xy, hd, sp, acc = np.zeros((a, nf, 2)), np.zeros((a, nf)), np.zeros((a, nf)), np.zeros((a, nf))
+        valid, size = np.zeros((a, nf), bool), np.zeros((a, 2))
+        for i, k in enumerate(keys):
+            tr = self._tracks[k]
+            size[i] = tr["size"]
+            for f, row in tr["rows"].items():
+                j = f - lo
+                if 0 <= j < self._window:
+                    xy[i, j], hd[i, j], sp[i, j], acc[i, j] = row[:2], row[2], row[3], row[4]
+                    valid[i, j] = True
+        last = self._window - 1
+        xy[0, last + 1 :] = xy[0, last]  # the ego's "future" is never read by the planner
+        hd[0, last + 1 :] = hd[0, last]
+        valid[0, last + 1 :] = True
+        ex = self.ego.position[0]
+        rec = Recording(
+            name=f"closed-loop-{self.seed}",
+            dt=self.dt,
+            xy=xy,
+            heading=hd,
+            speed=sp,
+            acc=acc,
+            valid=valid,
+            size=size,
+            lanes=lane_geometry(self.road, ex - 150.0, ex + 250.0),
+        )
+        s = extract_scene(rec, 0, last, self.schema)
+        s[SCENE.style] = np.int64(-1)
+        s[SCENE.source] = np.int64(0)
+        s[SCENE.recording_id] = np.int64(self.seed)
+        s[SCENE.time] = np.float32(self.frame * self.dt)
+        return stack_scenes([s], self.schema)
+
+    # -- public API
+    def reset(self, seed: int) -> TensorDict:
+        """Start the seeded episode, drive the warm-up with the profile, return the first scene [1]."""
+        self.seed = int(seed)
+        self.env = _make_env(self.suite, self.seed)
+        u = self.env.unwrapped
+        self.road = u.road
+        old = u.vehicle
+        self.ego = self.profile.vehicle_class().create_from(old)
+        self.ego.target_speed = self.profile.target_speed
+        self.road.vehicles[self.road.vehicles.index(old)] = self.ego
+        u.controlled_vehicles[0] = self.ego
+        self.frame, self._tracks = 0, {}
+        self._log = {k: [] for k in ("ego", "offroad", "ttc", "collision", "collision_any", "headway")}
+        self._prune()
+        self._record()
+        warm = int(round(self.suite.warmup_s * self.freq))
+        while self.frame < warm:
+            self._advance()
+        self.start_frame = self.frame
+        from highway_env.vehicle.kinematics import Vehicle
+
+        acc0 = float(self.ego.action.get("acceleration", 0.0)) if isinstance(self.ego.action, dict) else 0.0
+        self.ego.__class__ = Vehicle  # from now on the ego executes the tracker's actions only
+        self.ego.action = {"acceleration": acc0, "steering": 0.0}
+        self.tracker = dataclasses.replace(self.tracker_template)  # a fresh tracker state per episode
+        self.tracker._acc = acc0  # the jerk limit starts from the warm-up driver's acceleration
+        self.plan_frames: list[int] = []
+        self.plans: list[np.ndarray] = []
+        self.done = bool(self.ego.crashed)
+        return self._scene()
+
+    def step(self, plan) -> TensorDict | None:
+        """Track ``plan`` ([L, >=2] ego-frame poses at 0.5 s, metres) until the next replan.
+
+        Returns the next scene [1], or None when the episode ended (time up or a collision).
+        """
+        if self.done:
+            raise RuntimeError("step() on a finished episode; call reset(seed)")
+        plan = np.asarray(plan.detach().cpu() if isinstance(plan, torch.Tensor) else plan, float)
+        if plan.ndim != 2 or plan.shape[0] != self.schema.future or plan.shape[1] < 2:
+            raise ValueError(f"plan must be [{self.schema.future}, >=2] ego-frame poses, got shape {plan.shape}")
+        e = self.ego
+        self.tracker.set_plan(plan, e.position.copy(), float(e.heading), float(e.speed))
+        self.plan_frames.append(self.frame)
+        self.plans.append(plan)
+        for i in range(self.replan_every):
+            e.action = self.tracker.command(e.position, float(e.heading), float(e.speed), i * self.dt, self.dt)
+            self._advance()
+            if e.crashed or self.frame - self.start_frame >= self.duration_frames:
+                self.done = True
+                break
+        if self.done:
+            self.env.close()
+            return None
+        return self._scene()
+
+    def log(self) -> EpisodeLog:
+        """The per-frame log of the episode so far, with the reference driver's progress."""
+        ego = np.asarray(self._log["ego"], float)
+        ref = reference_rollout(self.suite, self.seed, self.profile, len(ego))
+        return EpisodeLog(
+            seed=self.seed,
+            suite=self.suite.name,
+            dt=self.dt,
+            start_frame=self.start_frame,
+            plan_frames=list(self.plan_frames),
+            ego=ego,
+            offroad=np.asarray(self._log["offroad"], bool),
+            ttc_violation=np.asarray(self._log["ttc"], bool),
+            collision=np.asarray(self._log["collision"], bool),
+            collision_any=np.asarray(self._log["collision_any"], bool),
+            headway=np.asarray(self._log["headway"], float),
+            reference_x=ref,
+            plans=list(self.plans),
+        )
+
+
+def reference_rollout(suite: ScenarioSuite, seed: int, profile: StyleProfile, frames: int) -> np.ndarray:
+    """Longitudinal position [frames] of the reference driver: ``profile`` drives the seeded episode.
+
+    After a crash the position is held (the reference makes no more progress).
+    """
+    env = _make_env(suite, seed)
+    u = env.unwrapped
+    road, old = u.road, u.vehicle
+    ego = profile.vehicle_class().create_from(old)
+    ego.target_speed = profile.target_speed
+    road.vehicles[road.vehicles.index(old)] = ego
+    dt, freq = 1.0 / suite.simulation_frequency, int(suite.simulation_frequency)
+    p = suite.prune
+
+    def prune() -> None:  # the same pruning as the planner's episode, so the warm-ups are identical
+        if p:
+            ex = ego.position[0]
+            road.vehicles = [v for v in road.vehicles if v is ego or (-p["behind"] <= v.position[0] - ex <= p["ahead"])]
+
+    prune()
+    out = np.zeros(frames)
+    for f in range(frames):
+        if f > 0 and not ego.crashed:
+            road.act()
+            road.step(dt)
+            if f % freq == 0:
+                prune()
+        out[f] = ego.position[0]
+    env.close()
+    return out
+
+
+def drive_episode(
+    planner, env: ClosedLoopDriving, seed: int, *, k: int = 8, generator: torch.Generator | None = None
+) -> EpisodeLog:
+    """One closed-loop episode with ``planner`` (its EM-aggregated plan of K samples) in the loop."""
+    dev = next(planner.parameters()).device
+    g = generator or torch.Generator(device=dev).manual_seed(seed)
+    scene = env.reset(seed)
+    planner.eval()
+    while scene is not None:
+        with torch.no_grad():
+            out = planner.plan(scene.to(dev), k, generator=g)
+        scene = env.step(out.get("plan")[0].float().cpu().numpy())
+    return env.log()

@@ -1,0 +1,162 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from trajhf_rl.data.schema import SceneSchema, validate
+from trajhf_rl.diffusion.actions import ActionNormalizer
+from trajhf_rl.envs.closed_loop import ClosedLoopDriving, PlanTracker, drive_episode
+from trajhf_rl.modules.denoiser import DenoiserConfig
+from trajhf_rl.modules.encoders import EncoderConfig
+from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
+
+
+def lane_keeping_plan(env: ClosedLoopDriving, speed: float, lane_y: float | None = None) -> np.ndarray:
+    """A scripted plan: hold the lane (or move to ``lane_y``) at ``speed``, in the ego frame."""
+    e = env.ego
+    t = np.arange(1, 9) * 0.5
+    y_now = e.position[1]
+    y_goal = y_now if lane_y is None else lane_y
+    wx = e.position[0] + speed * t
+    wy = y_now + np.clip(y_goal - y_now, -1.3 * t, 1.3 * t)  # 1.3 m/s sideways until the goal
+    c, s = np.cos(e.heading), np.sin(e.heading)
+    dx, dy = wx - e.position[0], wy - e.position[1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, np.zeros(8)], 1)
+
+
+def run_scripted(env, seed, speed, lane_y=None, steps=6):
+    scene = env.reset(seed)
+    for _ in range(steps):
+        if scene is None:
+            break
+        scene = env.step(lane_keeping_plan(env, speed, lane_y))
+    return env.log()
+
+
+def test_scene_matches_the_planner_schema_and_ego_is_at_origin():
+    env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=2.0)
+    scene = env.reset(seed=1)
+    validate(scene, SceneSchema())
+    assert scene.batch_size == (1,)
+    hist = scene.get(("ego", "history"))[0]
+    assert scene.get(("ego", "history_mask"))[0].all()
+    assert (hist[:, 0] < 0).all()  # the last 2 s lie behind the ego, oldest first
+    assert torch.all(hist[1:, 0] > hist[:-1, 0])
+
+
+def test_tracker_holds_speed_and_lane():
+    env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=3.0)
+    log = run_scripted(env, seed=2, speed=env_speed(env, 2))
+    drive = log.ego[log.start_frame :]
+    assert abs(drive[:, 3].mean() - drive[0, 3]) < 0.5
+    assert np.ptp(drive[:, 1]) < 0.3
+    assert not log.offroad.any()
+
+
+def env_speed(env, seed):
+    env.reset(seed)
+    return float(env.ego.speed)
+
+
+def test_tracker_follows_an_accelerating_plan_and_a_lane_change():
+    env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=5.0)
+    v0 = env_speed(env, 4)
+    y0 = float(env.ego.position[1])
+    target = y0 + 4.0 if y0 < 8 else y0 - 4.0  # highway-env lanes are 4 m apart
+    log = run_scripted(env, seed=4, speed=v0 + 3.0, lane_y=target, steps=10)
+    drive = log.ego[log.start_frame :]
+    if log.collision_any.any():
+        pytest.skip("traffic blocked the scripted manoeuvre in this seed")
+    assert drive[-1, 3] > v0 + 2.0
+    assert abs(drive[-1, 1] - target) < 0.6
+
+
+def test_same_seed_same_episode_and_bad_plans_rejected():
+    env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=1.0)
+    a = run_scripted(env, seed=5, speed=20.0)
+    b = run_scripted(env, seed=5, speed=20.0)
+    np.testing.assert_array_equal(a.ego, b.ego)
+    np.testing.assert_array_equal(a.reference_x, b.reference_x)
+    assert a.reference_x[a.start_frame] == pytest.approx(a.ego[a.start_frame, 0])  # same warm-up
+    env.reset(seed=5)
+    with pytest.raises(ValueError, match=r"plan must be \[8, >=2\]"):
+        env.step(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="replan_hz"):
+        ClosedLoopDriving(SceneSchema(), "highway", replan_hz=3.0)
+
+
+def test_tracker_rate_limits():
+    tr = PlanTracker()
+    plan = np.stack([np.arange(1, 9) * 20.0, np.full(8, 30.0), np.zeros(8)], 1)  # far left and fast
+    tr.set_plan(plan, np.zeros(2), 0.0, 10.0)
+    a = tr.command(np.zeros(2), 0.0, 10.0, 0.0, 0.1)
+    assert a["acceleration"] == pytest.approx(0.4)  # jerk_up 4 m/s^3 over 0.1 s
+    assert a["steering"] == pytest.approx(0.05)  # 0.5 rad/s over 0.1 s
+
+
+@pytest.fixture(scope="module")
+def tiny_planner_dir(tmp_path_factory):
+    torch.manual_seed(0)
+    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
+    norm = ActionNormalizer(torch.tensor([[10.0, 0.0]] * 8), torch.ones(8, 2))
+    p = DiffusionPlanner(cfg, SceneSchema(), norm)
+    out = tmp_path_factory.mktemp("cl") / "tiny"
+    p.save_pretrained(out)
+    return out
+
+
+def test_drive_episode_with_a_planner(tiny_planner_dir):
+    from trajhf_rl.modules.planner import load_planner
+
+    p = load_planner(tiny_planner_dir)
+    env = ClosedLoopDriving(p.schema, "highway", duration_s=2.0, replan_hz=1.0)
+    log = drive_episode(p, env, seed=0, k=2)
+    assert log.num_frames == log.start_frame + 1 + 20 or log.collision_any.any()  # frames 0 .. start + 2 s
+    assert len(log.plan_frames) == len(log.plans) >= 1
+    assert log.ego.shape == (log.num_frames, 5) and log.reference_x.shape == (log.num_frames,)
+
+
+def test_cli_closed_loop(tiny_planner_dir, tmp_path):
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "trajhf_rl.cli",
+            "eval",
+            "closed-loop",
+            "--checkpoint",
+            f"tiny={tiny_planner_dir}",
+            "--episodes",
+            "2",
+            "--duration",
+            "1",
+            "--k",
+            "2",
+            "--out",
+            str(tmp_path / "cl"),
+            "--json",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    s = out["planners"]["tiny"]["summary"]
+    for k in ("pdms", "nc", "dac", "ep", "ttc", "c", "collision_rate", "mean_speed", "headway_median"):
+        assert k in s
+    assert s["episodes"] == 2
+    assert (tmp_path / "cl" / "closed_loop.md").is_file() and (
+        tmp_path / "cl" / "closed_loop_distributions.png"
+    ).is_file()
+    bad = subprocess.run(
+        [sys.executable, "-m", "trajhf_rl.cli", "eval", "closed-loop", "--checkpoint", str(tmp_path / "nope")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode != 0 and "no planner checkpoint" in bad.stderr

@@ -1,0 +1,1 @@
+from .helpers import server, study  # noqa: F401  (fixtures)

@@ -4,6 +4,7 @@ pretrained: runs/pretrain/model     # planner checkpoint folder (model.safetenso
 data: data/highway-aggressive       # style dataset: train split = RL scenes and D_p for the refresh; val split = validation
 out: runs/finetune
 seed: 0
+data_fraction: 1.0                  # share of the train split used (data-scale ablation; seeded subset)
 objective: grpo                     # grpo | ppo | dpo | sl: the only change between the objectives
 reward: ade                         # ade: -ADE to the style ground truth | style_rule: rule-based style reward | rm: a reward model
 reward_model: null                  # for reward=rm: reward-model checkpoint folder (recipes/reward_model)

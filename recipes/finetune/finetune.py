@@ -146,6 +146,13 @@ def main(argv: list[str] | None = None) -> dict:
     if ds.schema != planner.schema:
         raise ValueError(f"{cfg['data']}: scene schema differs from the planner's")
     train, val, test = ds.split("train"), ds.split("val"), ds.split("test")
+    frac = float(cfg.get("data_fraction", 1.0))
+    if not 0.0 < frac <= 1.0:
+        raise ValueError(f"data_fraction must be in (0, 1], got {frac}")
+    if frac < 1.0:  # the data-scale ablation: a seeded subset of the train split (RL scenes, SL/DPO data, refresh)
+        n = train.batch_size[0]
+        keep = torch.randperm(n, generator=torch.Generator().manual_seed(seed + 5))[: max(1, round(frac * n))]
+        train = train[keep.sort().values]
     reward = make_reward(cfg, device)
     for p in planner.encoder.parameters():
         p.requires_grad_(bool(gc["train_encoder"]))

@@ -21,9 +21,7 @@ import torch
 from trajhf_rl.cli import MIXTURE
 from trajhf_rl.cli import main as cli
 from trajhf_rl.data.dataset import SceneDataset, write_dataset
-from trajhf_rl.data.style_stats import style_statistics
-from trajhf_rl.evaluation.boe import boe, reward_model_judge, style_oracle_judge
-from trajhf_rl.evaluation.planner_eval import evaluate_planner
+from trajhf_rl.evaluation.comparison import compare_planners
 from trajhf_rl.evaluation.plots import save_scene_grid
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
@@ -223,21 +221,15 @@ def main(argv: list[str] | None = None) -> dict:
     results: dict = {"style": style, "stages": log, "splits": {}}
     for split_name, ds_dir in ((style, d / style), ("normal", d / "normal")):
         test = SceneDataset(ds_dir).split("test")[: int(ec["max_scenes"])]
-        row: dict = {}
-        plans = {}
-        for name, m in models.items():
-            batches = (test[i : i + 64] for i in range(0, test.batch_size[0], 64))
-            outs: list = []
-            row[name] = evaluate_planner(m, batches, k=int(ec["k"]), seed=seed, outputs=outs)
-            plans[name] = (torch.cat([o.get("plan") for o in outs]), torch.cat([o.get("samples") for o in outs]))
-        h = style_oracle_judge(test, plans["DPGRPO"][0], plans["w/o FT"][0])
-        row["DPGRPO"]["boe_oracle"] = boe(h)["boe"]
-        h_rm = reward_model_judge(judge_model, test, plans["DPGRPO"][0], plans["w/o FT"][0])
-        row["DPGRPO"]["boe_rm_judge"] = boe(h_rm)["boe"]
-        gt_speed = style_statistics(test)["speed"]
-        row["speed_gt_mean"] = float(gt_speed.mean())
-        for name in models:
-            row[name]["speed_mean"] = float(style_statistics(test, plans[name][0])["speed"].mean())
+        row, plans = compare_planners(
+            models, test, reference="w/o FT", judge_model=judge_model, k=int(ec["k"]), seed=seed
+        )
+        save_scene_grid(
+            test[:12],
+            out / "report" / f"samples_{split_name}_dpgrpo.png",
+            samples=plans["DPGRPO"][1][:12],
+            plans=plans["DPGRPO"][0][:12],
+        )
         results["splits"][split_name] = row
         save_scene_grid(
             test[:12],

@@ -40,3 +40,40 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     again = _recipe().main(["style=aggressive", f"out={out}", *tiny])
     assert all(v == "kept" for v in again["stages"].values())
     assert json.loads((out / "report" / "results.json").read_text())["style"] == "aggressive"
+
+
+def test_experiment_script_tables_intervals_and_resume(tmp_path):
+    """Two seeds of SL and DPGRPO plus one point of each ablation on a tiny pipeline folder."""
+    base = tmp_path / "pipe"
+    _recipe().main(["style=aggressive", f"out={base}", *TINY])
+    out = tmp_path / "exp"
+    args = [
+        f"styles={{aggressive: {base}}}",
+        f"out={out}",
+        f"docs={tmp_path / 'results.md'}",
+        "seeds=2",
+        "workers=2",
+        "rows=[sl, grpo]",
+        "rl.iterations=2",
+        "rl.refresh_steps=1",
+        "alpha_ablation.values=[1.0, 0.1]",
+        "scale_ablation.fractions=[0.5, 1.0]",
+        "dpo_beta_sweep.values=[5.0]",
+        "evaluate.k=2",
+        "evaluate.max_scenes=4",
+        "common={grpo.num_scenes: 2, grpo.group_size: 2, offline.steps: 2, offline.batch_size: 4, refresh.batch_size: 4}",
+    ]
+    exp = load_recipe("pipeline/experiment")
+    res = exp.main(args)
+    rows = res["styles"]["aggressive"]["aggressive"]
+    assert set(rows) == {"w/o FT", "SL", "RL (DPGRPO)"}
+    cell = rows["RL (DPGRPO)"]["min_ade"]
+    assert cell["n"] == 2 and cell["ci95"] >= 0  # a mean and an interval over the two seeds
+    assert 0 <= rows["SL"]["boe_oracle"]["mean"] <= 1
+    assert set(res["ablations"]["alpha"]) == {"1.0", "0.1"} and set(res["ablations"]["data_scale"]) == {"0.5", "1.0"}
+    text = (tmp_path / "results.md").read_text()
+    assert "## BC-weight ablation" in text and "W1(plan speeds, GT speeds)" in text and "beta = 5.0" in text
+    assert (out / "figures" / "velocity_aggressive.png").is_file()
+    again = exp.main(args)  # finished runs and evaluations are reused
+    assert all(v == 0.0 for v in again["finetune_seconds"].values())
+    assert again["styles"]["aggressive"]["aggressive"]["SL"]["min_ade"] == rows["SL"]["min_ade"]

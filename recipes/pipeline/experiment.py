@@ -1,0 +1,424 @@
+"""The paper's comparisons and ablations, from finished pipeline folders, with seeds and intervals.
+
+    python recipes/pipeline/experiment.py [key=value ...]        (see experiment.yaml)
+
+Top to bottom: config -> the job list (per style: the Table 2 rows SL / RL / PPO / DPO x seeds;
+on one style: the BC-weight ablation, the data-scale ablation, the DPO beta sweep) -> finetune
+jobs in worker processes (each one `recipes/finetune/finetune.py` run; finished jobs are skipped)
+-> evaluation of every model and of w/o FT on the style and the normal test splits, with the
+same sampling seed per seed -> mean and 95 % t-interval over seeds -> velocity distributions ->
+results.json, results.md and plots. Every number in the report is computed here.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_CONFIG = Path(__file__).with_name("experiment.yaml")
+METRICS = ("min_ade", "mean_ade", "min_fde", "mean_fde", "diversity")
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+ROW_NAMES = {"wo_ft": "w/o FT", "sl": "SL", "grpo": "RL (DPGRPO)", "ppo": "PPO", "dpo": "DPO"}
+
+
+def ci95(values) -> tuple[float, float]:
+    """Mean and half-width of a 95 % Student-t interval."""
+    v = np.asarray([x for x in values if x is not None and not math.isnan(x)], float)
+    if len(v) == 0:
+        return float("nan"), float("nan")
+    if len(v) == 1:
+        return float(v[0]), float("nan")
+    return float(v.mean()), float(T95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
+
+
+# ----------------------------------------------------------------------------- jobs
+
+
+def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, extra: dict) -> list[str]:
+    base = Path(cfg["styles"][style])
+    rl = cfg["rl"]
+    args = {
+        "pretrained": base / "pretrain" / "model",
+        "data": base / "dp",
+        "out": out,
+        "objective": objective,
+        "reward": "rm",
+        "reward_model": base / "reward_model" / "model",
+        "seed": seed,
+        "grpo.lr": rl["lr"],
+        "grpo.alpha": rl["alpha"],
+        "grpo.iterations": rl["iterations"],
+        "refresh.steps": rl["refresh_steps"],
+        "eval.every": 100000,
+        "eval.max_scenes": 16,
+        "eval.test_max_scenes": 16,
+        "checkpoint.every": 20,
+        "threads": 1,
+        "progress": "false",
+        **(cfg.get("common") or {}),
+        **extra,
+    }
+    return [f"{k}={v}" for k, v in args.items()]
+
+
+def build_jobs(cfg: dict) -> list[dict]:
+    """Every finetune run: {style, tag, objective, seed, extra}; tags name the row or ablation point."""
+    jobs = []
+    seeds = range(int(cfg["seeds"]))
+    for style in cfg["styles"]:
+        for row in cfg["rows"]:
+            for s in seeds:
+                jobs.append({"style": style, "tag": row, "objective": row, "seed": s, "extra": {}})
+    ab = cfg.get("alpha_ablation")
+    if ab and ab["style"] in cfg["styles"]:
+        for a in ab["values"]:
+            if float(a) == float(cfg["rl"]["alpha"]):
+                continue  # the RL row
+            for s in seeds:
+                jobs.append(
+                    {
+                        "style": ab["style"],
+                        "tag": f"alpha{a}",
+                        "objective": "grpo",
+                        "seed": s,
+                        "extra": {"grpo.alpha": a},
+                    }
+                )
+    sc = cfg.get("scale_ablation")
+    if sc and sc["style"] in cfg["styles"]:
+        for f in sc["fractions"]:
+            if float(f) == 1.0:
+                continue
+            for s in seeds:
+                jobs.append(
+                    {
+                        "style": sc["style"],
+                        "tag": f"data{f}",
+                        "objective": "grpo",
+                        "seed": s,
+                        "extra": {"data_fraction": f},
+                    }
+                )
+    bs = cfg.get("dpo_beta_sweep")
+    if bs and bs["style"] in cfg["styles"]:
+        for b in bs["values"]:
+            jobs.append(
+                {"style": bs["style"], "tag": f"beta{b}", "objective": "dpo", "seed": 0, "extra": {"dpo.beta": b}}
+            )
+    return jobs
+
+
+def job_dir(cfg: dict, job: dict) -> Path:
+    return Path(cfg["out"]) / "runs" / job["style"] / job["tag"] / f"seed{job['seed']}"
+
+
+def run_finetune(cfg: dict, job: dict) -> dict:
+    out = job_dir(cfg, job)
+    if (out / "summary.json").is_file():
+        return {**job, "seconds": 0.0, "skipped": True}
+    out.mkdir(parents=True, exist_ok=True)
+    args = finetune_args(cfg, job["style"], job["objective"], job["seed"], out, job["extra"])
+    t0 = time.perf_counter()
+    with open(out / "stdout.log", "w") as log:
+        r = subprocess.run(
+            [sys.executable, str(REPO / "recipes" / "finetune" / "finetune.py"), *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=REPO,
+        )
+    if r.returncode != 0:
+        raise RuntimeError(f"finetune {job['style']}/{job['tag']}/seed{job['seed']} failed: see {out / 'stdout.log'}")
+    return {**job, "seconds": time.perf_counter() - t0, "skipped": False}
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
+    """Metrics of one model (``tag`` "wo_ft" = the pretrained planner) on both test splits; cached."""
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.evaluation.comparison import compare_planners
+    from trajhf_rl.modules.planner import load_planner
+    from trajhf_rl.modules.reward_model import load_reward_model
+
+    torch.set_num_threads(1)
+    base = Path(cfg["styles"][style])
+    cache = Path(cfg["out"]) / "eval" / style / tag / f"seed{seed}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    pre = load_planner(base / "pretrain" / "model")
+    models = {"w/o FT": pre}
+    if tag != "wo_ft":
+        models[tag] = load_planner(job_dir(cfg, {"style": style, "tag": tag, "seed": seed}) / "model")
+    judge = load_reward_model(base / "judge_model" / "model")
+    ec = cfg["evaluate"]
+    res: dict = {"style": style, "tag": tag, "seed": seed, "splits": {}}
+    for split, ds in ((style, base / "data" / style), ("normal", base / "data" / "normal")):
+        test = SceneDataset(ds).split("test")[: int(ec["max_scenes"])]
+        rows, plans = compare_planners(models, test, reference="w/o FT", judge_model=judge, k=int(ec["k"]), seed=seed)
+        name = tag if tag != "wo_ft" else "w/o FT"
+        r = {k: v for k, v in rows[name].items() if k != "scenes"}
+        r["speed_gt_mean"] = rows["speed_gt_mean"]
+        if split == style:  # the velocity distribution of the plans (and the ground truth) on the style split
+            from trajhf_rl.data.style_stats import style_statistics
+
+            r["plan_speeds"] = style_statistics(test, plans[name][0])["speed"].tolist()
+            r["gt_speeds"] = style_statistics(test)["speed"].tolist()
+        res["splits"][split] = r
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(res))
+    return res
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def aggregate(evals: list[dict], split: str) -> dict:
+    out: dict = {}
+    for key in (*METRICS, "boe_oracle", "boe_rm_judge", "speed_mean", "em_ade"):
+        vals = [e["splits"][split].get(key) for e in evals]
+        if any(v is not None for v in vals):
+            m, h = ci95([v for v in vals if v is not None])
+            out[key] = {"mean": m, "ci95": h, "n": sum(v is not None for v in vals)}
+    return out
+
+
+def fmt(cell: dict | None, digits: int = 3) -> str:
+    if not cell:
+        return "-"
+    if math.isnan(cell["ci95"]):
+        return f"{cell['mean']:.{digits}f}"
+    return f"{cell['mean']:.{digits}f} ± {cell['ci95']:.{digits}f}"
+
+
+def table(rows: dict[str, dict], first: str) -> list[str]:
+    lines = [
+        f"| {first} | minADE | meanADE | minFDE | meanFDE | Diversity | BOE (oracle) | BOE (RM judge) | mean speed |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, a in rows.items():
+        cells = [fmt(a.get(m)) for m in (*METRICS, "boe_oracle", "boe_rm_judge")] + [fmt(a.get("speed_mean"), 2)]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def wasserstein_table(evals_by_row: dict[str, list[dict]], style: str) -> list[str]:
+    from trajhf_rl.evaluation.comparison import wasserstein_1d
+
+    lines = ["| model | W1(plan speeds, GT speeds) m/s | mean plan speed | mean GT speed |", "|---|---|---|---|"]
+    for name, evs in evals_by_row.items():
+        if not evs:
+            continue
+        w = [wasserstein_1d(e["splits"][style]["plan_speeds"], e["splits"][style]["gt_speeds"]) for e in evs]
+        ps = [float(np.mean(e["splits"][style]["plan_speeds"])) for e in evs]
+        gs = float(np.mean(evs[0]["splits"][style]["gt_speeds"]))
+        wm, wh = ci95(w)
+        pm, ph = ci95(ps)
+        lines.append(f"| {name} | {fmt({'mean': wm, 'ci95': wh})} | {fmt({'mean': pm, 'ci95': ph}, 2)} | {gs:.2f} |")
+    return lines
+
+
+def velocity_plot(evals_by_row: dict[str, list[dict]], style: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    first = next(iter(evals_by_row.values()))[0]["splits"][style]
+    gt = np.asarray(first["gt_speeds"])
+    bins = np.linspace(min(gt.min(), 10), max(gt.max(), 32), 45)
+    ax.hist(gt, bins=bins, density=True, color="#bbbbbb", label="ground truth")
+    for name, evs in evals_by_row.items():
+        if not evs:
+            continue
+        sp = np.concatenate([e["splits"][style]["plan_speeds"] for e in evs])
+        ax.hist(sp, bins=bins, density=True, histtype="step", linewidth=1.6, label=name)
+    ax.set_xlabel("mean speed of the plan over 4 s (m/s)")
+    ax.set_ylabel("density")
+    ax.set_title(f"{style} test split: predicted vs ground-truth speeds (all seeds)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def ablation_plot(points: list[tuple[float, dict]], xlabel: str, path: Path, logx: bool = False) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    xs = [p[0] for p in points]
+    for ax, key, label in ((axes[0], "min_ade", "minADE (m)"), (axes[1], "boe_oracle", "BOE vs w/o FT (oracle)")):
+        m = [p[1][key]["mean"] for p in points]
+        e = [0 if math.isnan(p[1][key]["ci95"]) else p[1][key]["ci95"] for p in points]
+        ax.errorbar(xs, m, yerr=e, marker="o", capsize=3)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(label)
+        if logx:
+            ax.set_xscale("log")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    sys.path.insert(0, str(REPO / "src"))
+    from trajhf_rl.training.config import load_config
+
+    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    for style, base in cfg["styles"].items():
+        for need in ("pretrain/model", "dp", "reward_model/model", "judge_model/model", f"data/{style}", "data/normal"):
+            if not (Path(base) / need).exists():
+                raise FileNotFoundError(
+                    f"styles.{style}: {base}/{need} is missing; "
+                    f"run `trajhf-rl pipeline --style {style} --out {base}` first"
+                )
+    figs = Path(cfg["figures"] or out / "figures")
+    t0 = time.perf_counter()
+    jobs = build_jobs(cfg)
+    workers = int(cfg["workers"])
+    timings = []
+    print(f"[experiment] {len(jobs)} finetune runs, {workers} workers", flush=True)
+    with ThreadPoolExecutor(workers) as ex:  # finetunes are subprocesses; evaluation releases the GIL in torch
+        futs = [ex.submit(run_finetune, cfg, j) for j in jobs]
+        for i, f in enumerate(as_completed(futs), 1):
+            r = f.result()
+            timings.append(r)
+            print(
+                f"[experiment] {i}/{len(jobs)} {r['style']}/{r['tag']}/seed{r['seed']} {r['seconds']:.0f} s", flush=True
+            )
+    # evaluation (w/o FT once per style and seed)
+    seeds = range(int(cfg["seeds"]))
+    ev_jobs = {(s, "wo_ft", sd) for s in cfg["styles"] for sd in seeds}
+    ev_jobs |= {(j["style"], j["tag"], j["seed"]) for j in jobs}
+    evals: dict = {}
+    with ThreadPoolExecutor(workers) as ex:  # finetunes are subprocesses; evaluation releases the GIL in torch
+        futs = {ex.submit(evaluate_job, cfg, *k): k for k in sorted(ev_jobs)}
+        for f in as_completed(futs):
+            evals[futs[f]] = f.result()
+    print(f"[experiment] evaluated {len(evals)} models", flush=True)
+
+    def group(style, tag):
+        return [evals[(style, tag, sd)] for sd in seeds if (style, tag, sd) in evals]
+
+    results: dict = {"config": cfg, "styles": {}, "ablations": {}}
+    md = [
+        "# Results: TrajHF comparisons and ablations on our data",
+        "",
+        "Written by `recipes/pipeline/experiment.py` from the runs in "
+        f"`{out}`; every figure is the mean over {len(seeds)} seeds with a 95 % Student-t interval "
+        "(± half-width). BOE is against w/o FT on the same scenes (ties count as better-or-equal).",
+        "",
+    ]
+    for style in cfg["styles"]:
+        tags = ["wo_ft", *cfg["rows"]]
+        st: dict = {}
+        for split in (style, "normal"):
+            st[split] = {ROW_NAMES[t]: aggregate(group(style, t), split) for t in tags}
+        results["styles"][style] = st
+        md += [f"## {style}", "", f"Pipeline folder: `{cfg['styles'][style]}`.", ""]
+        for split in (style, "normal"):
+            md += [f"### {split} test split", "", *table(st[split], "model"), ""]
+        base = st[style]["w/o FT"]
+        rl = st[style]["RL (DPGRPO)"]
+        sl = st[style].get("SL")
+        if base.get("min_ade") and rl.get("min_ade"):
+            d_ade = 100 * (rl["min_ade"]["mean"] - base["min_ade"]["mean"]) / base["min_ade"]["mean"]
+            d_fde = 100 * (rl["min_fde"]["mean"] - base["min_fde"]["mean"]) / base["min_fde"]["mean"]
+            md.append(
+                f"DPGRPO vs w/o FT on the {style} split: minADE {d_ade:+.1f} %, minFDE {d_fde:+.1f} %, "
+                f"BOE (oracle) {fmt(rl.get('boe_oracle'))}, BOE (RM judge) {fmt(rl.get('boe_rm_judge'))}."
+            )
+            results["styles"][style]["dpgrpo_vs_wo_ft_pct"] = {"min_ade": d_ade, "min_fde": d_fde}
+        if sl and rl.get("min_ade"):
+            for split in (style, "normal"):
+                a, b = st[split]["RL (DPGRPO)"]["min_ade"], st[split]["SL"]["min_ade"]
+                order = "RL < SL" if a["mean"] < b["mean"] else "RL >= SL"
+                md.append(f"minADE on the {split} split: RL {fmt(a)} vs SL {fmt(b)} ({order}).")
+        md.append("")
+        by_row = {ROW_NAMES[t]: group(style, t) for t in tags}
+        velocity_plot(by_row, style, figs / f"velocity_{style}.png")
+        md += [
+            f"Velocity distributions ({style} split, EM plans): "
+            f"![velocity]({_rel(figs / f'velocity_{style}.png', cfg)})",
+            "",
+        ]
+        md += wasserstein_table(by_row, style) + [""]
+
+    ab = cfg.get("alpha_ablation")
+    if ab and ab["style"] in cfg["styles"]:
+        s = ab["style"]
+        pts = []
+        for a in ab["values"]:
+            tag = "grpo" if float(a) == float(cfg["rl"]["alpha"]) else f"alpha{a}"
+            pts.append((float(a), aggregate(group(s, tag), s)))
+        results["ablations"]["alpha"] = {str(a): p for a, p in pts}
+        md += [f"## BC-weight ablation ({s} split)", "", *table({f"alpha = {a}": p for a, p in pts}, "alpha"), ""]
+        ablation_plot(pts, "BC weight alpha", figs / "ablation_alpha.png", logx=True)
+        md += [f"![alpha]({_rel(figs / 'ablation_alpha.png', cfg)})", ""]
+    sc = cfg.get("scale_ablation")
+    if sc and sc["style"] in cfg["styles"]:
+        s = sc["style"]
+        pts = []
+        for f in sc["fractions"]:
+            tag = "grpo" if float(f) == 1.0 else f"data{f}"
+            pts.append((float(f), aggregate(group(s, tag), s)))
+        results["ablations"]["data_scale"] = {str(f): p for f, p in pts}
+        md += [
+            f"## Data-scale ablation ({s} split)",
+            "",
+            *table({f"{int(100 * f)} % of D_p": p for f, p in pts}, "D_p"),
+            "",
+        ]
+        ablation_plot(pts, "share of D_p", figs / "ablation_data_scale.png")
+        md += [f"![data scale]({_rel(figs / 'ablation_data_scale.png', cfg)})", ""]
+    bs = cfg.get("dpo_beta_sweep")
+    if bs and bs["style"] in cfg["styles"]:
+        s = bs["style"]
+        rows = {}
+        for b in bs["values"]:
+            e = evals.get((s, f"beta{b}", 0))
+            if e:
+                rows[f"beta = {b}"] = aggregate([e], s)
+        results["ablations"]["dpo_beta"] = rows
+        md += [f"## Diffusion-DPO beta sweep ({s} split, seed 0)", "", *table(rows, "beta"), ""]
+    wall = time.perf_counter() - t0
+    results["seconds"] = wall
+    results["finetune_seconds"] = {f"{r['style']}/{r['tag']}/seed{r['seed']}": r["seconds"] for r in timings}
+    md += [f"Wall time of this run: {wall / 60:.1f} min ({workers} workers); skipped finished runs count 0 s.", ""]
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    text = "\n".join(md)
+    (out / "results.md").write_text(text)
+    if cfg.get("docs"):
+        Path(cfg["docs"]).write_text(text)
+    print(text)
+    return results
+
+
+def _rel(path: Path, cfg: dict) -> str:
+    """Figure links relative to where the Markdown is copied (docs) or to OUT."""
+    where = Path(cfg["docs"]).parent if cfg.get("docs") else Path(cfg["out"])
+    try:
+        return str(Path(path).resolve().relative_to(where.resolve()))
+    except ValueError:
+        return str(Path(path).resolve())
+
+
+if __name__ == "__main__":
+    main()

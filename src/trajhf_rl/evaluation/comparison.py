@@ -1,0 +1,72 @@
+"""Compare planners on one test split: displacement metrics, diversity, BOE per judge, speeds.
+
+Shared by the pipeline report and the experiment script, so both compute every figure the same way.
+
+Example:
+    >>> rows, plans = compare_planners({"w/o FT": pre, "RL": rl}, test, reference="w/o FT")  # doctest: +SKIP
+    >>> rows["RL"]["min_ade"], rows["RL"]["boe_oracle"]  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from trajhf_rl.data.style_stats import style_statistics
+from trajhf_rl.evaluation.boe import boe, reward_model_judge, style_oracle_judge
+from trajhf_rl.evaluation.planner_eval import evaluate_planner
+
+
+def compare_planners(
+    models: dict,
+    test: TensorDict,
+    *,
+    reference: str | None = None,
+    judge_model=None,
+    k: int = 8,
+    seed: int = 0,
+    batch_size: int = 64,
+) -> tuple[dict, dict]:
+    """Metrics of each planner on ``test`` (same sampling seed for all).
+
+    Returns ``(rows, plans)``: ``rows[name]`` holds min/mean ADE/FDE, diversity, EM ADE/FDE, the
+    mean speed of the EM plans, and, for every model but ``reference``, ``boe_oracle`` (the style
+    oracle judge) and ``boe_rm_judge`` (when ``judge_model`` is given) against the reference;
+    ``plans[name] = (EM plans [N, L, 3], samples [N, K, L, 3])``. ``rows["speed_gt_mean"]`` is the
+    ground truth's mean speed.
+    """
+    rows: dict = {}
+    plans: dict = {}
+    n = test.batch_size[0]
+    for name, m in models.items():
+        outs: list = []
+        batches = (test[i : i + batch_size] for i in range(0, n, batch_size))
+        rows[name] = evaluate_planner(m, batches, k=k, seed=seed, outputs=outs)
+        plans[name] = (torch.cat([o.get("plan") for o in outs]), torch.cat([o.get("samples") for o in outs]))
+        rows[name]["speed_mean"] = float(style_statistics(test, plans[name][0])["speed"].mean())
+    if reference is not None:
+        for name in models:
+            if name == reference:
+                continue
+            rows[name]["boe_oracle"] = boe(style_oracle_judge(test, plans[name][0], plans[reference][0]))["boe"]
+            if judge_model is not None:
+                h = reward_model_judge(judge_model, test, plans[name][0], plans[reference][0])
+                rows[name]["boe_rm_judge"] = boe(h)["boe"]
+    rows["speed_gt_mean"] = float(style_statistics(test)["speed"].mean())
+    return rows, plans
+
+
+def wasserstein_1d(a, b) -> float:
+    """Wasserstein-1 distance between two empirical 1-D distributions (same units as the samples).
+
+    Example:
+        >>> wasserstein_1d([0.0, 1.0], [1.0, 2.0])
+        1.0
+    """
+    a = np.sort(np.asarray(a, float).ravel())
+    b = np.sort(np.asarray(b, float).ravel())
+    if len(a) == 0 or len(b) == 0:
+        return float("nan")
+    q = np.linspace(0.0, 1.0, max(len(a), len(b)) * 2 + 1)[1:-1]
+    return float(np.mean(np.abs(np.quantile(a, q) - np.quantile(b, q))))

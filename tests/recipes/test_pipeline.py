@@ -61,7 +61,8 @@ def test_experiment_script_tables_intervals_and_resume(tmp_path):
         "dpo_beta_sweep.values=[5.0]",
         "evaluate.k=2",
         "evaluate.max_scenes=4",
-        "common={grpo.num_scenes: 2, grpo.group_size: 2, offline.steps: 2, offline.batch_size: 4, refresh.batch_size: 4}",
+        "common={grpo.num_scenes: 2, grpo.group_size: 2, offline.steps: 2, "
+        "offline.batch_size: 4, refresh.batch_size: 4}",
     ]
     exp = load_recipe("pipeline/experiment")
     res = exp.main(args)

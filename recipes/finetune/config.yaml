@@ -27,6 +27,7 @@ ppo:                                # objective=ppo: ClipPPOLoss + critic + GAE 
   clip_epsilon: 0.2
   kl_coef: 0.1
   lmbda: 0.95
+  critic_warmup: 10                 # first iterations train the critic only (the policy waits for useful advantages)
 offline:                            # objective=sl (eps-MSE on D_p) and objective=dpo (Diffusion-DPO on pairs)
   steps: 200
   batch_size: 32

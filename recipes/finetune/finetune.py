@@ -282,6 +282,8 @@ def main(argv: list[str] | None = None) -> dict:
                 t0 = time.perf_counter()
                 losses = loss_fn(batch) if objective == "grpo" else ppo_loss(batch)
                 total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+                if objective == "ppo" and it < int(cfg["ppo"].get("critic_warmup", 0)):
+                    total = losses["loss_critic"]  # critic warm-up: fit V before the policy follows its advantages
                 m["time/loss"] = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 opt.zero_grad(set_to_none=True)

@@ -23,8 +23,8 @@ finetune:
   num_scenes: 16
   group_size: 8
   lr: 1.0e-4                        # with lr 3e-4 and alpha 0.1 the policy hacks the reward model (docs/pipeline.md)
-  alpha: 1.0                        # BC weight; the paper's 0.1 was measured against its much larger reward model data
-  refresh_steps: 0                  # 50 eps-MSE steps on D_p alone doubled meanADE in the measured run
+  alpha: 1.0                        # BC weight; alpha 0.1 triples meanADE here (docs/pipeline.md)
+  refresh_steps: 50                 # supervised eps-MSE refresh on D_p after RL
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split

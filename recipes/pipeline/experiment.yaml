@@ -15,7 +15,7 @@ workers: 2                          # finetune/evaluation processes (one torch t
 rows: [sl, grpo, ppo, dpo]          # Table 2 rows besides w/o FT
 rl:                                 # the RL (DPGRPO) row; also the base of the ablations
   lr: 1.0e-4
-  alpha: 0.1
+  alpha: 1.0
   refresh_steps: 50
   iterations: 80
 common:                             # every finetune run (any recipes/finetune key)

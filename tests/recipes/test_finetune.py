@@ -117,3 +117,26 @@ def test_other_objectives_are_one_config_change(setup, tmp_path, objective):
     after = load_planner(out / "model").state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("net."))
     assert json.loads((out / "model" / "config.json").read_text())["objective"] == objective
+
+
+def test_ppo_critic_warmup_leaves_the_policy_unchanged(setup, tmp_path):
+    out = tmp_path / "warm"
+    before = load_planner(setup / "pre").state_dict()
+    a = args(setup, out, iters=2)
+    a = [x for x in a if not x.startswith("refresh.steps")] + [
+        "refresh.steps=0",
+        "objective=ppo",
+        "ppo.critic_warmup=2",
+    ]
+    _recipe().main(a)
+    after = load_planner(out / "model").state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # only the critic trained
+    state = torch.load(out / "ckpt" / "last.pt", weights_only=False)
+    assert state["critic"] is not None
+
+
+def test_data_fraction_subsets_the_train_split(setup, tmp_path):
+    with pytest.raises(ValueError, match=r"data_fraction must be in \(0, 1\]"):
+        _recipe().main([*args(setup, tmp_path / "bad"), "data_fraction=0"])
+    s = _recipe().main([*args(setup, tmp_path / "half", iters=1), "data_fraction=0.5"])
+    assert "test/min_ade" in s["after"]

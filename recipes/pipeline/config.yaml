@@ -6,6 +6,8 @@ style: aggressive                   # aggressive | defensive | a user style in e
 out: runs/pipeline-aggressive
 seed: 0
 threads: 2
+source: highway                     # highway (generated) | commonroad (recorded driving, e.g. NGSIM)
+commonroad_dir: ../shared/data/ngsim-commonroad   # for source=commonroad: a folder of CommonRoad XML files
 data:
   mixture: null                     # pretraining styles, e.g. normal:0.7,aggressive:0.15,defensive:0.15 (null: that default)
   mixture_scenes: 3000              # pretraining set size
@@ -16,6 +18,7 @@ pretrain:
   steps: 2500
 mine:
   reject_below: 0.3                 # model rejection: drop scenes the planner covers (minADE@8, m)
+  split: all                        # source=commonroad: which split of the recordings to mine (all: the data are few)
 reward_model:
   epochs: 30
 finetune:

@@ -56,7 +56,25 @@ def main(argv: list[str] | None = None) -> dict:
     dc = cfg["data"]
     common = ["--workers", str(dc["workers"]), "--quiet"]
 
+    source = cfg.get("source", "highway")
+    if source not in ("highway", "commonroad"):
+        raise ValueError(f"source must be 'highway' or 'commonroad', got {source!r}")
+
+    def data_commonroad():
+        # recorded driving is itself the mixture: pretrain on it, mine the style from it, test on its test split
+        if not (d / "recorded" / "card.json").exists():
+            folder = Path(cfg["commonroad_dir"])
+            if not folder.is_dir():
+                raise FileNotFoundError(f"commonroad_dir: {folder} is not a folder of CommonRoad XML files")
+            _cli(["data", "commonroad", str(folder), "--out", str(d / "recorded"), "--stride", "0.5", "--quiet"])
+        for link in ("mixture", "normal"):
+            if not (d / link).exists():
+                (d / link).symlink_to("recorded")
+        (d / "done").write_text("ok")
+
     def data():
+        if source == "commonroad":
+            return data_commonroad()
         if not (d / "mixture" / "card.json").exists():
             _cli(
                 [
@@ -137,7 +155,9 @@ def main(argv: list[str] | None = None) -> dict:
                 "--style",
                 style,
                 "--data",
-                str(d / style),
+                str(d / ("recorded" if source == "commonroad" else style)),
+                "--split",
+                str(cfg["mine"].get("split", "train")) if source == "commonroad" else "train",
                 "--planner",
                 str(pre / "model"),
                 "--out",
@@ -150,6 +170,8 @@ def main(argv: list[str] | None = None) -> dict:
         ),
         log,
     )
+    if source == "commonroad" and not (d / style).exists():
+        (d / style).symlink_to(Path("..") / "dp")  # the style test split is D_p's test split
     rm = out / "reward_model"
     _stage(
         "reward_model",

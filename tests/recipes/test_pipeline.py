@@ -78,3 +78,20 @@ def test_experiment_script_tables_intervals_and_resume(tmp_path):
     again = exp.main(args)  # finished runs and evaluations are reused
     assert all(v == 0.0 for v in again["finetune_seconds"].values())
     assert again["styles"]["aggressive"]["aggressive"]["SL"]["min_ade"] == rows["SL"]["min_ade"]
+
+
+def test_pipeline_source_errors(tmp_path):
+    import pytest
+
+    with pytest.raises(ValueError, match="source must be 'highway' or 'commonroad'"):
+        _recipe().main(["style=aggressive", f"out={tmp_path / 'a'}", "source=carla", *TINY])
+    with pytest.raises(FileNotFoundError, match="commonroad_dir: .* is not a folder"):
+        _recipe().main(
+            [
+                "style=aggressive",
+                f"out={tmp_path / 'b'}",
+                "source=commonroad",
+                f"commonroad_dir={tmp_path / 'none'}",
+                *TINY,
+            ]
+        )

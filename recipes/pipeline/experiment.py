@@ -43,8 +43,17 @@ def ci95(values) -> tuple[float, float]:
 # ----------------------------------------------------------------------------- jobs
 
 
+def style_entry(cfg: dict, name: str) -> tuple[Path, str]:
+    """(pipeline folder, target style) of a ``styles`` entry: ``name: FOLDER`` or ``name: {folder, style}``
+    (the second form lets one style appear twice, e.g. ``aggressive@mixture``)."""
+    v = cfg["styles"][name]
+    if isinstance(v, dict):
+        return Path(v["folder"]), str(v.get("style", name))
+    return Path(v), name
+
+
 def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, extra: dict) -> list[str]:
-    base = Path(cfg["styles"][style])
+    base, _ = style_entry(cfg, style)
     rl = cfg["rl"]
     args = {
         "pretrained": base / "pretrain" / "model",
@@ -151,7 +160,7 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     from trajhf_rl.modules.reward_model import load_reward_model
 
     torch.set_num_threads(1)
-    base = Path(cfg["styles"][style])
+    base, target = style_entry(cfg, style)
     cache = Path(cfg["out"]) / "eval" / style / tag / f"seed{seed}.json"
     if cache.is_file():
         return json.loads(cache.read_text())
@@ -162,13 +171,13 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     judge = load_reward_model(base / "judge_model" / "model")
     ec = cfg["evaluate"]
     res: dict = {"style": style, "tag": tag, "seed": seed, "splits": {}}
-    for split, ds in ((style, base / "data" / style), ("normal", base / "data" / "normal")):
+    for split, ds in (("style", base / "data" / target), ("normal", base / "data" / "normal")):
         test = SceneDataset(ds).split("test")[: int(ec["max_scenes"])]
         rows, plans = compare_planners(models, test, reference="w/o FT", judge_model=judge, k=int(ec["k"]), seed=seed)
         name = tag if tag != "wo_ft" else "w/o FT"
         r = {k: v for k, v in rows[name].items() if k != "scenes"}
         r["speed_gt_mean"] = rows["speed_gt_mean"]
-        if split == style:  # the velocity distribution of the plans (and the ground truth) on the style split
+        if split == "style":  # the velocity distribution of the plans (and the ground truth) on the style split
             from trajhf_rl.data.style_stats import style_statistics
 
             r["plan_speeds"] = style_statistics(test, plans[name][0])["speed"].tolist()
@@ -211,16 +220,16 @@ def table(rows: dict[str, dict], first: str) -> list[str]:
     return lines
 
 
-def wasserstein_table(evals_by_row: dict[str, list[dict]], style: str) -> list[str]:
+def wasserstein_table(evals_by_row: dict[str, list[dict]]) -> list[str]:
     from trajhf_rl.evaluation.comparison import wasserstein_1d
 
     lines = ["| model | W1(plan speeds, GT speeds) m/s | mean plan speed | mean GT speed |", "|---|---|---|---|"]
     for name, evs in evals_by_row.items():
         if not evs:
             continue
-        w = [wasserstein_1d(e["splits"][style]["plan_speeds"], e["splits"][style]["gt_speeds"]) for e in evs]
-        ps = [float(np.mean(e["splits"][style]["plan_speeds"])) for e in evs]
-        gs = float(np.mean(evs[0]["splits"][style]["gt_speeds"]))
+        w = [wasserstein_1d(e["splits"]["style"]["plan_speeds"], e["splits"]["style"]["gt_speeds"]) for e in evs]
+        ps = [float(np.mean(e["splits"]["style"]["plan_speeds"])) for e in evs]
+        gs = float(np.mean(evs[0]["splits"]["style"]["gt_speeds"]))
         wm, wh = ci95(w)
         pm, ph = ci95(ps)
         lines.append(f"| {name} | {fmt({'mean': wm, 'ci95': wh})} | {fmt({'mean': pm, 'ci95': ph}, 2)} | {gs:.2f} |")
@@ -234,14 +243,14 @@ def velocity_plot(evals_by_row: dict[str, list[dict]], style: str, path: Path) -
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 3.6))
-    first = next(iter(evals_by_row.values()))[0]["splits"][style]
+    first = next(iter(evals_by_row.values()))[0]["splits"]["style"]
     gt = np.asarray(first["gt_speeds"])
     bins = np.linspace(min(gt.min(), 10), max(gt.max(), 32), 45)
     ax.hist(gt, bins=bins, density=True, color="#bbbbbb", label="ground truth")
     for name, evs in evals_by_row.items():
         if not evs:
             continue
-        sp = np.concatenate([e["splits"][style]["plan_speeds"] for e in evs])
+        sp = np.concatenate([e["splits"]["style"]["plan_speeds"] for e in evs])
         ax.hist(sp, bins=bins, density=True, histtype="step", linewidth=1.6, label=name)
     ax.set_xlabel("mean speed of the plan over 4 s (m/s)")
     ax.set_ylabel("density")
@@ -282,11 +291,12 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
-    for style, base in cfg["styles"].items():
+    for name in cfg["styles"]:
+        base, style = style_entry(cfg, name)
         for need in ("pretrain/model", "dp", "reward_model/model", "judge_model/model", f"data/{style}", "data/normal"):
             if not (Path(base) / need).exists():
                 raise FileNotFoundError(
-                    f"styles.{style}: {base}/{need} is missing; "
+                    f"styles.{name}: {base}/{need} is missing; "
                     f"run `trajhf-rl pipeline --style {style} --out {base}` first"
                 )
     figs = Path(cfg["figures"] or out / "figures")
@@ -327,39 +337,38 @@ def main(argv: list[str] | None = None) -> dict:
         "",
     ]
     for style in cfg["styles"]:
+        folder, target = style_entry(cfg, style)
         tags = ["wo_ft", *cfg["rows"]]
+        splits = (("style", f"{target} (style)"), ("normal", "normal"))
         st: dict = {}
-        for split in (style, "normal"):
+        for split, _ in splits:
             st[split] = {ROW_NAMES[t]: aggregate(group(style, t), split) for t in tags}
         results["styles"][style] = st
-        md += [f"## {style}", "", f"Pipeline folder: `{cfg['styles'][style]}`.", ""]
-        for split in (style, "normal"):
-            md += [f"### {split} test split", "", *table(st[split], "model"), ""]
-        base = st[style]["w/o FT"]
-        rl = st[style]["RL (DPGRPO)"]
-        sl = st[style].get("SL")
+        md += [f"## {style}", "", f"Pipeline folder: `{folder}`; target style `{target}`.", ""]
+        for split, label in splits:
+            md += [f"### {label} test split", "", *table(st[split], "model"), ""]
+        base = st["style"]["w/o FT"]
+        rl = st["style"]["RL (DPGRPO)"]
+        sl = st["style"].get("SL")
         if base.get("min_ade") and rl.get("min_ade"):
             d_ade = 100 * (rl["min_ade"]["mean"] - base["min_ade"]["mean"]) / base["min_ade"]["mean"]
             d_fde = 100 * (rl["min_fde"]["mean"] - base["min_fde"]["mean"]) / base["min_fde"]["mean"]
             md.append(
-                f"DPGRPO vs w/o FT on the {style} split: minADE {d_ade:+.1f} %, minFDE {d_fde:+.1f} %, "
+                f"DPGRPO vs w/o FT on the {target} split: minADE {d_ade:+.1f} %, minFDE {d_fde:+.1f} %, "
                 f"BOE (oracle) {fmt(rl.get('boe_oracle'))}, BOE (RM judge) {fmt(rl.get('boe_rm_judge'))}."
             )
             results["styles"][style]["dpgrpo_vs_wo_ft_pct"] = {"min_ade": d_ade, "min_fde": d_fde}
         if sl and rl.get("min_ade"):
-            for split in (style, "normal"):
+            for split, label in splits:
                 a, b = st[split]["RL (DPGRPO)"]["min_ade"], st[split]["SL"]["min_ade"]
                 order = "RL < SL" if a["mean"] < b["mean"] else "RL >= SL"
-                md.append(f"minADE on the {split} split: RL {fmt(a)} vs SL {fmt(b)} ({order}).")
+                md.append(f"minADE on the {label} split: RL {fmt(a)} vs SL {fmt(b)} ({order}).")
         md.append("")
         by_row = {ROW_NAMES[t]: group(style, t) for t in tags}
-        velocity_plot(by_row, style, figs / f"velocity_{style}.png")
-        md += [
-            f"Velocity distributions ({style} split, EM plans): "
-            f"![velocity]({_rel(figs / f'velocity_{style}.png', cfg)})",
-            "",
-        ]
-        md += wasserstein_table(by_row, style) + [""]
+        fig = figs / f"velocity_{style.replace('@', '_')}.png"
+        velocity_plot(by_row, target, fig)
+        md += [f"Velocity distributions ({target} split, EM plans): ![velocity]({_rel(fig, cfg)})", ""]
+        md += wasserstein_table(by_row) + [""]
 
     ab = cfg.get("alpha_ablation")
     if ab and ab["style"] in cfg["styles"]:
@@ -367,7 +376,7 @@ def main(argv: list[str] | None = None) -> dict:
         pts = []
         for a in ab["values"]:
             tag = "grpo" if float(a) == float(cfg["rl"]["alpha"]) else f"alpha{a}"
-            pts.append((float(a), aggregate(group(s, tag), s)))
+            pts.append((float(a), aggregate(group(s, tag), "style")))
         results["ablations"]["alpha"] = {str(a): p for a, p in pts}
         md += [f"## BC-weight ablation ({s} split)", "", *table({f"alpha = {a}": p for a, p in pts}, "alpha"), ""]
         ablation_plot(pts, "BC weight alpha", figs / "ablation_alpha.png", logx=True)
@@ -378,7 +387,7 @@ def main(argv: list[str] | None = None) -> dict:
         pts = []
         for f in sc["fractions"]:
             tag = "grpo" if float(f) == 1.0 else f"data{f}"
-            pts.append((float(f), aggregate(group(s, tag), s)))
+            pts.append((float(f), aggregate(group(s, tag), "style")))
         results["ablations"]["data_scale"] = {str(f): p for f, p in pts}
         md += [
             f"## Data-scale ablation ({s} split)",
@@ -395,7 +404,7 @@ def main(argv: list[str] | None = None) -> dict:
         for b in bs["values"]:
             e = evals.get((s, f"beta{b}", 0))
             if e:
-                rows[f"beta = {b}"] = aggregate([e], s)
+                rows[f"beta = {b}"] = aggregate([e], "style")
         results["ablations"]["dpo_beta"] = rows
         md += [f"## Diffusion-DPO beta sweep ({s} split, seed 0)", "", *table(rows, "beta"), ""]
     wall = time.perf_counter() - t0

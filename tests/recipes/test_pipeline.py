@@ -66,7 +66,7 @@ def test_experiment_script_tables_intervals_and_resume(tmp_path):
     ]
     exp = load_recipe("pipeline/experiment")
     res = exp.main(args)
-    rows = res["styles"]["aggressive"]["aggressive"]
+    rows = res["styles"]["aggressive"]["style"]
     assert set(rows) == {"w/o FT", "SL", "RL (DPGRPO)"}
     cell = rows["RL (DPGRPO)"]["min_ade"]
     assert cell["n"] == 2 and cell["ci95"] >= 0  # a mean and an interval over the two seeds
@@ -77,7 +77,7 @@ def test_experiment_script_tables_intervals_and_resume(tmp_path):
     assert (out / "figures" / "velocity_aggressive.png").is_file()
     again = exp.main(args)  # finished runs and evaluations are reused
     assert all(v == 0.0 for v in again["finetune_seconds"].values())
-    assert again["styles"]["aggressive"]["aggressive"]["SL"]["min_ade"] == rows["SL"]["min_ade"]
+    assert again["styles"]["aggressive"]["style"]["SL"]["min_ade"] == rows["SL"]["min_ade"]
 
 
 def test_pipeline_source_errors(tmp_path):

@@ -1,11 +1,10 @@
 #!/usr/bin/env bash
-# The main job: install, then build the default datasets (highway normal/aggressive/defensive,
-# 1,000 scenes each, plus the NGSIM scenes when ../shared/data/ngsim-commonroad exists) and print
-# their cards. Extra arguments go to `trajhf-rl data defaults`.
+# The main job: install, then run the whole TrajHF pipeline for one driving style on generated
+# highway data (data, pretraining, preference mining, autoencoder + reward model, judge reward
+# model, DPGRPO finetuning, evaluation) and print its results table. Stages resume.
+#   STYLE=defensive bash scripts/main.sh        # another style;  extra key=value overrides pass through
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-NGSIM="${NGSIM_DIR:-../shared/data/ngsim-commonroad}"
-extra=()
-[ -d "$NGSIM" ] && extra+=(--ngsim "$NGSIM")
-"${VENV:-.venv}/bin/trajhf-rl" data defaults --out "${DATA_DIR:-data}" "${extra[@]}" "$@"
+STYLE="${STYLE:-aggressive}"
+"${VENV:-.venv}/bin/trajhf-rl" pipeline --style "$STYLE" --out "${OUT:-runs/pipeline-$STYLE}" "$@"

@@ -1,7 +1,7 @@
 # The whole TrajHF pipeline for one driving style on generated highway data:
 #   trajhf-rl pipeline --style aggressive [--out DIR] [key=value ...]
 # Stages (each resumes; a finished stage is not redone): data, pretrain, mine, reward_model,
-# finetune, evaluate, report.
+# judge_model, finetune, evaluate, report.
 style: aggressive                   # aggressive | defensive | a user style in envs/styles (the target)
 out: runs/pipeline-aggressive
 seed: 0
@@ -9,7 +9,10 @@ threads: 2
 source: highway                     # highway (generated) | commonroad (recorded driving, e.g. NGSIM)
 commonroad_dir: ../shared/data/ngsim-commonroad   # for source=commonroad: a folder of CommonRoad XML files
 data:
-  mixture: null                     # pretraining styles, e.g. normal:0.7,aggressive:0.15,defensive:0.15 (null: that default)
+  mixture: "normal:1.0"             # pretraining styles. normal:1.0 = a planner of normal driving that the style
+                                    # finetuning must move; the 70/15/15 mixture (normal:0.7,aggressive:0.15,defensive:0.15)
+                                    # is METHOD.md's mirror of the paper, but there the ego's 2 s history gives the
+                                    # profile away and the pretrained planner already fits the style (docs/pipeline.md)
   mixture_scenes: 3000              # pretraining set size
   style_scenes: 2000                # target-style scenes (with the normal counterfactual, for mining)
   normal_scenes: 500                # the normal test split

@@ -18,12 +18,13 @@ reward_model:
   margin: 1.0
   lr: 1.0e-3                        # the paper's 2e-5 is for its large model; see docs/reward_model.md
   batch_size: 32
-  epochs: 30
-  patience: 5                       # early stopping on validation pairwise accuracy (then loss)
+  epochs: 50
+  patience: 10                      # early stopping on validation accuracy (then loss); 5 stopped a small NGSIM D_p at epoch 6, unfit
   freeze_encoder: true              # keep the planner's condition encoders fixed (better on small D_p)
   weight_decay: 0.0
 device: cpu                         # cpu | cuda | cuda:N | auto (planner sampling and reward-model training)
 amp: none                           # none | bf16 (autocast of the forwards; the Bradley-Terry loss in float32)
+cv_folds: 0                         # > 1: also a k-fold cross-validated accuracy by recording (for small D_p)
 logger: csv
 threads: 2
 progress: true

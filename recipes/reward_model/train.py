@@ -42,27 +42,8 @@ from trajhf_rl.training.state import epoch_batches, make_logger, seed_everything
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
-    torch.set_num_threads(int(cfg["threads"]))
-    info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 300)))
-    check_divisible(int(cfg["reward_model"]["batch_size"]), info)
-    out = Path(cfg["out"])
-    out.mkdir(parents=True, exist_ok=True)
-    seed = int(cfg["seed"])
-    seed_everything(seed)
-    t0 = time.perf_counter()
-
-    device = resolve_device(cfg.get("device", "cpu"), info.local_rank)
-    amp = check_amp(cfg.get("amp", "none"))
-    planner = load_planner(cfg["planner"]).to(device)
-    dp = SceneDataset(cfg["dp"])
-    splits = {s: dp.split(s)[:] for s in ("train", "val", "test")}
-    for s, td in splits.items():
-        if td.batch_size[0] == 0:
-            raise ValueError(f"{cfg['dp']}: split '{s}' is empty; mine more preference scenes")
-
-    # x_raw: q planner samples per scene; the autoencoder is fit on the train split
+def make_pairs(planner, splits: dict, cfg: dict, seed: int) -> tuple[dict, list]:
+    """x_raw (q planner samples per scene), the autoencoder fit on splits["train"], and the pairs of every split."""
     q = int(cfg["q"])
     raw = {s: planner_samples(planner, td, q, seed=seed + i) for i, (s, td) in enumerate(splits.items())}
     ac = cfg["autoencoder"]
@@ -81,10 +62,14 @@ def main(argv: list[str] | None = None) -> dict:
             progress=cfg["progress"],
         )
         ae.eval()
-    pairs = {s: build_pairs(splits[s], raw[s], ae) for s in splits}
+    return {s: build_pairs(splits[s], raw[s], ae) for s in splits}, ae_hist
 
-    # reward model and its loss
+
+def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logger=None, progress: bool = False):
+    """Bradley-Terry training with early stopping on validation accuracy (then loss); returns
+    (model on the CPU with its best weights, best (accuracy, -loss), epochs run)."""
     rc = cfg["reward_model"]
+    torch.manual_seed(seed)
     model = RewardModel(
         planner.schema,
         RewardModelConfig(dim=int(rc["dim"]), heads=int(rc["heads"]), hidden=int(rc["hidden"])),
@@ -101,12 +86,11 @@ def main(argv: list[str] | None = None) -> dict:
         lr=float(rc["lr"]),
         weight_decay=float(rc.get("weight_decay", 0.0)),
     )
-    logger = make_logger(cfg["logger"], out, "logs") if info.is_main else None
     train = pairs["train"]
     n_train = train.batch_size[0]
     bs = min(int(rc["batch_size"]), n_train)
-    best, best_state, bad, step = (-1.0, float("inf")), None, 0, 0
-    for epoch in tqdm(range(int(rc["epochs"])), desc="reward model", disable=not cfg["progress"]):
+    best, best_state, bad, step, epoch = (-1.0, float("inf")), None, 0, 0, 0
+    for epoch in tqdm(range(int(rc["epochs"])), desc="reward model", disable=not progress):
         model.train()
         for idx in epoch_batches(n_train, bs, seed, epoch, drop_last=info.enabled):
             batch = train[shard_batch(idx, info)].to(device)  # every rank builds the same pairs; each takes a shard
@@ -137,7 +121,74 @@ def main(argv: list[str] | None = None) -> dict:
             if bad >= int(rc["patience"]):
                 break
     model.load_state_dict(best_state)
-    model.cpu().eval()  # normalisation, evaluation and export on the CPU (small)
+    return model.cpu().eval(), best, epoch + 1
+
+
+def cross_validate(planner, dp_scenes, cfg: dict, seed: int, device, amp: str, info, folds: int) -> dict:
+    """k-fold cross-validation by recording: for each fold, the autoencoder, pairs and a fresh
+    reward model are fit on the other folds (one of them held out for early stopping) and tested
+    on the fold. Every preference scene is tested exactly once, which small D_p (NGSIM) need."""
+    if folds < 3:
+        raise ValueError(f"cv_folds must be >= 3 (one fold tests, one stops early, the rest train), got {folds}")
+    rec = dp_scenes.get(SCENE.recording_id)
+    uniq = torch.unique(rec)
+    if len(uniq) < folds:
+        raise ValueError(f"cv_folds={folds} but D_p has only {len(uniq)} recordings")
+    perm = uniq[torch.randperm(len(uniq), generator=torch.Generator().manual_seed(seed + 31))]
+    fold_of = {int(r): i % folds for i, r in enumerate(perm.tolist())}
+    fid = torch.tensor([fold_of[int(r)] for r in rec.tolist()])
+    correct, total, per_fold = 0, 0, []
+    for f in range(folds):
+        val_f = (f + 1) % folds
+        splits = {
+            "train": dp_scenes[(fid != f) & (fid != val_f)],
+            "val": dp_scenes[fid == val_f],
+            "test": dp_scenes[fid == f],
+        }
+        pairs, _ = make_pairs(planner, splits, {**cfg, "progress": False}, seed + 100 * (f + 1))
+        model, _, _ = fit(planner, pairs, cfg, seed + 100 * (f + 1), device, amp, info)
+        acc = pairwise_accuracy(model, pairs["test"])
+        n = pairs["test"].batch_size[0]
+        correct += acc * n
+        total += n
+        per_fold.append(acc)
+    mean = correct / total
+    t = torch.tensor(per_fold)
+    half = float(2.776 * t.std() / folds**0.5) if folds == 5 else float(1.96 * t.std() / folds**0.5)
+    return {
+        "cv_folds": folds,
+        "cv_accuracy": mean,
+        "cv_pairs": total,
+        "cv_fold_accuracy": per_fold,
+        "cv_fold_ci95": half,
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    torch.set_num_threads(int(cfg["threads"]))
+    info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 300)))
+    check_divisible(int(cfg["reward_model"]["batch_size"]), info)
+    out = Path(cfg["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    seed = int(cfg["seed"])
+    seed_everything(seed)
+    t0 = time.perf_counter()
+
+    device = resolve_device(cfg.get("device", "cpu"), info.local_rank)
+    amp = check_amp(cfg.get("amp", "none"))
+    planner = load_planner(cfg["planner"]).to(device)
+    dp = SceneDataset(cfg["dp"])
+    splits = {s: dp.split(s)[:] for s in ("train", "val", "test")}
+    for s, td in splits.items():
+        if td.batch_size[0] == 0:
+            raise ValueError(f"{cfg['dp']}: split '{s}' is empty; mine more preference scenes")
+
+    # x_raw: q planner samples per scene; the autoencoder is fit on the train split; pairs per split
+    pairs, ae_hist = make_pairs(planner, splits, cfg, seed)
+    logger = make_logger(cfg["logger"], out, "logs") if info.is_main else None
+    model, best, epochs_run = fit(planner, pairs, cfg, seed, device, amp, info, logger, progress=cfg["progress"])
+    train = pairs["train"]
     # normalisation statistics of the reward on the training pairs
     r_c, r_i = pair_rewards(model, train)
     r_all = torch.cat([r_c, r_i])
@@ -147,7 +198,7 @@ def main(argv: list[str] | None = None) -> dict:
     # evaluation
     res: dict = {
         "pairs": {s: int(p.batch_size[0]) for s, p in pairs.items()},
-        "epochs_run": epoch + 1,
+        "epochs_run": epochs_run,
         "best_val_accuracy": best[0],
         "autoencoder_final_loss": ae_hist[-1] if ae_hist else None,
     }
@@ -167,6 +218,10 @@ def main(argv: list[str] | None = None) -> dict:
                 fn(te.get(PREF.chosen), v_te),
                 fn(te.get(gen_key), v_te),
             )
+    folds = int(cfg.get("cv_folds", 0))
+    if folds:  # k-fold estimate of held-out accuracy over all of D_p (by recording)
+        everything = torch.cat([splits[s] for s in ("train", "val", "test")])
+        res.update(cross_validate(planner, everything, cfg, seed, device, amp, info, folds))
     res["seconds"] = time.perf_counter() - t0
     res["world_size"] = info.world_size
     if not info.is_main:  # the model, pairs and results are written once, by rank 0

@@ -51,6 +51,37 @@ def test_reward_model_recipe(tmp_path, highway_scenes):
     assert json.loads((tmp_path / "rm" / "results.json").read_text())["epochs_run"] <= 3
 
 
+def test_reward_model_cross_validation(tmp_path, highway_scenes):
+    scenes = stack_scenes(highway_scenes[0], SceneSchema())
+    write_dataset(tmp_path / "dp", scenes, schema=SceneSchema(), meta={"source": "highway", "style": "aggressive"})
+    torch.manual_seed(0)
+    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
+    DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
+        tmp_path / "pre"
+    )
+    base = [
+        f"planner={tmp_path / 'pre'}",
+        f"dp={tmp_path / 'dp'}",
+        "reward_model.dim=16",
+        "reward_model.heads=2",
+        "reward_model.epochs=2",
+        "autoencoder.epochs=2",
+        "threads=1",
+        "progress=false",
+    ]
+    res = _recipe().main([*base, f"out={tmp_path / 'rm'}", "cv_folds=3"])
+    n_rec = len(set(scenes["recording_id"].tolist()))
+    assert res["cv_folds"] == 3 and len(res["cv_fold_accuracy"]) == 3
+    assert res["cv_pairs"] == 3 * scenes.batch_size[0]  # every scene's q = 3 pairs tested exactly once
+    assert 0.0 <= res["cv_accuracy"] <= 1.0
+    import pytest
+
+    with pytest.raises(ValueError, match=f"only {n_rec} recordings"):
+        _recipe().main([*base, f"out={tmp_path / 'rm2'}", f"cv_folds={n_rec + 1}"])
+    with pytest.raises(ValueError, match="cv_folds must be >= 3"):
+        _recipe().main([*base, f"out={tmp_path / 'rm3'}", "cv_folds=2"])
+
+
 def test_mining_cli_needs_counterfactuals(tmp_path, highway_scenes):
     scenes = stack_scenes(highway_scenes[0], SceneSchema())
     write_dataset(tmp_path / "ds", scenes, schema=SceneSchema(), meta={"source": "highway", "style": "normal"})

@@ -324,7 +324,13 @@ def cmd_label_serve(args: argparse.Namespace) -> int:
     from trajhf_rl.labeling.server import serve
 
     try:
-        serve(args.study, host=args.host, port=args.port, quiet=not args.access_log)
+        serve(
+            args.study,
+            host=args.host,
+            port=args.port,
+            quiet=not args.access_log,
+            announce=lambda line: print(line, flush=True),
+        )
     except OSError as e:
         raise ValueError(f"--host {args.host} --port {args.port}: cannot listen there ({e.strerror or e})") from None
     return 0

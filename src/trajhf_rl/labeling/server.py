@@ -16,9 +16,11 @@ annotator's queue and answers):
 from __future__ import annotations
 
 import json
+import logging
 import re
 import sys
 import threading
+from collections.abc import Callable
 from html import escape
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -27,6 +29,7 @@ from urllib.parse import parse_qs, urlsplit
 from trajhf_rl.labeling.render import plan_speed, scene_svg
 from trajhf_rl.labeling.study import AnswerError, Study
 
+log = logging.getLogger(__name__)
 TOKEN_RE = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
 PAIR_RE = re.compile(r"^[0-9a-f]{24}$")
 MAX_BODY = 2048
@@ -217,14 +220,22 @@ class StudyHandler(BaseHTTPRequestHandler):
             self._error(e.status, str(e))
 
 
-def serve(study_dir: str, host: str = "127.0.0.1", port: int = 8765, quiet: bool = True) -> None:
-    """Serve a study until interrupted; prints the address and each annotator's URL."""
+def serve(
+    study_dir: str,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    quiet: bool = True,
+    announce: Callable[[str], None] | None = None,
+) -> None:
+    """Serve a study until interrupted; ``announce`` (default: the logger) gets the address and
+    each annotator's URL, one line each (the CLI prints them)."""
+    say = announce or log.info
     study = Study(study_dir)
     httpd = StudyServer((host, port), study, quiet=quiet)
     h, p = httpd.server_address[:2]
-    print(f"serving study {study.path} on http://{h}:{p}", flush=True)
+    say(f"serving study {study.path} on http://{h}:{p}")
     for name, tok in study.tokens().items():
-        print(f"  {name}: http://{h}:{p}/a/{tok}", flush=True)
+        say(f"  {name}: http://{h}:{p}/a/{tok}")
     try:
         httpd.serve_forever()
     except KeyboardInterrupt:

@@ -1,14 +1,18 @@
 # Finetuning a pretrained planner toward a driving style.
+#   python recipes/finetune/finetune.py style=aggressive objective=grpo|ppo|dpo|sl reward=rm   (from runs/pipeline-aggressive)
 #   python recipes/finetune/finetune.py pretrained=runs/pretrain/model data=data/highway-aggressive [key=value ...]
-pretrained: runs/pretrain/model     # planner checkpoint folder (model.safetensors + config.json)
-data: data/highway-aggressive       # style dataset: train split = RL scenes and D_p for the refresh; val split = validation
+pipeline: runs/pipeline-{style}     # with style=S, the keys left null come from this pipeline folder: pretrained
+                                    # (pretrain/model), data (dp, the preference scenes), reward_model and eval_data (data/S)
+pretrained: null                    # planner checkpoint folder (model.safetensors + config.json)
+data: null                          # style dataset: train split = RL scenes and D_p for the refresh; val split = validation
+eval_data: null                     # dataset whose test split scores before/after (null: data's test split)
 out: runs/finetune
 seed: 0
 data_fraction: 1.0                  # share of the train split used (data-scale ablation; seeded subset)
 objective: grpo                     # grpo | ppo | dpo | sl: the only change between the objectives
 reward: ade                         # ade: -ADE to the style ground truth | style_rule: rule-based style reward | rm: a reward model
 reward_model: null                  # for reward=rm: reward-model checkpoint folder (recipes/reward_model)
-style: aggressive                   # for reward=style_rule: aggressive | defensive
+style: aggressive                   # the target style: picks the pipeline folder; reward=style_rule knows aggressive | defensive
 grpo:
   iterations: 60                    # collector batches
   num_scenes: 16                    # B scenes per batch

@@ -123,8 +123,44 @@ def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int
     return {f"{prefix}/{k}": v for k, v in res.items() if k != "scenes"}
 
 
+def resolve_inputs(cfg: dict) -> dict:
+    """Fill ``pretrained``, ``data``, ``reward_model`` (for reward=rm) and ``eval_data`` left null from
+    the style's pipeline folder (``pipeline`` formatted with ``style``), so ``style=`` selects them.
+    ``eval_data`` comes from the folder only with ``data`` (an explicit ``data=`` is scored on its own
+    test split)."""
+    need = [k for k in ("pretrained", "data") if not cfg.get(k)]
+    if not cfg.get("data") and not cfg.get("eval_data"):  # an explicit data= keeps its own test split
+        need.append("eval_data")
+    if cfg["reward"] == "rm" and not cfg.get("reward_model"):
+        need.append("reward_model")
+    if not need:
+        return cfg
+    if not cfg.get("pipeline"):
+        missing = [k for k in need if k != "eval_data"]
+        if missing:
+            raise ValueError(f"set {', '.join(f'{k}=' for k in missing)} or style= with a pipeline folder")
+        return cfg
+    base = Path(str(cfg["pipeline"]).format(style=cfg["style"]))
+    paths = {
+        "pretrained": base / "pretrain" / "model",
+        "data": base / "dp",
+        "reward_model": base / "reward_model" / "model",
+        "eval_data": base / "data" / str(cfg["style"]),
+    }
+    for k in need:
+        if not paths[k].exists():
+            if k == "eval_data":
+                continue  # the data's own test split then
+            raise FileNotFoundError(
+                f"{k}: not given and {paths[k]} does not exist (run `trajhf-rl pipeline --style {cfg['style']}` "
+                f"or set {k}=)"
+            )
+        cfg[k] = str(paths[k])
+    return cfg
+
+
 def main(argv: list[str] | None = None) -> dict:
-    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    cfg = resolve_inputs(load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv))
     objective = cfg["objective"]
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
@@ -146,6 +182,11 @@ def main(argv: list[str] | None = None) -> dict:
     if ds.schema != planner.schema:
         raise ValueError(f"{cfg['data']}: scene schema differs from the planner's")
     train, val, test = ds.split("train"), ds.split("val"), ds.split("test")
+    if cfg.get("eval_data"):  # e.g. the style's full test split rather than D_p's
+        eds = SceneDataset(cfg["eval_data"])
+        if eds.schema != planner.schema:
+            raise ValueError(f"{cfg['eval_data']}: scene schema differs from the planner's")
+        test = eds.split("test")
     frac = float(cfg.get("data_fraction", 1.0))
     if not 0.0 < frac <= 1.0:
         raise ValueError(f"data_fraction must be in (0, 1], got {frac}")

@@ -53,11 +53,13 @@ def style_entry(cfg: dict, name: str) -> tuple[Path, str]:
 
 
 def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, extra: dict) -> list[str]:
-    base, _ = style_entry(cfg, style)
+    base, target = style_entry(cfg, style)
     rl = cfg["rl"]
     args = {
+        "style": target,
         "pretrained": base / "pretrain" / "model",
         "data": base / "dp",
+        "eval_data": base / "data" / target,
         "out": out,
         "objective": objective,
         "reward": "rm",

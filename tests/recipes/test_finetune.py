@@ -140,3 +140,26 @@ def test_data_fraction_subsets_the_train_split(setup, tmp_path):
         _recipe().main([*args(setup, tmp_path / "bad"), "data_fraction=0"])
     s = _recipe().main([*args(setup, tmp_path / "half", iters=1), "data_fraction=0.5"])
     assert "test/min_ade" in s["after"]
+
+
+def test_style_selects_inputs_from_a_pipeline_folder(setup, tmp_path):
+    """style=S with pipeline=DIR/{style} picks the pretrained planner, D_p and the evaluation split."""
+    import shutil
+
+    pipe = tmp_path / "pipe-aggressive"
+    (pipe / "pretrain").mkdir(parents=True)
+    shutil.copytree(setup / "pre", pipe / "pretrain" / "model")
+    shutil.copytree(setup / "ds", pipe / "dp")
+    (pipe / "data").mkdir()
+    shutil.copytree(setup / "ds", pipe / "data" / "aggressive")
+    a = [x for x in args(setup, tmp_path / "run", iters=1) if not x.startswith(("pretrained=", "data="))]
+    s = _recipe().main([*a, f"pipeline={tmp_path / 'pipe-{style}'}", "style=aggressive"])
+    cfg = json.loads((tmp_path / "run" / "config.resolved.json").read_text())
+    assert cfg["pretrained"] == str(pipe / "pretrain" / "model") and cfg["data"] == str(pipe / "dp")
+    assert cfg["eval_data"] == str(pipe / "data" / "aggressive") and "test/min_ade" in s["after"]
+    with pytest.raises(FileNotFoundError, match="reward_model: not given"):
+        _recipe().main([*a, f"pipeline={tmp_path / 'pipe-{style}'}", "style=aggressive", "reward=rm"])
+    with pytest.raises(FileNotFoundError, match="pretrained: not given"):
+        _recipe().main([*a, f"pipeline={tmp_path / 'pipe-{style}'}", "style=defensive"])
+    with pytest.raises(ValueError, match="set pretrained=, data= or style= with a pipeline folder"):
+        _recipe().main([*a, "pipeline=null"])

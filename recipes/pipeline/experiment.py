@@ -157,6 +157,7 @@ def run_finetune(cfg: dict, job: dict) -> dict:
 def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     """Metrics of one model (``tag`` "wo_ft" = the pretrained planner) on both test splits; cached."""
     from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.evaluation.boe import boe, reward_model_judge, style_oracle_judge
     from trajhf_rl.evaluation.comparison import compare_planners
     from trajhf_rl.modules.planner import load_planner
     from trajhf_rl.modules.reward_model import load_reward_model
@@ -164,19 +165,31 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     torch.set_num_threads(1)
     base, target = style_entry(cfg, style)
     cache = Path(cfg["out"]) / "eval" / style / tag / f"seed{seed}.json"
-    if cache.is_file():
+    ref_files = [
+        Path(cfg["out"]) / "eval" / style / "wo_ft" / f"plans_seed{seed}_{sp}.pt" for sp in ("style", "normal")
+    ]
+    if cache.is_file() and (tag != "wo_ft" or all(f.is_file() for f in ref_files)):
         return json.loads(cache.read_text())
-    pre = load_planner(base / "pretrain" / "model")
-    models = {"w/o FT": pre}
-    if tag != "wo_ft":
-        models[tag] = load_planner(job_dir(cfg, {"style": style, "tag": tag, "seed": seed}) / "model")
+    name = tag if tag != "wo_ft" else "w/o FT"
+    if tag == "wo_ft":
+        model = load_planner(base / "pretrain" / "model")
+    else:
+        model = load_planner(job_dir(cfg, {"style": style, "tag": tag, "seed": seed}) / "model")
     judge = load_reward_model(base / "judge_model" / "model")
     ec = cfg["evaluate"]
     res: dict = {"style": style, "tag": tag, "seed": seed, "splits": {}}
     for split, ds in (("style", base / "data" / target), ("normal", base / "data" / "normal")):
         test = SceneDataset(ds).split("test")[: int(ec["max_scenes"])]
-        rows, plans = compare_planners(models, test, reference="w/o FT", judge_model=judge, k=int(ec["k"]), seed=seed)
-        name = tag if tag != "wo_ft" else "w/o FT"
+        rows, plans = compare_planners({name: model}, test, k=int(ec["k"]), seed=seed)
+        ref_file = Path(cfg["out"]) / "eval" / style / "wo_ft" / f"plans_seed{seed}_{split}.pt"
+        if tag == "wo_ft":  # the reference plans, sampled once per style, seed and split
+            ref_file.parent.mkdir(parents=True, exist_ok=True)
+            torch.save(plans[name][0], ref_file.with_suffix(".tmp"))
+            ref_file.with_suffix(".tmp").replace(ref_file)  # atomic: readers never see half a file
+        else:  # BOE against w/o FT's plans on the same scenes with the same sampling seed
+            ref = _wait_for(ref_file)
+            rows[name]["boe_oracle"] = boe(style_oracle_judge(test, plans[name][0], ref))["boe"]
+            rows[name]["boe_rm_judge"] = boe(reward_model_judge(judge, test, plans[name][0], ref))["boe"]
         r = {k: v for k, v in rows[name].items() if k != "scenes"}
         r["speed_gt_mean"] = rows["speed_gt_mean"]
         if split == "style":  # the velocity distribution of the plans (and the ground truth) on the style split
@@ -188,6 +201,16 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(res))
     return res
+
+
+def _wait_for(path: Path, timeout_s: float = 3600.0) -> torch.Tensor:
+    """The w/o FT plans, written by the reference evaluation (queued first, maybe in another thread)."""
+    t0 = time.perf_counter()
+    while not path.is_file():
+        if time.perf_counter() - t0 > timeout_s:
+            raise TimeoutError(f"{path} did not appear within {timeout_s:.0f} s")
+        time.sleep(0.5)
+    return torch.load(path, weights_only=True)
 
 
 # ----------------------------------------------------------------------------- report
@@ -321,7 +344,8 @@ def main(argv: list[str] | None = None) -> dict:
     ev_jobs |= {(j["style"], j["tag"], j["seed"]) for j in jobs}
     evals: dict = {}
     with ThreadPoolExecutor(workers) as ex:  # finetunes are subprocesses; evaluation releases the GIL in torch
-        futs = {ex.submit(evaluate_job, cfg, *k): k for k in sorted(ev_jobs)}
+        order = sorted(ev_jobs, key=lambda k: (k[1] != "wo_ft", k))  # the references first: the others wait on them
+        futs = {ex.submit(evaluate_job, cfg, *k): k for k in order}
         for f in as_completed(futs):
             evals[futs[f]] = f.result()
     print(f"[experiment] evaluated {len(evals)} models", flush=True)

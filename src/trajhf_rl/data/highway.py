@@ -58,26 +58,46 @@ def lane_geometry(road, x_lo: float, x_hi: float) -> list[Lane]:
     return lanes
 
 
-def simulate_episode(spec: EpisodeSpec) -> Recording | None:
-    """Run one episode and return its recording (None when the ego crashed before any scene)."""
+def make_env(suite: ScenarioSuite, seed: int):
+    """The suite's highway-env environment, reset with ``seed`` (we step its road ourselves)."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)
 
-    suite = spec.suite
     cfg = dict(suite.config)
     cfg["simulation_frequency"] = suite.simulation_frequency
     cfg["policy_frequency"] = 1
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         env = gym.make(suite.env_id, config=cfg, render_mode=None)
-        env.reset(seed=spec.seed)
+        env.reset(seed=seed)
+    return env
+
+
+def install_ego(env, profile: StyleProfile):
+    """Replace the env's ego by a vehicle of the profile's IDM/MOBIL class; return (road, ego)."""
     u = env.unwrapped
-    road = u.road
-    old = u.vehicle
-    ego = spec.style.vehicle_class().create_from(old)
-    ego.target_speed = spec.style.target_speed
+    road, old = u.road, u.vehicle
+    ego = profile.vehicle_class().create_from(old)
+    ego.target_speed = profile.target_speed
     road.vehicles[road.vehicles.index(old)] = ego
     u.controlled_vehicles[0] = ego
+    return road, ego
+
+
+def prune_vehicles(road, ego, window: dict | None) -> None:
+    """Drop the vehicles outside ``window`` = {behind, ahead} metres around the ego (None: keep all)."""
+    if window:
+        ex = ego.position[0]
+        road.vehicles = [
+            v for v in road.vehicles if v is ego or (-window["behind"] <= v.position[0] - ex <= window["ahead"])
+        ]
+
+
+def simulate_episode(spec: EpisodeSpec) -> Recording | None:
+    """Run one episode and return its recording (None when the ego crashed before any scene)."""
+    suite = spec.suite
+    env = make_env(suite, spec.seed)
+    road, ego = install_ego(env, spec.style)
     dt = 1.0 / suite.simulation_frequency
     t_end = suite.warmup_s + suite.scene_stride_s * (suite.scenes_per_episode - 1) + 4.0
     n_frames = int(round(t_end / dt)) + 1
@@ -97,12 +117,7 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
             tr["rows"].append((f, v.position[0], v.position[1], v.heading, v.speed, acc))
 
     def prune() -> None:
-        if prune_cfg is None:
-            return
-        ex = ego.position[0]
-        road.vehicles = [
-            v for v in road.vehicles if v is ego or (-prune_cfg["behind"] <= v.position[0] - ex <= prune_cfg["ahead"])
-        ]
+        prune_vehicles(road, ego, prune_cfg)
 
     prune()
     ego_idx_key = id(ego)

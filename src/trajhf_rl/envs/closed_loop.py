@@ -20,7 +20,6 @@ Episodes are seeded: the same seed gives the same traffic, and with a determinis
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +27,7 @@ import torch
 from tensordict import TensorDict
 
 from trajhf_rl.data.dataset import stack_scenes
-from trajhf_rl.data.highway import lane_geometry
+from trajhf_rl.data.highway import install_ego, lane_geometry, make_env, prune_vehicles
 from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
 from trajhf_rl.data.recording import Recording, extract_scene, wrap_angle
 from trajhf_rl.data.schema import SceneSchema
@@ -189,20 +188,6 @@ class EpisodeLog:
 # ----------------------------------------------------------------------------- the env
 
 
-def _make_env(suite: ScenarioSuite, seed: int):
-    import gymnasium as gym
-    import highway_env  # noqa: F401  (registers the environments)
-
-    cfg = dict(suite.config)
-    cfg["simulation_frequency"] = suite.simulation_frequency
-    cfg["policy_frequency"] = 1
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = gym.make(suite.env_id, config=cfg, render_mode=None)
-        env.reset(seed=seed)
-    return env
-
-
 def _leader_headway(road, ego, max_gap: float = 100.0) -> float:
     try:
         front, _ = road.neighbour_vehicles(ego, ego.lane_index)
@@ -318,13 +303,7 @@ class ClosedLoopDriving:
 
     # -- simulation helpers
     def _prune(self) -> None:
-        p = self.suite.prune
-        if not p:
-            return
-        ex = self.ego.position[0]
-        self.road.vehicles = [
-            v for v in self.road.vehicles if v is self.ego or (-p["behind"] <= v.position[0] - ex <= p["ahead"])
-        ]
+        prune_vehicles(self.road, self.ego, self.suite.prune)
 
     def _record(self) -> None:
         f = self.frame
@@ -400,14 +379,8 @@ class ClosedLoopDriving:
     def reset(self, seed: int) -> TensorDict:
         """Start the seeded episode, drive the warm-up with the profile, return the first scene [1]."""
         self.seed = int(seed)
-        self.env = _make_env(self.suite, self.seed)
-        u = self.env.unwrapped
-        self.road = u.road
-        old = u.vehicle
-        self.ego = self.profile.vehicle_class().create_from(old)
-        self.ego.target_speed = self.profile.target_speed
-        self.road.vehicles[self.road.vehicles.index(old)] = self.ego
-        u.controlled_vehicles[0] = self.ego
+        self.env = make_env(self.suite, self.seed)
+        self.road, self.ego = install_ego(self.env, self.profile)
         self.frame, self._tracks = 0, {}
         self._log = {k: [] for k in ("ego", "offroad", "ttc", "collision", "collision_any", "headway")}
         self._prune()
@@ -479,28 +452,17 @@ def reference_rollout(suite: ScenarioSuite, seed: int, profile: StyleProfile, fr
 
     After a crash the position is held (the reference makes no more progress).
     """
-    env = _make_env(suite, seed)
-    u = env.unwrapped
-    road, old = u.road, u.vehicle
-    ego = profile.vehicle_class().create_from(old)
-    ego.target_speed = profile.target_speed
-    road.vehicles[road.vehicles.index(old)] = ego
+    env = make_env(suite, seed)
+    road, ego = install_ego(env, profile)
     dt, freq = 1.0 / suite.simulation_frequency, int(suite.simulation_frequency)
-    p = suite.prune
-
-    def prune() -> None:  # the same pruning as the planner's episode, so the warm-ups are identical
-        if p:
-            ex = ego.position[0]
-            road.vehicles = [v for v in road.vehicles if v is ego or (-p["behind"] <= v.position[0] - ex <= p["ahead"])]
-
-    prune()
+    prune_vehicles(road, ego, suite.prune)  # the same pruning as the planner's episode: identical warm-ups
     out = np.zeros(frames)
     for f in range(frames):
         if f > 0 and not ego.crashed:
             road.act()
             road.step(dt)
             if f % freq == 0:
-                prune()
+                prune_vehicles(road, ego, suite.prune)
         out[f] = ego.position[0]
     env.close()
     return out

@@ -89,35 +89,20 @@ def build_jobs(cfg: dict) -> list[dict]:
         for row in cfg["rows"]:
             for s in seeds:
                 jobs.append({"style": style, "tag": row, "objective": row, "seed": s, "extra": {}})
-    ab = cfg.get("alpha_ablation")
-    if ab and ab["style"] in cfg["styles"]:
-        for a in ab["values"]:
-            if float(a) == float(cfg["rl"]["alpha"]):
-                continue  # the RL row
-            for s in seeds:
-                jobs.append(
-                    {
-                        "style": ab["style"],
-                        "tag": f"alpha{a}",
-                        "objective": "grpo",
-                        "seed": s,
-                        "extra": {"grpo.alpha": a},
-                    }
-                )
-    sc = cfg.get("scale_ablation")
-    if sc and sc["style"] in cfg["styles"]:
-        for f in sc["fractions"]:
-            if float(f) == 1.0:
+    # the ablations: one grpo run per value and seed; the value the RL row already covers is skipped
+    for key, values, tag, override, covered in (
+        ("alpha_ablation", "values", "alpha", "grpo.alpha", float(cfg["rl"]["alpha"])),
+        ("scale_ablation", "fractions", "data", "data_fraction", 1.0),
+    ):
+        ab = cfg.get(key)
+        if not ab or ab["style"] not in cfg["styles"]:
+            continue
+        for v in ab[values]:
+            if float(v) == covered:
                 continue
             for s in seeds:
                 jobs.append(
-                    {
-                        "style": sc["style"],
-                        "tag": f"data{f}",
-                        "objective": "grpo",
-                        "seed": s,
-                        "extra": {"data_fraction": f},
-                    }
+                    {"style": ab["style"], "tag": f"{tag}{v}", "objective": "grpo", "seed": s, "extra": {override: v}}
                 )
     bs = cfg.get("dpo_beta_sweep")
     if bs and bs["style"] in cfg["styles"]:

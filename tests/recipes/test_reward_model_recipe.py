@@ -21,7 +21,8 @@ def _recipe():
     return load_recipe("reward_model/train")
 
 
-def test_reward_model_recipe(tmp_path, highway_scenes):
+def _dp_and_planner(tmp_path, highway_scenes):
+    """A style D_p at tmp_path/dp and a tiny pretrained planner at tmp_path/pre; returns the scenes."""
     scenes = stack_scenes(highway_scenes[0], SceneSchema())
     write_dataset(tmp_path / "dp", scenes, schema=SceneSchema(), meta={"source": "highway", "style": "aggressive"})
     torch.manual_seed(0)
@@ -29,6 +30,11 @@ def test_reward_model_recipe(tmp_path, highway_scenes):
     DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
         tmp_path / "pre"
     )
+    return scenes
+
+
+def test_reward_model_recipe(tmp_path, highway_scenes):
+    _dp_and_planner(tmp_path, highway_scenes)
     res = _recipe().main(
         [
             f"planner={tmp_path / 'pre'}",
@@ -52,13 +58,7 @@ def test_reward_model_recipe(tmp_path, highway_scenes):
 
 
 def test_reward_model_cross_validation(tmp_path, highway_scenes):
-    scenes = stack_scenes(highway_scenes[0], SceneSchema())
-    write_dataset(tmp_path / "dp", scenes, schema=SceneSchema(), meta={"source": "highway", "style": "aggressive"})
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
-        tmp_path / "pre"
-    )
+    scenes = _dp_and_planner(tmp_path, highway_scenes)
     base = [
         f"planner={tmp_path / 'pre'}",
         f"dp={tmp_path / 'dp'}",

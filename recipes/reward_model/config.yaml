@@ -11,10 +11,12 @@ autoencoder:
   lr: 1.0e-3
   batch_size: 32
   delta: 0.3
+  smooth_weight: 0.0                # > 0: penalise a rougher x_i than x_raw (not in the paper; the ablation in docs/reward_model.md)
 reward_model:
   dim: 64                           # must equal the planner's encoder width (encoders are copied)
   heads: 4
   hidden: 128
+  style_features: true              # the head also reads the trajectory's style statistics (plan_features)
   margin: 1.0
   lr: 1.0e-3                        # the paper's 2e-5 is for its large model; see docs/reward_model.md
   batch_size: 32

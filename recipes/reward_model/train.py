@@ -58,6 +58,7 @@ def make_pairs(planner, splits: dict, cfg: dict, seed: int) -> tuple[dict, list]
             lr=float(ac["lr"]),
             batch_size=int(ac["batch_size"]),
             delta=float(ac["delta"]),
+            smooth_weight=float(ac.get("smooth_weight", 0.0)),
             seed=seed,
             progress=cfg["progress"],
         )
@@ -72,7 +73,12 @@ def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logg
     torch.manual_seed(seed)
     model = RewardModel(
         planner.schema,
-        RewardModelConfig(dim=int(rc["dim"]), heads=int(rc["heads"]), hidden=int(rc["hidden"])),
+        RewardModelConfig(
+            dim=int(rc["dim"]),
+            heads=int(rc["heads"]),
+            hidden=int(rc["hidden"]),
+            style_features=bool(rc.get("style_features", True)),
+        ),
         planner.config.encoder,
     )
     model.init_encoder_from(planner)

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from trajhf_rl.data.schema import empty_scenes
-from trajhf_rl.data.style_stats import style_statistics, summarize
+from trajhf_rl.data.style_stats import plan_feature_names, plan_features, style_statistics, summarize
 
 
 def _straight(v0: float, acc: float) -> torch.Tensor:
@@ -64,3 +64,44 @@ def test_lane_change_and_grouped_input():
     assert s["lane_change"][0, 1].item() == 1 and s["lane_change"].sum().item() == 1
     summ = summarize(s)
     assert summ["speed"]["n"] == 6
+
+
+def test_constant_velocity_agent_futures_ignore_the_recording():
+    td = empty_scenes(1)
+    td["ego", "state"][0, 0] = 20.0
+    td["future"][0] = _straight(20.0, 0.0)
+    td["ego", "size"][0] = torch.tensor([5.0, 2.0])
+    td["agents", "mask"][0, 0] = True
+    td["agents", "size"][0, 0] = torch.tensor([5.0, 2.0])
+    td["agents", "pose"][0, 0] = torch.tensor([45.0, 0.5, 0.0])  # 40 m ahead, same lane
+    td["agents", "velocity"][0, 0] = torch.tensor([20.0, 0.0])  # ... and as fast as the ego
+    # the recording says the leader brakes to a stop; the constant-velocity projection does not read it
+    td["agents", "future"][0, 0] = torch.tensor([45.0, 0.5]).expand(8, 2)
+    td["agents", "future_mask"][0, 0] = True
+    assert style_statistics(td)["headway"].item() < 2.0
+    assert style_statistics(td, agent_futures="constant_velocity")["headway"].item() == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="agent_futures"):
+        style_statistics(td, agent_futures="oracle")
+
+
+def test_plan_features_closed_form():
+    td = empty_scenes(2)
+    td["ego", "state"][:, 0] = 10.0
+    traj = torch.stack([_straight(10.0, 0.0), _straight(10.0, 2.0)])
+    traj[1, :, 1] = torch.linspace(0.4, 3.6, 8)  # the second one also changes lane
+    f = plan_features(td, traj)
+    names = plan_feature_names(8)
+    assert f.shape == (2, len(names)) == (2, 17)
+    col = {n: f[:, i] for i, n in enumerate(names)}
+    assert col["speed"][0].item() == pytest.approx(1.0)  # 10 m/s / 10
+    assert col["speed_change"][0].item() == pytest.approx(0.0, abs=1e-5)
+    assert col["headway"][0].item() == pytest.approx(2.0)  # no leader counts as the 6 s cap, / 3
+    assert col["speed_rel_traffic"][0].item() == 0.0  # no neighbours
+    assert col["lateral"][1].item() == pytest.approx(1.2) and col["lane_change"].tolist() == [0.0, 1.0]
+    # per-step accelerations of the constant-acceleration plan: the first step from v0 (a/2), then a, / 2
+    seg = (traj[1, :, :2] - torch.cat([torch.zeros(1, 2), traj[1, :-1, :2]])).norm(dim=-1) / 0.5
+    acc = torch.diff(torch.cat([torch.tensor([10.0]), seg])) / 0.5
+    assert torch.allclose(f[1, 9:], acc / 2.0, atol=1e-4)
+    assert torch.allclose(f[0, 9:], torch.zeros(8), atol=1e-4)
+    with pytest.raises(ValueError, match=r"\[B, L, 2\|3\] with B = 2 scenes"):
+        plan_features(td, traj[:1])

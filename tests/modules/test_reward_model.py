@@ -1,9 +1,11 @@
+import json
 import math
 
 import pytest
 import torch
 
 from trajhf_rl.data.schema import SceneSchema, empty_scenes
+from trajhf_rl.data.style_stats import plan_features
 from trajhf_rl.envs.rewards import RewardModelReward
 from trajhf_rl.modules.autoencoder import TrajectoryAutoencoder, autoencoder_loss, velocities
 from trajhf_rl.modules.planner import CheckpointError
@@ -91,3 +93,45 @@ def test_training_prefers_chosen_and_checkpoint_round_trip(tmp_path):
     torch.testing.assert_close(RewardModelReward(back, normalize=False)(td), raw, atol=1e-5, rtol=1e-5)
     with pytest.raises(CheckpointError, match="not a reward-model checkpoint"):
         load_reward_model(tmp_path)
+
+
+def test_style_features_read_the_plan_statistics(tmp_path):
+    """With style_features the head reads plan_features(scene, trajectory); old checkpoints (no
+    ``style_features`` key) load without that path."""
+    rm = tiny_rm()
+    assert rm.cfg.style_features and rm.features is not None
+    td = empty_scenes(4)
+    td["ego", "state"][:, 0] = 20.0
+    traj = torch.stack([straight(20.0), straight(20.0), straight(24.0), straight(24.0)])
+    plain = RewardModel(SceneSchema(), RewardModelConfig(dim=16, heads=2, hidden=32, style_features=False))
+    assert plain.features is None and plain(td, traj).shape == (4,)
+    seen = {}
+    rm.head.register_forward_hook(lambda mod, inp, out: seen.setdefault("input", inp[0]))
+    rm(td, traj)
+    expected = rm.features(plan_features(td, traj))
+    assert seen["input"].shape == (4, 3 * 16)
+    torch.testing.assert_close(seen["input"][:, 32:], expected)  # the head's last third: the style statistics
+    plain.save_pretrained(tmp_path / "old")
+    cfg_path = tmp_path / "old" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    del cfg["reward_model"]["style_features"]  # a checkpoint written before the option existed
+    cfg_path.write_text(json.dumps(cfg))
+    back = load_reward_model(tmp_path / "old")
+    assert back.features is None
+    torch.testing.assert_close(back(td, traj), plain(td, traj))
+
+
+def test_smooth_weight_penalises_a_rougher_correction():
+    x_raw = straight(20.0)[None]
+    x_c = x_raw.clone()
+    shifted = x_raw[..., :2] + torch.tensor([1.0, 0.0])  # a constant shift: second differences 0 except at t = 0
+    zigzag = x_raw[..., :2].clone()
+    zigzag[..., 1] += torch.tensor([0.5, -0.5] * 4)  # same size of correction, alternating
+    base = autoencoder_loss(zigzag, x_raw, x_c, 0.3)
+    d2 = torch.diff(torch.cat([torch.zeros(1, 1, 2), zigzag - x_raw[..., :2]], -2), n=2, dim=-2)
+    expected = base + 2.0 * d2.pow(2).sum(-1).mean(-1)
+    torch.testing.assert_close(autoencoder_loss(zigzag, x_raw, x_c, 0.3, smooth_weight=2.0), expected)
+    smooth_extra = autoencoder_loss(shifted, x_raw, x_c, 0.3, 2.0) - autoencoder_loss(shifted, x_raw, x_c, 0.3)
+    rough_extra = autoencoder_loss(zigzag, x_raw, x_c, 0.3, 2.0) - base
+    assert smooth_extra.item() == pytest.approx(2.0 * 1.0 / 7)  # only the step from 0 to the shift at t = 0
+    assert rough_extra.item() > 5 * smooth_extra.item()

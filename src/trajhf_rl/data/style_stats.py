@@ -13,6 +13,10 @@ planner samples) plus the scene's current ego speed and the neighbours' futures:
   no leader was seen.
 - ``lane_change`` {0, 1}: the final lateral offset exceeds 2.5 m while the final heading stays
   within 0.35 rad (so a turn is not counted).
+
+``agent_futures="constant_velocity"`` projects the neighbours from their current pose and
+velocity instead of reading their recorded futures, so the statistics use nothing a planner
+could not know at t = 0 (``plan_features``, the reward model's style-statistics input, does so).
 """
 
 from __future__ import annotations
@@ -35,11 +39,25 @@ def _segment_speeds(traj: torch.Tensor) -> torch.Tensor:
     return (xy - prev).norm(dim=-1) / DT
 
 
-def style_statistics(scenes: TensorDict, trajectories: torch.Tensor | None = None) -> TensorDict:
+def constant_velocity_futures(scenes: TensorDict, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Neighbour positions [B, N, steps, 2] at 0.5 s spacing projected from their current pose and
+    velocity, with the validity mask [B, N, steps] of their current state."""
+    t = torch.arange(1, steps + 1, dtype=scenes.get(SCENE.agents_velocity).dtype) * DT
+    t = t.to(scenes.get(SCENE.agents_velocity).device)
+    pose, vel = scenes.get(SCENE.agents_pose)[..., :2], scenes.get(SCENE.agents_velocity)
+    fut = pose.unsqueeze(-2) + vel.unsqueeze(-2) * t.view(1, 1, -1, 1)
+    mask = scenes.get(SCENE.agents_mask)
+    return fut, mask.unsqueeze(-1).expand(*mask.shape, steps)
+
+
+def style_statistics(
+    scenes: TensorDict, trajectories: torch.Tensor | None = None, *, agent_futures: str = "recorded"
+) -> TensorDict:
     """Per-trajectory style statistics.
 
     ``trajectories``: [B, L, 2|3] or [B, K, L, 2|3] in the ego frame (default: the scenes'
-    ground-truth future). Returns a TensorDict of [B] (or [B, K]) tensors.
+    ground-truth future). ``agent_futures``: ``"recorded"`` (the scenes' neighbour futures) or
+    ``"constant_velocity"`` (projected from t = 0). Returns a TensorDict of [B] (or [B, K]) tensors.
 
     Example:
         >>> from trajhf_rl.data.schema import empty_scenes
@@ -72,9 +90,14 @@ def style_statistics(scenes: TensorDict, trajectories: torch.Tensor | None = Non
     ego_h = torch.cat([torch.zeros_like(heading[..., :1]), heading], dim=-1)
     ego_v = vseq
     a_now = scenes.get(SCENE.agents_pose)[..., :2].unsqueeze(-2)  # [B, N, 1, 2]
-    a_fut = scenes.get(SCENE.agents_future)  # [B, N, L, 2]
+    if agent_futures == "recorded":
+        a_fut, a_fut_ok = scenes.get(SCENE.agents_future), scenes.get(SCENE.agents_future_mask)  # [B, N, L(, 2)]
+    elif agent_futures == "constant_velocity":
+        a_fut, a_fut_ok = constant_velocity_futures(scenes, xy.shape[-2])
+    else:
+        raise ValueError(f"agent_futures must be 'recorded' or 'constant_velocity', got {agent_futures!r}")
     a_pos = torch.cat([a_now, a_fut], dim=-2)  # [B, N, L+1, 2]
-    a_ok = torch.cat([scenes.get(SCENE.agents_mask).unsqueeze(-1), scenes.get(SCENE.agents_future_mask)], dim=-1)
+    a_ok = torch.cat([scenes.get(SCENE.agents_mask).unsqueeze(-1), a_fut_ok], dim=-1)
     a_len = scenes.get(SCENE.agents_size)[..., 0]  # [B, N]
     e_len = scenes.get(SCENE.ego_size)[:, 0]
     rel = a_pos.unsqueeze(1) - ego_pos.unsqueeze(2)  # [B, K, N, L+1, 2]
@@ -100,6 +123,79 @@ def style_statistics(scenes: TensorDict, trajectories: torch.Tensor | None = Non
         batch_size=[b, k],
     )
     return out if grouped else out.squeeze(1)
+
+
+def traffic_speed(scenes: TensorDict, radius: float = 50.0) -> torch.Tensor:
+    """Mean speed of the valid neighbours within ``radius`` m at t = 0 (NaN when none)."""
+    pose, vel, mask = scenes.get(SCENE.agents_pose), scenes.get(SCENE.agents_velocity), scenes.get(SCENE.agents_mask)
+    near = mask & (pose[..., :2].norm(dim=-1) <= radius)
+    sp = vel.norm(dim=-1)
+    n = near.sum(-1)
+    return torch.where(n > 0, (sp * near).sum(-1) / n.clamp_min(1), torch.full_like(n, float("nan"), dtype=sp.dtype))
+
+
+SUMMARY_FEATURES = (
+    "speed",  # mean speed / 10 m/s
+    "speed_change",  # mean speed - current speed, m/s
+    "acc",  # mean longitudinal acceleration, m/s^2
+    "acc_abs",  # mean |acceleration|, m/s^2
+    "jerk",  # RMS jerk / 3 m/s^3
+    "headway",  # median time headway (neighbours at constant velocity; none or > 6 s counts as 6 s) / 3 s
+    "speed_rel_traffic",  # mean speed - mean neighbour speed within 50 m (0 without neighbours) / 5 m/s
+    "lateral",  # final lateral offset / 3 m
+    "lane_change",  # {0, 1}
+)  # then the acceleration of each 0.5 s step (from the current speed) / 2 m/s^2: L more features
+
+
+def plan_feature_names(horizon: int = 8) -> tuple[str, ...]:
+    """Names of the ``plan_features`` columns for trajectories of ``horizon`` waypoints."""
+    return SUMMARY_FEATURES + tuple(f"acc_{k}" for k in range(1, horizon + 1))
+
+
+def plan_features(scenes: TensorDict, traj: torch.Tensor, *, cap: float = 6.0) -> torch.Tensor:
+    """The style statistics of trajectories as a feature vector [B, 9 + L] (``plan_feature_names(L)``,
+    scaled to about unit range).
+
+    ``traj`` [B, L, 2|3] in the ego frame; the neighbours are projected at constant
+    velocity, so only what is known at t = 0 is used. The reward model's style-statistics input.
+
+    Example:
+        >>> from trajhf_rl.data.schema import empty_scenes
+        >>> td = empty_scenes(1)
+        >>> td["ego", "state"][0, 0] = 20.0
+        >>> traj = torch.zeros(1, 8, 2)
+        >>> traj[0, :, 0] = torch.arange(1, 9) * 10.0  # 20 m/s, held
+        >>> f = plan_features(td, traj)
+        >>> f.shape, round(f[0, 0].item(), 3), round(f[0, 1].item(), 3)
+        (torch.Size([1, 17]), 2.0, 0.0)
+    """
+    if traj.ndim != 3 or traj.shape[-1] < 2 or traj.shape[0] != scenes.batch_size[0]:
+        raise ValueError(
+            f"plan_features: trajectories must be [B, L, 2|3] with B = {scenes.batch_size[0]} scenes, "
+            f"got {tuple(traj.shape)}"
+        )
+    st = style_statistics(scenes, traj, agent_futures="constant_velocity")
+    v0 = scenes.get(SCENE.ego_state)[:, 0]
+    hw = st["headway"]
+    hw = torch.where(torch.isfinite(hw), hw.clamp(max=cap), torch.full_like(hw, cap))
+    ts = traffic_speed(scenes)
+    rel = torch.where(torch.isfinite(ts), st["speed"] - ts, torch.zeros_like(st["speed"]))
+    acc = torch.diff(torch.cat([v0[:, None], _segment_speeds(traj)], -1), dim=-1) / DT
+    summary = torch.stack(
+        [
+            st["speed"] / 10.0,
+            st["speed"] - v0,
+            st["acc"],
+            st["acc_abs"],
+            st["jerk"] / 3.0,
+            hw / 3.0,
+            rel / 5.0,
+            traj[..., -1, 1] / 3.0,
+            st["lane_change"],
+        ],
+        -1,
+    )
+    return torch.cat([summary, acc / 2.0], -1)
 
 
 def summarize(stats: TensorDict) -> dict:

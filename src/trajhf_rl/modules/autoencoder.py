@@ -47,9 +47,21 @@ def velocities(traj: torch.Tensor, dt: float = 0.5) -> torch.Tensor:
     return trajectory_to_actions(traj) / dt
 
 
-def autoencoder_loss(x_i: torch.Tensor, x_raw: torch.Tensor, x_c: torch.Tensor, delta: float = 0.3) -> torch.Tensor:
-    """(1 - delta) reconstruction + delta velocity-statistics matching, per trajectory [B]."""
+def autoencoder_loss(
+    x_i: torch.Tensor, x_raw: torch.Tensor, x_c: torch.Tensor, delta: float = 0.3, smooth_weight: float = 0.0
+) -> torch.Tensor:
+    """(1 - delta) reconstruction + delta velocity-statistics matching, per trajectory [B].
+
+    ``smooth_weight`` > 0 adds ``smooth_weight * mean_k ||second difference of (x_i - x_raw)||^2``
+    (the correction starts from 0 at t = 0): the autoencoder may shift a sample but not make it
+    rougher. Not in the paper's loss; the ablation of docs/reward_model.md.
+    """
     recon = (x_i - x_raw[..., :2]).pow(2).sum(-1).mean(-1)
     v_i, v_c = velocities(x_i), velocities(x_c[..., :2])
     style = (v_i.mean(-2) - v_c.mean(-2)).pow(2).sum(-1) + (v_i.std(-2) - v_c.std(-2)).pow(2).sum(-1)
-    return (1 - delta) * recon + delta * style
+    loss = (1 - delta) * recon + delta * style
+    if smooth_weight:
+        corr = x_i[..., :2] - x_raw[..., :2]
+        corr = torch.cat([torch.zeros_like(corr[..., :1, :]), corr], -2)
+        loss = loss + smooth_weight * torch.diff(corr, n=2, dim=-2).pow(2).sum(-1).mean(-1)
+    return loss

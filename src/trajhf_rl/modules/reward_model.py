@@ -1,6 +1,12 @@
 """The reward model r_phi(o, x): the planner's condition encoders over the scene, a trajectory
 encoder, cross-attention of the trajectory tokens to the scene tokens, and an MLP to a scalar.
 
+With ``style_features=True`` (the recipe's default) the MLP also reads the trajectory's style
+statistics (``trajhf_rl.data.style_stats.plan_features``: speed, speed change, acceleration per
+step, jerk, time headway with the neighbours at constant velocity, speed relative to traffic,
+lateral offset, lane change) through a small projection. On a hundred NGSIM preference scenes
+the attention path alone does not find these from the waypoints (docs/reward_model.md).
+
 Checkpoints: ``model.safetensors`` + ``config.json`` (schema and version, sizes, and the
 reward normalisation statistics fitted on the training pairs), like the planner's.
 """
@@ -15,6 +21,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.data.style_stats import plan_feature_names, plan_features
 from trajhf_rl.modules.checkpoint import read_checkpoint, save_checkpoint
 from trajhf_rl.modules.encoders import POS_SCALE, EncoderConfig, SceneEncoder
 
@@ -25,6 +32,7 @@ class RewardModelConfig:
     heads: int = 4
     hidden: int = 128
     horizon: int = 8
+    style_features: bool = True  # also read plan_features(scene, trajectory); checkpoints without the key: False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -52,7 +60,13 @@ class RewardModel(nn.Module):
         self.wp_pos = nn.Parameter(torch.randn(cfg.horizon, d) * 0.02)
         self.attn = nn.MultiheadAttention(d, cfg.heads, batch_first=True)
         self.norm = nn.LayerNorm(d)
-        self.head = nn.Sequential(nn.Linear(2 * d, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 1))
+        self.features = (
+            nn.Sequential(nn.Linear(len(plan_feature_names(cfg.horizon)), d), nn.GELU(), nn.Linear(d, d))
+            if cfg.style_features
+            else None
+        )
+        width = (3 if cfg.style_features else 2) * d
+        self.head = nn.Sequential(nn.Linear(width, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 1))
         self.register_buffer("reward_mean", torch.zeros(()))
         self.register_buffer("reward_std", torch.ones(()))
 
@@ -73,7 +87,10 @@ class RewardModel(nn.Module):
             h, cond.get("tokens"), cond.get("tokens"), key_padding_mask=~cond.get("mask"), need_weights=False
         )[0]
         h = self.norm(h + a)
-        pooled = torch.cat([h.mean(-2), cond.get("ego")], -1)
+        parts = [h.mean(-2), cond.get("ego")]
+        if self.features is not None:
+            parts.append(self.features(plan_features(scenes, traj)))
+        pooled = torch.cat(parts, -1)
         return self.head(pooled).squeeze(-1)
 
     def save_pretrained(self, path: str | Path, extra: dict | None = None) -> Path:
@@ -92,7 +109,7 @@ def load_reward_model(path: str | Path) -> RewardModel:
     cfg, state = read_checkpoint(path, "reward-model", expected_model="RewardModel")
     model = RewardModel(
         SceneSchema.from_dict(cfg["schema"]),
-        RewardModelConfig(**cfg["reward_model"]),
+        RewardModelConfig(**{"style_features": False, **cfg["reward_model"]}),
         EncoderConfig.from_dict(cfg["encoder"]),
     )
     model.load_state_dict(state)

@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from trajhf_rl.data.style_stats import style_statistics
+from trajhf_rl.data.style_stats import style_statistics, traffic_speed
 from trajhf_rl.evaluation.metrics import displacement_metrics
 from trajhf_rl.keys import PREF, SCENE
 
@@ -133,15 +133,6 @@ def highway_rules(
     keep = scenario & ~too_early & ~under_way
     counts["key_frames"] = int(keep.sum())
     return keep, counts
-
-
-def traffic_speed(scenes: TensorDict, radius: float = 50.0) -> torch.Tensor:
-    """Mean speed of the valid neighbours within ``radius`` m at t = 0 (NaN when none)."""
-    pose, vel, mask = scenes.get(SCENE.agents_pose), scenes.get(SCENE.agents_velocity), scenes.get(SCENE.agents_mask)
-    near = mask & (pose[..., :2].norm(dim=-1) <= radius)
-    sp = vel.norm(dim=-1)
-    n = near.sum(-1)
-    return torch.where(n > 0, (sp * near).sum(-1) / n.clamp_min(1), torch.full_like(n, float("nan"), dtype=sp.dtype))
 
 
 def accepted_gap(scenes: TensorDict) -> torch.Tensor:

@@ -36,6 +36,7 @@ def train_autoencoder(
     lr: float = 1e-3,
     batch_size: int = 32,
     delta: float = 0.3,
+    smooth_weight: float = 0.0,
     seed: int = 0,
     progress: bool = False,
 ) -> tuple[TrajectoryAutoencoder, list[float]]:
@@ -51,7 +52,9 @@ def train_autoencoder(
         total = 0.0
         for i in range(0, n, batch_size):
             idx = perm[i : i + batch_size]
-            loss = autoencoder_loss(ae(x_raw[idx, :, :2]), x_raw[idx, :, :2], x_c[idx, :, :2], delta).mean()
+            loss = autoencoder_loss(
+                ae(x_raw[idx, :, :2]), x_raw[idx, :, :2], x_c[idx, :, :2], delta, smooth_weight
+            ).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -1,7 +1,8 @@
 """Preference mining and reward models for both styles and both sources, with the evaluations.
 
     python recipes/reward_model/experiment.py data=data planner_highway=runs/pretrain-mix/model \
-        planner_ngsim=runs/pretrain-ngsim/model out=runs/reward-models [profiles_data=DIR] [threads=2]
+        planner_ngsim=runs/pretrain-ngsim/model out=runs/reward-models [profiles_data=DIR] [threads=2] \
+        [cv_folds=5] [rm.KEY=VALUE ...]
 
 ``data`` holds highway-aggressive and highway-defensive (generated with ``--counterfactual normal``)
 and ngsim; ``profiles_data`` (default ``data``) the three highway profiles' datasets for the ranking.
@@ -11,7 +12,10 @@ split (``trajhf-rl prefs mine``), build pairs and train the reward model
 (``recipes/reward_model/train.py``). Then: held-out accuracy, cross-source accuracy (highway
 model on NGSIM test pairs and the reverse), tell-classifier accuracy before/after the
 autoencoder, and the mean reward that each highway style model gives to the three highway
-profiles' own test trajectories. Writes ``OUT/results.json`` and prints Markdown tables.
+profiles' own test trajectories. NGSIM reward models also report a ``cv_folds``-fold
+cross-validated accuracy by recording (their D_p holds about a hundred scenes, so one 10 %
+test split is noise). ``rm.KEY=VALUE`` passes ``KEY=VALUE`` to every reward-model training
+(e.g. ``rm.autoencoder.smooth_weight=1.0``). Writes ``OUT/results.json`` and prints Markdown tables.
 Finished steps are not redone.
 """
 
@@ -57,6 +61,8 @@ def main(argv: list[str] | None = None) -> dict:
         "ngsim": opts.get("planner_ngsim", "runs/pretrain-ngsim/model"),
     }
     threads = opts.get("threads", "2")
+    cv_folds = int(opts.get("cv_folds", 5))
+    rm_over = [f"{k[3:]}={v}" for k, v in opts.items() if k.startswith("rm.")]
     torch.set_num_threads(int(threads))
     train = _train_recipe()
     res: dict = {"mining": {}, "reward_models": {}}
@@ -89,8 +95,11 @@ def main(argv: list[str] | None = None) -> dict:
             res["mining"][name] = SceneDataset(dp).card["counts"]
             rm = out / "rm" / name
             if not (rm / "results.json").exists():
+                cv = [f"cv_folds={cv_folds}"] if source == "ngsim" and cv_folds else []
                 train.main(
                     [f"planner={planners[source]}", f"dp={dp}", f"out={rm}", f"threads={threads}", "progress=false"]
+                    + cv
+                    + rm_over
                 )
             res["reward_models"][name] = json.loads((rm / "results.json").read_text())
     # cross-source accuracy
@@ -121,14 +130,21 @@ def print_tables(res: dict) -> None:
         vals = [res["mining"][n].get(k, "-") for n in res["mining"]]
         print(f"| {k} | " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in vals) + " |")
     print(
-        "\n| reward model | pairs (train/val/test) | test accuracy | tell (velocity stats): raw -> autoencoded "
-        "| tell (+ acc/jerk): raw -> autoencoded | ECE |"
+        "\n| reward model | pairs (train/val/test) | test accuracy: x_i / x_raw | k-fold CV accuracy: x_i / x_raw "
+        "| tell (velocity stats): "
+        "raw -> autoencoded | tell (+ acc/jerk): raw -> autoencoded | ECE |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for n, r in res["reward_models"].items():
         p = r["pairs"]
+        cv = (
+            f"{r['cv_accuracy']:.3f} / {r['cv_accuracy_raw']:.3f} ({r['cv_pairs']} pairs)"
+            if "cv_accuracy" in r
+            else "-"
+        )
         print(
-            f"| {n} | {p['train']}/{p['val']}/{p['test']} | {r['test_accuracy']:.3f} | "
+            f"| {n} | {p['train']}/{p['val']}/{p['test']} | "
+            f"{r['test_accuracy']:.3f} / {r['test_accuracy_raw']:.3f} | {cv} | "
             f"{r['tell_velocity_raw']:.3f} -> {r['tell_velocity_autoencoded']:.3f} | "
             f"{r['tell_motion_raw']:.3f} -> {r['tell_motion_autoencoded']:.3f} | {r['calibration']['ece']:.3f} |"
         )

@@ -5,7 +5,8 @@
 Top to bottom: config -> planner and D_p -> q planner samples per scene (x_raw) -> the
 reconstruction autoencoder (fit on the train split) -> pairs (x_c, x_i) per split -> reward
 model (encoders copied from the planner) -> Bradley-Terry training with early stopping ->
-reward normalisation -> export ``out/model`` and ``out/results.json`` (accuracies, tell
+reward normalisation -> export ``out/model`` and ``out/results.json`` (accuracies on the
+autoencoded pairs and, as ``*_accuracy_raw``, against the raw planner samples; tell
 classifier before/after the autoencoder, calibration) and ``out/calibration.png``.
 """
 
@@ -143,7 +144,7 @@ def cross_validate(planner, dp_scenes, cfg: dict, seed: int, device, amp: str, i
     perm = uniq[torch.randperm(len(uniq), generator=torch.Generator().manual_seed(seed + 31))]
     fold_of = {int(r): i % folds for i, r in enumerate(perm.tolist())}
     fid = torch.tensor([fold_of[int(r)] for r in rec.tolist()])
-    correct, total, per_fold = 0, 0, []
+    correct, correct_raw, total, per_fold = 0, 0, 0, []
     for f in range(folds):
         val_f = (f + 1) % folds
         splits = {
@@ -156,6 +157,7 @@ def cross_validate(planner, dp_scenes, cfg: dict, seed: int, device, amp: str, i
         acc = pairwise_accuracy(model, pairs["test"])
         n = pairs["test"].batch_size[0]
         correct += acc * n
+        correct_raw += pairwise_accuracy(model, pairs["test"], rejected_key=PREF.raw) * n
         total += n
         per_fold.append(acc)
     mean = correct / total
@@ -164,6 +166,7 @@ def cross_validate(planner, dp_scenes, cfg: dict, seed: int, device, amp: str, i
     return {
         "cv_folds": folds,
         "cv_accuracy": mean,
+        "cv_accuracy_raw": correct_raw / total,
         "cv_pairs": total,
         "cv_fold_accuracy": per_fold,
         "cv_fold_ci95": half,
@@ -210,6 +213,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     for s in ("train", "val", "test"):
         res[f"{s}_accuracy"] = pairwise_accuracy(model, pairs[s])
+    res["test_accuracy_raw"] = pairwise_accuracy(model, pairs["test"], rejected_key=PREF.raw)
     cal = calibration(model, pairs["test"])
     res["calibration"] = cal
     save_calibration_plot(cal, out / "calibration.png", title=f"{Path(cfg['dp']).name} test pairs")

@@ -49,7 +49,13 @@ def test_reward_model_recipe(tmp_path, highway_scenes):
         ]
     )
     assert res["pairs"]["train"] == 3 * 12 or res["pairs"]["train"] > 0
-    for k in ("test_accuracy", "tell_velocity_raw", "tell_velocity_autoencoded", "tell_motion_raw"):
+    for k in (
+        "test_accuracy",
+        "test_accuracy_raw",
+        "tell_velocity_raw",
+        "tell_velocity_autoencoded",
+        "tell_motion_raw",
+    ):
         assert 0.0 <= res[k] <= 1.0
     assert (tmp_path / "rm" / "calibration.png").is_file()
     rm = load_reward_model(tmp_path / "rm" / "model")
@@ -73,7 +79,7 @@ def test_reward_model_cross_validation(tmp_path, highway_scenes):
     n_rec = len(set(scenes["recording_id"].tolist()))
     assert res["cv_folds"] == 3 and len(res["cv_fold_accuracy"]) == 3
     assert res["cv_pairs"] == 3 * scenes.batch_size[0]  # every scene's q = 3 pairs tested exactly once
-    assert 0.0 <= res["cv_accuracy"] <= 1.0
+    assert 0.0 <= res["cv_accuracy"] <= 1.0 and 0.0 <= res["cv_accuracy_raw"] <= 1.0
     import pytest
 
     with pytest.raises(ValueError, match=f"only {n_rec} recordings"):

@@ -20,20 +20,26 @@ from trajhf_rl.modules.autoencoder import velocities
 
 
 @torch.no_grad()
-def pair_rewards(model, pairs: TensorDict, batch_size: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rewards of chosen and rejected trajectories, [N] each."""
+def pair_rewards(
+    model, pairs: TensorDict, batch_size: int = 128, rejected_key=PREF.rejected
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rewards of chosen and rejected trajectories, [N] each (``rejected_key=PREF.raw``: the planner
+    samples before the autoencoder)."""
     model.eval()
     rc, ri = [], []
     for i in range(0, pairs.batch_size[0], batch_size):
         b = pairs[i : i + batch_size]
         cond = model.encoder(b)
         rc.append(model(b, b.get(PREF.chosen), cond))
-        ri.append(model(b, b.get(PREF.rejected), cond))
+        ri.append(model(b, b.get(rejected_key), cond))
     return torch.cat(rc), torch.cat(ri)
 
 
-def pairwise_accuracy(model, pairs: TensorDict) -> float:
-    rc, ri = pair_rewards(model, pairs)
+def pairwise_accuracy(model, pairs: TensorDict, rejected_key=PREF.rejected) -> float:
+    """Share of pairs where the chosen trajectory gets the higher reward. ``rejected_key=PREF.raw``
+    compares with the raw planner samples instead of the autoencoded ones: what the reward model
+    scores during RL, so a model that learned only the autoencoder's tells fails there."""
+    rc, ri = pair_rewards(model, pairs, rejected_key=rejected_key)
     return float((rc > ri).float().mean())
 
 

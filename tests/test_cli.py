@@ -54,3 +54,25 @@ def test_commonroad_cli(tmp_path, ngsim_dir, capsys):
     card = json.loads(capsys.readouterr().out)
     assert card["source"] == "commonroad" and card["num_scenes"] > 100
     assert [f["version"] for f in card["files"]] == ["2018b", "2020a"]
+    # normal driving of the recording: the scenes no style's rules select, with the counts in the card
+    assert main(["prefs", "normal", "--data", str(out), "--out", str(tmp_path / "normal")]) == 0
+    capsys.readouterr()
+    main(["data", "info", str(tmp_path / "normal"), "--json"])
+    normal = json.loads(capsys.readouterr().out)
+    c = normal["counts"]
+    assert normal["kind"] == "normal_driving" and c["input"] == card["num_scenes"]
+    assert (
+        normal["num_scenes"]
+        == c["kept"]
+        == c["input"] - c["dropped_aggressive_scenarios"] - c["dropped_defensive_scenarios"]
+    )
+    assert 0 < c["kept"] < c["input"]
+
+
+def test_prefs_normal_refuses_generated_data(tmp_path):
+    out = tmp_path / "hw"
+    assert main(["data", "highway", "--style", "normal", "--scenes", "4", "--out", str(out), "--quiet"]) == 0
+    r = run("prefs", "normal", "--data", str(out), "--out", str(tmp_path / "n"))
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0
+    assert "card source 'commonroad'" in r.stderr and "got source 'highway'" in r.stderr
+    assert not (tmp_path / "n").exists()

@@ -13,6 +13,9 @@ data:
                                     # finetuning must move; the 70/15/15 mixture (normal:0.7,aggressive:0.15,defensive:0.15)
                                     # is METHOD.md's mirror of the paper, but there the ego's 2 s history gives the
                                     # profile away and the pretrained planner already fits the style (docs/pipeline.md)
+  commonroad_pretrain: normal       # source=commonroad: pretrain on the recorded scenes no style's rules select
+                                    # (normal), or on all recorded driving (all; the planner then already reads
+                                    # the style from the history, and D_p barely differs from its samples)
   mixture_scenes: 3000              # pretraining set size
   style_scenes: 2000                # target-style scenes (with the normal counterfactual, for mining)
   normal_scenes: 500                # the normal test split

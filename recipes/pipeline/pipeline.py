@@ -61,15 +61,27 @@ def main(argv: list[str] | None = None) -> dict:
         raise ValueError(f"source must be 'highway' or 'commonroad', got {source!r}")
 
     def data_commonroad():
-        # recorded driving is itself the mixture: pretrain on it, mine the style from it, test on its test split
+        # mine the style from all recorded driving; pretrain (data.commonroad_pretrain) on its normal driving,
+        # the scenes no style's rules select (the counterpart of the highway normal profile), or on all of it
         if not (d / "recorded" / "card.json").exists():
             folder = Path(cfg["commonroad_dir"])
             if not folder.is_dir():
                 raise FileNotFoundError(f"commonroad_dir: {folder} is not a folder of CommonRoad XML files")
             _cli(["data", "commonroad", str(folder), "--out", str(d / "recorded"), "--stride", "0.5", "--quiet"])
-        for link in ("mixture", "normal"):
+        pre_set = str(dc.get("commonroad_pretrain", "normal"))
+        if pre_set not in ("normal", "all"):
+            raise ValueError(f"data.commonroad_pretrain must be 'normal' or 'all', got {pre_set!r}")
+        if pre_set == "normal":
+            if not (d / "normal" / "card.json").exists():
+                _cli(
+                    ["prefs", "normal", "--data", str(d / "recorded"), "--out", str(d / "normal"), "--seed", str(seed)]
+                )
+            links = {"mixture": "normal"}
+        else:
+            links = {"mixture": "recorded", "normal": "recorded"}
+        for link, target in links.items():
             if not (d / link).exists():
-                (d / link).symlink_to("recorded")
+                (d / link).symlink_to(target)
         (d / "done").write_text("ok")
 
     def data():

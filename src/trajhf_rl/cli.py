@@ -396,6 +396,43 @@ def cmd_prefs_mine(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_prefs_normal(args: argparse.Namespace) -> int:
+    import torch
+
+    from trajhf_rl.preferences.mining import ngsim_normal_driving
+
+    out = Path(args.out)
+    check_output_dir(out, overwrite=args.overwrite)
+    ds = SceneDataset(args.data)
+    source = ds.card.get("source")
+    if source != "commonroad":
+        raise DatasetError(
+            f"{args.data}: 'prefs normal' selects normal driving from recorded data (card source 'commonroad'), "
+            f"got source {source!r}; generate highway normal driving with `trajhf-rl data highway --style normal`"
+        )
+    if args.split == "all":
+        scenes = torch.cat([ds.split(s)[:] for s in ("train", "val", "test")])
+    else:
+        scenes = ds.split(args.split)[:]
+    keep, counts = ngsim_normal_driving(scenes)
+    if int(keep.sum()) < 3:
+        raise DatasetError(f"{args.data}: only {int(keep.sum())} scenes are normal driving: {counts}")
+    meta = {**{k: v for k, v in ds.card.items() if k in ("source", "styles", "files", "stride_s")}}
+    meta.update({"kind": "normal_driving", "selected_from": f"{args.data} [{args.split}]", "counts": counts})
+    card = write_dataset(
+        out,
+        scenes[keep.nonzero().flatten()],
+        schema=ds.schema,
+        meta=meta,
+        split_seed=args.seed,
+        overwrite=args.overwrite,
+    )
+    print(f"wrote {out}: {card['num_scenes']} normal-driving scenes of {counts['input']}")
+    for k, v in counts.items():
+        print(f"  {k}: {v}")
+    return 0
+
+
 def cmd_pipeline(args: argparse.Namespace) -> int:
     from trajhf_rl.training.recipes import load_recipe
 
@@ -478,6 +515,16 @@ def build_parser() -> argparse.ArgumentParser:
     pm.add_argument("--threads", type=int, default=2)
     pm.add_argument("--overwrite", action="store_true")
     pm.set_defaults(func=cmd_prefs_mine)
+    pn = pr.add_parser(
+        "normal",
+        help="recorded scenes that are a preference scenario of no style: pretraining data for a normal planner",
+    )
+    pn.add_argument("--data", required=True, help="a recorded-driving dataset (trajhf-rl data commonroad)")
+    pn.add_argument("--split", default="all", choices=("train", "val", "test", "all"))
+    pn.add_argument("--out", required=True)
+    pn.add_argument("--seed", type=int, default=0, help="split seed of the written dataset")
+    pn.add_argument("--overwrite", action="store_true")
+    pn.set_defaults(func=cmd_prefs_normal)
 
     pl = sub.add_parser("pipeline", help="the whole pipeline for one style (data .. finetuning .. report)")
     pl.add_argument("--style", required=True)

@@ -3,7 +3,7 @@ import torch
 
 from trajhf_rl.data.schema import empty_scenes
 from trajhf_rl.keys import PREF
-from trajhf_rl.preferences.mining import highway_rules, mine_preferences, ngsim_rules
+from trajhf_rl.preferences.mining import highway_rules, mine_preferences, ngsim_normal_driving, ngsim_rules
 
 
 def straight(v: float, y_end: float = 0.0) -> torch.Tensor:
@@ -41,8 +41,8 @@ def test_highway_rules_need_counterfactuals():
         highway_rules(highway_batch(), "sporty")
 
 
-def test_ngsim_percentiles_and_runs():
-    n = 40
+def ngsim_batch(n: int = 40):
+    """4 recorded cars, 10 consecutive scenes each, speeds 10..20 m/s at constant speed, one neighbour at 15 m/s."""
     td = empty_scenes(n)
     td["ego", "state"][:, 0] = 15.0
     speeds = torch.linspace(10.0, 20.0, n)
@@ -54,11 +54,26 @@ def test_ngsim_percentiles_and_runs():
     td["agents", "pose"][:, 0, 0] = 30.0
     td["agents", "pose"][:, 0, 1] = 10.0  # not a leader: traffic speed only
     td["agents", "velocity"][:, 0, 0] = 15.0
+    return td
+
+
+def test_ngsim_percentiles_and_runs():
+    td = ngsim_batch()
     keep, counts, thr = ngsim_rules(td, "aggressive")
     fast = counts["rule_fast_for_traffic"]
     assert fast == 10 and thr["speed_rel_p75"] > 0  # the fastest quarter
     assert counts["key_frames"] == 1 and counts["dropped_under_way"] == 9  # one run, its first scene kept
     assert keep.nonzero().flatten().tolist() == [30]
+
+
+def test_ngsim_normal_driving_is_the_middle_of_every_rule():
+    td = ngsim_batch()
+    normal, counts = ngsim_normal_driving(td)
+    # fast for traffic: the fastest quarter (car 3); slow for traffic: the slowest quarter (car 0)
+    assert normal.tolist() == [False] * 10 + [True] * 20 + [False] * 10
+    assert counts == {"input": 40, "dropped_aggressive_scenarios": 10, "dropped_defensive_scenarios": 10, "kept": 20}
+    _, agg, _ = ngsim_rules(td, "aggressive")
+    assert agg["preference_scenarios"] == counts["dropped_aggressive_scenarios"]
 
 
 def test_model_rejection_drops_covered_scenes():

@@ -154,6 +154,17 @@ def _pct(x: torch.Tensor, q: float) -> float:
 
 def ngsim_rules(scenes: TensorDict, style: str, *, min_speed: float = 2.0) -> tuple[torch.Tensor, Counter, dict]:
     """Percentile rules and key frames for real-driving scenes; returns mask, counts and the thresholds."""
+    hit, counts, thr = ngsim_preference_scenarios(scenes, style, min_speed=min_speed)
+    keep = first_of_runs(scenes, hit)
+    counts["dropped_under_way"] = int((hit & ~keep).sum())
+    counts["key_frames"] = int(keep.sum())
+    return keep, counts, thr
+
+
+def ngsim_preference_scenarios(
+    scenes: TensorDict, style: str, *, min_speed: float = 2.0
+) -> tuple[torch.Tensor, Counter, dict]:
+    """The percentile rules alone (no key frames): mask of the preference scenarios, counts, thresholds."""
     sign = _check_style(style)
     st = style_statistics(scenes)
     v0 = scenes.get(SCENE.ego_state)[:, 0]
@@ -190,7 +201,11 @@ def ngsim_rules(scenes: TensorDict, style: str, *, min_speed: float = 2.0) -> tu
         counts[f"rule_{name}"] = int(r.sum())
         hit |= r
     counts["preference_scenarios"] = int(hit.sum())
-    # key frames: first scene of each run of consecutive qualifying scenes of one car
+    return hit, counts, thr
+
+
+def first_of_runs(scenes: TensorDict, hit: torch.Tensor) -> torch.Tensor:
+    """Key frames: the first scene of each run of consecutive (0.5 s apart) hits of one recorded car."""
     rec, t = scenes.get(SCENE.recording_id), scenes.get(SCENE.time)
     order = np.lexsort((t.numpy(), rec.numpy()))
     keep = torch.zeros_like(hit)
@@ -201,9 +216,21 @@ def ngsim_rules(scenes: TensorDict, style: str, *, min_speed: float = 2.0) -> tu
         if h_ and not (consecutive and prev_hit):
             keep[i] = True
         prev_rec, prev_t, prev_hit = r_, t_, h_
-    counts["dropped_under_way"] = int((hit & ~keep).sum())
-    counts["key_frames"] = int(keep.sum())
-    return keep, counts, thr
+    return keep
+
+
+def ngsim_normal_driving(scenes: TensorDict, *, min_speed: float = 2.0) -> tuple[torch.Tensor, dict]:
+    """Recorded scenes that are a preference scenario of neither built-in style (the middle of every
+    percentile rule, and the stopped scenes): the pretraining set of a *normal* planner for
+    recorded driving, the counterpart of the highway normal profile. Returns the mask and counts."""
+    normal = torch.ones(scenes.batch_size[0], dtype=torch.bool)
+    counts = {"input": int(scenes.batch_size[0])}
+    for style in STYLES:
+        hit, _, _ = ngsim_preference_scenarios(scenes, style, min_speed=min_speed)
+        counts[f"dropped_{style}_scenarios"] = int((hit & normal).sum())
+        normal &= ~hit
+    counts["kept"] = int(normal.sum())
+    return normal, counts
 
 
 @torch.no_grad()

@@ -11,7 +11,7 @@ autoencoder:
   lr: 1.0e-3
   batch_size: 32
   delta: 0.3
-  smooth_weight: 0.0                # > 0: penalise a rougher x_i than x_raw (not in the paper; the ablation in docs/reward_model.md)
+  smooth_weight: 1.0                # penalise an x_i rougher than x_raw (not in the paper: its loss is 0.0; docs/reward_model.md)
 reward_model:
   dim: 64                           # must equal the planner's encoder width (encoders are copied)
   heads: 4
@@ -24,6 +24,7 @@ reward_model:
   patience: 10                      # early stopping on validation accuracy (then loss); 5 stopped a small NGSIM D_p at epoch 6, unfit
   freeze_encoder: true              # keep the planner's condition encoders fixed (better on small D_p)
   weight_decay: 0.0
+  mirror: true                      # add the lateral mirror of every training pair (trajhf_rl.data.augment)
 device: cpu                         # cpu | cuda | cuda:N | auto (planner sampling and reward-model training)
 amp: none                           # none | bf16 (autocast of the forwards; the Bradley-Terry loss in float32)
 cv_folds: 0                         # > 1: also a k-fold cross-validated accuracy by recording (for small D_p)

@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from trajhf_rl.data.augment import mirror_scenes
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.evaluation.reward_eval import (
     calibration,
@@ -64,7 +65,10 @@ def make_pairs(planner, splits: dict, cfg: dict, seed: int) -> tuple[dict, list]
             progress=cfg["progress"],
         )
         ae.eval()
-    return {s: build_pairs(splits[s], raw[s], ae) for s in splits}, ae_hist
+    pairs = {s: build_pairs(splits[s], raw[s], ae) for s in splits}
+    if cfg["reward_model"].get("mirror", False):  # the lateral mirror of every training pair, as more pairs
+        pairs["train"] = torch.cat([pairs["train"], mirror_scenes(pairs["train"])])
+    return pairs, ae_hist
 
 
 def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logger=None, progress: bool = False):

@@ -48,7 +48,15 @@ def test_reward_model_recipe(tmp_path, highway_scenes):
             "progress=false",
         ]
     )
-    assert res["pairs"]["train"] == 3 * 12 or res["pairs"]["train"] > 0
+    n_train = json.loads((tmp_path / "dp" / "card.json").read_text())["splits"]["train"]
+    assert res["pairs"]["train"] == 2 * 3 * n_train  # q = 3 pairs per scene, and their lateral mirrors (default)
+    from tensordict import TensorDict
+
+    train = TensorDict.load_memmap(tmp_path / "rm" / "pairs" / "train")
+    half = train.batch_size[0] // 2
+    torch.testing.assert_close(train["pref", "rejected"][half:, :, 1], -train["pref", "rejected"][:half, :, 1])
+    torch.testing.assert_close(train["future"][half:, :, 0], train["future"][:half, :, 0])
+    assert res["pairs"]["test"] == 3 * json.loads((tmp_path / "dp" / "card.json").read_text())["splits"]["test"]
     for k in (
         "test_accuracy",
         "test_accuracy_raw",

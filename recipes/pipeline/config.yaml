@@ -26,7 +26,7 @@ mine:
   reject_below: 0.3                 # model rejection: drop scenes the planner covers (minADE@8, m)
   split: all                        # source=commonroad: which split of the recordings to mine (all: the data are few)
 reward_model:
-  epochs: 30
+  epochs: 50                        # early stopping (patience 10) usually ends highway training within 15
 finetune:
   iterations: 80
   num_scenes: 16

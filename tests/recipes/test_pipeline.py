@@ -95,3 +95,29 @@ def test_pipeline_source_errors(tmp_path):
                 *TINY,
             ]
         )
+
+
+def test_commonroad_pipeline_pretrains_on_normal_driving(tmp_path, ngsim_dir):
+    """The data stage of source=commonroad: the recordings, their normal driving as the pretraining
+    set and normal split; a bad data.commonroad_pretrain is refused by name."""
+    import json
+
+    import pytest
+
+    xml = tmp_path / "xml"
+    xml.mkdir()
+    (xml / "USA_US101-4_1_T-1.xml").symlink_to(ngsim_dir / "USA_US101-4_1_T-1.xml")
+    common = ["style=aggressive", "source=commonroad", f"commonroad_dir={xml}", *TINY]
+    with pytest.raises(ValueError, match="data.commonroad_pretrain must be 'normal' or 'all', got 'some'"):
+        _recipe().main([f"out={tmp_path / 'bad'}", "data.commonroad_pretrain=some", *common])
+    out = tmp_path / "p"
+    _recipe().main([f"out={out}", *common])
+    card = json.loads((out / "data" / "normal" / "card.json").read_text())
+    recorded = json.loads((out / "data" / "recorded" / "card.json").read_text())
+    assert card["kind"] == "normal_driving" and card["counts"]["input"] == recorded["num_scenes"]
+    assert 0 < card["num_scenes"] < recorded["num_scenes"]
+    assert (out / "data" / "mixture").resolve() == (out / "data" / "normal").resolve()
+    pre = json.loads((out / "pretrain" / "config.resolved.json").read_text())
+    assert Path(pre["data"]).resolve() == (out / "data" / "normal").resolve()  # the planner learned normal driving
+    dp = json.loads((out / "dp" / "card.json").read_text())
+    assert dp["kind"] == "preference_scenes" and "[all]" in dp["mined_from"]  # the style: from every recording

@@ -27,6 +27,9 @@ mine:
   split: all                        # source=commonroad: which split of the recordings to mine (all: the data are few)
 reward_model:
   epochs: 50                        # early stopping (patience 10) usually ends highway training within 15
+  q:                                # planner samples x_raw per preference scene, by source
+    highway: 3                      # the paper's q
+    commonroad: 5                   # ~100 NGSIM preference scenes: 5 lifts the CV accuracy (docs/reward_model.md)
 finetune:
   iterations: 80
   num_scenes: 16

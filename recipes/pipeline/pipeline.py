@@ -185,6 +185,7 @@ def main(argv: list[str] | None = None) -> dict:
     if source == "commonroad" and not (d / style).exists():
         (d / style).symlink_to(Path("..") / "dp")  # the style test split is D_p's test split
     rm = out / "reward_model"
+    rm_q = int(cfg["reward_model"]["q"][source])
     _stage(
         "reward_model",
         rm / "results.json",
@@ -194,6 +195,7 @@ def main(argv: list[str] | None = None) -> dict:
                 f"dp={dp}",
                 f"out={rm}",
                 f"reward_model.epochs={cfg['reward_model']['epochs']}",
+                f"q={rm_q}",
                 f"threads={th}",
                 f"seed={seed}",
                 "progress=false",
@@ -215,6 +217,7 @@ def main(argv: list[str] | None = None) -> dict:
                 f"dp={dpj}",
                 f"out={rmj}",
                 f"reward_model.epochs={cfg['reward_model']['epochs']}",
+                f"q={rm_q}",
                 f"threads={th}",
                 f"seed={seed + 100}",
                 "progress=false",

@@ -121,3 +121,5 @@ def test_commonroad_pipeline_pretrains_on_normal_driving(tmp_path, ngsim_dir):
     assert Path(pre["data"]).resolve() == (out / "data" / "normal").resolve()  # the planner learned normal driving
     dp = json.loads((out / "dp" / "card.json").read_text())
     assert dp["kind"] == "preference_scenes" and "[all]" in dp["mined_from"]  # the style: from every recording
+    rm = json.loads((out / "reward_model" / "results.json").read_text())
+    assert rm["pairs"]["test"] == 5 * dp["splits"]["test"]  # reward_model.q.commonroad = 5 samples per scene

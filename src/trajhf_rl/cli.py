@@ -361,6 +361,15 @@ def cmd_label_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _split_scenes(ds: SceneDataset, split: str):
+    """One split of a dataset, or all of them concatenated (``split="all"``)."""
+    import torch
+
+    if split == "all":
+        return torch.cat([ds.split(s)[:] for s in ("train", "val", "test")])
+    return ds.split(split)[:]
+
+
 def cmd_prefs_mine(args: argparse.Namespace) -> int:
     import torch
 
@@ -372,10 +381,7 @@ def cmd_prefs_mine(args: argparse.Namespace) -> int:
     check_output_dir(out, overwrite=args.overwrite)
     ds = SceneDataset(args.data)
     source = ds.card.get("source")
-    if args.split == "all":
-        scenes = torch.cat([ds.split(s)[:] for s in ("train", "val", "test")])
-    else:
-        scenes = ds.split(args.split)[:]
+    scenes = _split_scenes(ds, args.split)
     planner = load_planner(args.planner) if args.planner else None
     kept, info = mine_preferences(scenes, args.style, source, planner, reject_below=args.reject_below, k=args.k)
     if kept.batch_size[0] < 3:
@@ -397,7 +403,6 @@ def cmd_prefs_mine(args: argparse.Namespace) -> int:
 
 
 def cmd_prefs_normal(args: argparse.Namespace) -> int:
-    import torch
 
     from trajhf_rl.preferences.mining import ngsim_normal_driving
 
@@ -410,10 +415,7 @@ def cmd_prefs_normal(args: argparse.Namespace) -> int:
             f"{args.data}: 'prefs normal' selects normal driving from recorded data (card source 'commonroad'), "
             f"got source {source!r}; generate highway normal driving with `trajhf-rl data highway --style normal`"
         )
-    if args.split == "all":
-        scenes = torch.cat([ds.split(s)[:] for s in ("train", "val", "test")])
-    else:
-        scenes = ds.split(args.split)[:]
+    scenes = _split_scenes(ds, args.split)
     keep, counts = ngsim_normal_driving(scenes)
     if int(keep.sum()) < 3:
         raise DatasetError(f"{args.data}: only {int(keep.sum())} scenes are normal driving: {counts}")

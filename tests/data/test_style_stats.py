@@ -37,16 +37,22 @@ def test_constant_acceleration_closed_form():
     assert s["acc"].item() == pytest.approx((seg[-1].item() - 10.0) / 4.0, rel=1e-5)
 
 
-def test_headway_to_leader():
+def _leader_scene():
+    """The ego at 20 m/s and one car 40 m (bumper to bumper) ahead in its lane, recorded at 20 m/s."""
     td = empty_scenes(1)
     td["ego", "state"][0, 0] = 20.0
     td["future"][0] = _straight(20.0, 0.0)
     td["ego", "size"][0] = torch.tensor([5.0, 2.0])
     td["agents", "mask"][0, 0] = True
     td["agents", "size"][0, 0] = torch.tensor([5.0, 2.0])
-    td["agents", "pose"][0, 0] = torch.tensor([45.0, 0.5, 0.0])  # 40 m gap, same lane
+    td["agents", "pose"][0, 0] = torch.tensor([45.0, 0.5, 0.0])
     td["agents", "future"][0, 0] = _straight(20.0, 0.0)[:, :2] + torch.tensor([45.0, 0.5])
     td["agents", "future_mask"][0, 0] = True
+    return td
+
+
+def test_headway_to_leader():
+    td = _leader_scene()
     s = style_statistics(td)
     assert s["headway"].item() == pytest.approx(2.0)  # 40 m / 20 m/s at every step
     td["agents", "pose"][0, 0, 1] = 3.7  # next lane: not a leader
@@ -67,17 +73,10 @@ def test_lane_change_and_grouped_input():
 
 
 def test_constant_velocity_agent_futures_ignore_the_recording():
-    td = empty_scenes(1)
-    td["ego", "state"][0, 0] = 20.0
-    td["future"][0] = _straight(20.0, 0.0)
-    td["ego", "size"][0] = torch.tensor([5.0, 2.0])
-    td["agents", "mask"][0, 0] = True
-    td["agents", "size"][0, 0] = torch.tensor([5.0, 2.0])
-    td["agents", "pose"][0, 0] = torch.tensor([45.0, 0.5, 0.0])  # 40 m ahead, same lane
-    td["agents", "velocity"][0, 0] = torch.tensor([20.0, 0.0])  # ... and as fast as the ego
+    td = _leader_scene()
+    td["agents", "velocity"][0, 0] = torch.tensor([20.0, 0.0])  # as fast as the ego at t = 0
     # the recording says the leader brakes to a stop; the constant-velocity projection does not read it
     td["agents", "future"][0, 0] = torch.tensor([45.0, 0.5]).expand(8, 2)
-    td["agents", "future_mask"][0, 0] = True
     assert style_statistics(td)["headway"].item() < 2.0
     assert style_statistics(td, agent_futures="constant_velocity")["headway"].item() == pytest.approx(2.0)
     with pytest.raises(ValueError, match="agent_futures"):

@@ -403,7 +403,6 @@ def cmd_prefs_mine(args: argparse.Namespace) -> int:
 
 
 def cmd_prefs_normal(args: argparse.Namespace) -> int:
-
     from trajhf_rl.preferences.mining import ngsim_normal_driving
 
     out = Path(args.out)
@@ -419,7 +418,7 @@ def cmd_prefs_normal(args: argparse.Namespace) -> int:
     keep, counts = ngsim_normal_driving(scenes)
     if int(keep.sum()) < 3:
         raise DatasetError(f"{args.data}: only {int(keep.sum())} scenes are normal driving: {counts}")
-    meta = {**{k: v for k, v in ds.card.items() if k in ("source", "styles", "files", "stride_s")}}
+    meta = {k: v for k, v in ds.card.items() if k in ("source", "styles", "files", "stride_s")}
     meta.update({"kind": "normal_driving", "selected_from": f"{args.data} [{args.split}]", "counts": counts})
     card = write_dataset(
         out,

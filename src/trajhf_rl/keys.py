@@ -75,3 +75,5 @@ class PreferenceKeys:
 PREF = PreferenceKeys()
 
 SOURCES = ("highway", "commonroad")
+
+TRAJECTORY_KEY: NestedKey = "trajectory"  # [L, 3] the plan a reward scores (the DenoisingEnv's final x_0 in metres)

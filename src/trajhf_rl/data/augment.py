@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from trajhf_rl.keys import PREF, SCENE, NestedKey
+from trajhf_rl.keys import PREF, SCENE, TRAJECTORY_KEY, NestedKey
 
 # keys whose last dimension is (x, y[, heading]) in the ego frame
 _POSES: tuple[NestedKey, ...] = (
@@ -23,7 +23,7 @@ _POSES: tuple[NestedKey, ...] = (
     PREF.chosen,
     PREF.rejected,
     PREF.raw,
-    "trajectory",
+    TRAJECTORY_KEY,
 )
 _XY: tuple[NestedKey, ...] = (SCENE.agents_velocity, SCENE.agents_future, SCENE.lanes)
 

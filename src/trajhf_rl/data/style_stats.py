@@ -42,9 +42,8 @@ def _segment_speeds(traj: torch.Tensor) -> torch.Tensor:
 def constant_velocity_futures(scenes: TensorDict, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Neighbour positions [B, N, steps, 2] at 0.5 s spacing projected from their current pose and
     velocity, with the validity mask [B, N, steps] of their current state."""
-    t = torch.arange(1, steps + 1, dtype=scenes.get(SCENE.agents_velocity).dtype) * DT
-    t = t.to(scenes.get(SCENE.agents_velocity).device)
     pose, vel = scenes.get(SCENE.agents_pose)[..., :2], scenes.get(SCENE.agents_velocity)
+    t = torch.arange(1, steps + 1, dtype=vel.dtype, device=vel.device) * DT
     fut = pose.unsqueeze(-2) + vel.unsqueeze(-2) * t.view(1, 1, -1, 1)
     mask = scenes.get(SCENE.agents_mask)
     return fut, mask.unsqueeze(-1).expand(*mask.shape, steps)

@@ -13,9 +13,8 @@ from tensordict import TensorDict
 from torch import nn
 
 from trajhf_rl.data.style_stats import style_statistics
-from trajhf_rl.keys import SCENE
+from trajhf_rl.keys import SCENE, TRAJECTORY_KEY
 
-TRAJECTORY_KEY = "trajectory"
 SCENE_UID_KEY = "scene_uid"  # optional: rows sharing it are the same scene (the K samples of a group)
 
 

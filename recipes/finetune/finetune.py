@@ -41,6 +41,7 @@ from trajhf_rl.training.state import (
     epoch_batches,
     load_state,
     make_logger,
+    make_optimizer,
     save_state,
     seed_everything,
     truncate_csv_logs,
@@ -240,7 +241,7 @@ def main(argv: list[str] | None = None) -> dict:
             lmbda=float(pc["lmbda"]),
         )
         params = params + list(critic.parameters())
-    opt = torch.optim.Adam(params, lr=float(gc["lr"]))
+    opt = make_optimizer(params, lr=float(gc["lr"]))
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
     (out / "config.resolved.json").write_text(json.dumps(cfg, indent=2))
 
@@ -354,7 +355,7 @@ def main(argv: list[str] | None = None) -> dict:
     rc = cfg["refresh"]
     n_refresh = int(rc["steps"]) if objective in ("grpo", "ppo") else 0  # the refresh follows RL only
     if stage == "refresh" and refresh_step < n_refresh:
-        ropt = torch.optim.Adam(params, lr=float(rc["lr"]))
+        ropt = make_optimizer(params, lr=float(rc["lr"]))
         g = torch.Generator(device=device).manual_seed(seed + 11 + refresh_step)
         bs = min(int(rc["batch_size"]), train.batch_size[0])
         bs -= bs % info.world_size

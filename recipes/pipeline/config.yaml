@@ -5,14 +5,18 @@
 style: aggressive                   # aggressive | defensive | a user style in envs/styles (the target)
 out: runs/pipeline-aggressive
 seed: 0
+until: null                         # stop after this stage (data | pretrain | mine | reward_model | judge_model | finetune)
 threads: 2
 source: highway                     # highway (generated) | commonroad (recorded driving, e.g. NGSIM)
 commonroad_dir: ../shared/data/ngsim-commonroad   # for source=commonroad: a folder of CommonRoad XML files
 data:
-  mixture: "normal:1.0"             # pretraining styles. normal:1.0 = a planner of normal driving that the style
-                                    # finetuning must move; the 70/15/15 mixture (normal:0.7,aggressive:0.15,defensive:0.15)
-                                    # is METHOD.md's mirror of the paper, but there the ego's 2 s history gives the
-                                    # profile away and the pretrained planner already fits the style (docs/pipeline.md)
+  setting: switch                   # switch: the paper's setting (docs/pipeline.md): the pretraining set mixes
+                                    # normal driving (70 %) with scenes whose ego drives normal through the history
+                                    # and aggressive / defensive after the key frame (15 % each), labels hidden; the
+                                    # style split has the same normal history with the target style's future.
+                                    # normal: normal driving only, the style split whole style episodes.
+                                    # mixture: whole episodes of each profile (the 2 s history gives the style away)
+  mixture: null                     # an explicit pretraining mixture (overrides the setting's), e.g. normal:1.0
   commonroad_pretrain: normal       # source=commonroad: pretrain on the recorded scenes no style's rules select
                                     # (normal), or on all recorded driving (all; the planner then already reads
                                     # the style from the history, and D_p barely differs from its samples)

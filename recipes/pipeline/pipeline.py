@@ -29,17 +29,34 @@ from trajhf_rl.training.config import load_config
 from trajhf_rl.training.recipes import load_recipe
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
+# data.setting -> the pretraining mixture (docs/pipeline.md). switch: the paper's setting, a normal
+# history with a styled future as a minor mode; normal: normal driving only (the style lies outside
+# the planner's samples); mixture: whole episodes of each profile (the history gives the style away)
+SETTINGS = {
+    "switch": "normal:0.7,normal>aggressive:0.15,normal>defensive:0.15",
+    "normal": "normal:1.0",
+    "mixture": MIXTURE,
+}
 METRICS = ("min_ade", "mean_ade", "min_fde", "mean_fde", "diversity", "em_ade", "em_fde")
+
+
+STAGES = ("data", "pretrain", "mine", "reward_model", "judge_model", "finetune")
+
+
+class _StopAfter(Exception):
+    """Raised after the stage named by ``until``."""
 
 
 def _stage(name: str, done: Path, fn, log: dict) -> None:
     if done.exists():
         log[name] = "kept"
-        return
-    t = time.perf_counter()
-    fn()
-    log[name] = f"{time.perf_counter() - t:.0f} s"
-    print(f"[pipeline] {name} done in {log[name]}", flush=True)
+    else:
+        t = time.perf_counter()
+        fn()
+        log[name] = f"{time.perf_counter() - t:.0f} s"
+        print(f"[pipeline] {name} done in {log[name]}", flush=True)
+    if log.get("_until") == name:
+        raise _StopAfter(name)
 
 
 def _cli(args: list[str]) -> None:
@@ -49,10 +66,21 @@ def _cli(args: list[str]) -> None:
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    until = cfg.get("until")
+    if until is not None and until not in STAGES:
+        raise ValueError(f"until must be one of {', '.join(STAGES)} (or null), got {until!r}")
+    try:
+        return _run(cfg)
+    except _StopAfter as stop:
+        print(f"[pipeline] stopped after {stop} (until={until})", flush=True)
+        return {"style": cfg["style"], "until": until}
+
+
+def _run(cfg: dict) -> dict:
     torch.set_num_threads(int(cfg["threads"]))
     out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"])
     out.mkdir(parents=True, exist_ok=True)
-    d, log = out / "data", {}
+    d, log = out / "data", {"_until": cfg.get("until")}
     dc = cfg["data"]
     common = ["--workers", str(dc["workers"]), "--quiet"]
 
@@ -87,56 +115,33 @@ def main(argv: list[str] | None = None) -> dict:
     def data():
         if source == "commonroad":
             return data_commonroad()
-        if not (d / "mixture" / "card.json").exists():
-            _cli(
-                [
-                    "data",
-                    "highway",
-                    "--style",
-                    str(dc.get("mixture") or MIXTURE),
-                    "--scenes",
-                    str(dc["mixture_scenes"]),
-                    "--seed",
-                    str(seed + 1),
-                    "--out",
-                    str(d / "mixture"),
-                    *common,
-                ]
-            )
-        if not (d / style / "card.json").exists():
-            _cli(
-                [
-                    "data",
-                    "highway",
-                    "--style",
-                    style,
-                    "--scenes",
-                    str(dc["style_scenes"]),
-                    "--seed",
-                    str(seed + 2),
-                    "--counterfactual",
-                    "normal",
-                    "--out",
-                    str(d / style),
-                    *common,
-                ]
-            )
-        if not (d / "normal" / "card.json").exists():
-            _cli(
-                [
-                    "data",
-                    "highway",
-                    "--style",
-                    "normal",
-                    "--scenes",
-                    str(dc["normal_scenes"]),
-                    "--seed",
-                    str(seed + 3),
-                    "--out",
-                    str(d / "normal"),
-                    *common,
-                ]
-            )
+        setting = str(dc.get("setting", "switch"))
+        if setting not in SETTINGS:
+            raise ValueError(f"data.setting must be one of {', '.join(SETTINGS)}, got {setting!r}")
+        mixture = dc.get("mixture") or SETTINGS[setting].format(style=style)
+        style_data = [f"normal>{style}"] if setting == "switch" else [style, "--counterfactual", "normal"]
+        jobs = (
+            ("mixture", [mixture], dc["mixture_scenes"], 1),
+            (style, style_data, dc["style_scenes"], 2),
+            ("normal", ["normal"], dc["normal_scenes"], 3),
+        )
+        for name, spec, n, offset in jobs:
+            if not (d / name / "card.json").exists():
+                _cli(
+                    [
+                        "data",
+                        "highway",
+                        "--style",
+                        *spec,
+                        "--scenes",
+                        str(n),
+                        "--seed",
+                        str(seed + offset),
+                        "--out",
+                        str(d / name),
+                        *common,
+                    ]
+                )
         (d / "done").write_text("ok")
 
     _stage("data", d / "done", data, log)
@@ -255,6 +260,7 @@ def main(argv: list[str] | None = None) -> dict:
     ec = cfg["evaluate"]
     models = {"w/o FT": load_planner(pre / "model"), "DPGRPO": load_planner(ft / "model")}
     judge_model = load_reward_model(rmj / "model")
+    log.pop("_until", None)
     results: dict = {"style": style, "stages": log, "splits": {}}
     for split_name, ds_dir in ((style, d / style), ("normal", d / "normal")):
         test = SceneDataset(ds_dir).split("test")[: int(ec["max_scenes"])]

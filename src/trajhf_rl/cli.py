@@ -55,12 +55,15 @@ def _card_summary(card: dict) -> str:
 
 
 def cmd_data_highway(args: argparse.Namespace) -> int:
-    from trajhf_rl.data.highway import generate_highway, parse_style_mixture
+    from trajhf_rl.data.highway import generate_highway, parse_style_mixture, split_switch
 
     out = Path(args.out)
     check_output_dir(out, overwrite=args.overwrite)
     mixture = parse_style_mixture(args.style)
-    styles = [(StyleProfile.load(n), w) for n, w in mixture]
+    styles = []
+    for n, w in mixture:
+        hist, fut = split_switch(n)
+        styles.append((StyleProfile.load(fut), w, StyleProfile.load(hist) if hist else None))
     suite = ScenarioSuite.load(args.suite)
     if args.scenes < 1:
         raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
@@ -80,7 +83,7 @@ def cmd_data_highway(args: argparse.Namespace) -> int:
     )
     td = stack_scenes(scenes, schema)
     seconds = time.perf_counter() - t
-    style_name = styles[0][0].name if len(styles) == 1 else "mixture"
+    style_name = meta["styles"][0] if len(styles) == 1 else "mixture"
     meta.update(
         {
             "source": "highway",

@@ -4,6 +4,7 @@ import torch
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.objectives.ppo import PPOWithReferenceKL, make_critic
+from trajhf_rl.training.state import make_optimizer, unique_parameters
 
 from .test_grpo import collect, setup
 
@@ -18,7 +19,7 @@ def run(scenes, kl_coef, iters=20):
     critic = make_critic(policy)
     loss = PPOWithReferenceKL(policy, critic, kl_coef=kl_coef)
     ref0 = loss.ref_params.clone()
-    opt = torch.optim.Adam(list(planner.parameters()) + list(critic.parameters()), lr=3e-3)
+    opt = make_optimizer(list(planner.parameters()) + list(critic.parameters()), lr=3e-3)
     rewards, kls = [], []
     for batch in collect(env, policy, iters):
         loss.compute_advantage(batch)
@@ -43,3 +44,20 @@ def test_ppo_kl_penalty_keeps_policy_near_reference(scenes):
     _, kl_free, _, _, _ = run(scenes, kl_coef=0.0, iters=12)
     _, kl_pen, _, _, _ = run(scenes, kl_coef=5.0, iters=12)
     assert sum(kl_pen[-4:]) < 0.5 * sum(kl_free[-4:])
+
+
+def test_critic_holds_only_the_value_head(scenes):
+    """The critic reads the policy's conditions but owns none of the planner's parameters, so the
+    PPO optimiser (planner + critic) steps every parameter exactly once."""
+    planner, _, policy, _ = setup(scenes, alpha=0.0)
+    critic = make_critic(policy)
+    planner_ids = {id(p) for p in planner.parameters()}
+    assert not planner_ids & {id(p) for p in critic.parameters()}
+    params = unique_parameters(list(planner.parameters()) + list(critic.parameters()))
+    assert len(params) == len(planner_ids) + len(list(critic.parameters()))
+
+
+def test_optimizer_refuses_a_parameter_twice():
+    lin = torch.nn.Linear(3, 1)
+    with pytest.raises(ValueError, match="more than once"):
+        make_optimizer([*lin.parameters(), lin.weight], lr=1e-3)

@@ -4,6 +4,15 @@ One episode: reset the scenario with a seed, replace the ego by a vehicle of the
 ``IDMVehicle`` subclass, simulate at the suite's frequency (pruning far vehicles), record every
 vehicle's track, and cut ``scenes_per_episode`` scenes at ``warmup_s + i * scene_stride_s``.
 Episodes are seeded by ``seed + episode index``, so results do not depend on the worker count.
+
+**Switch episodes** (a style written ``history>future``, e.g. ``normal>aggressive``): the ego is
+driven by the *history* profile through the whole episode; at every scene frame the simulator is
+forked and the ego of the fork drives the *future* profile for the next 4 s. The scene keeps the
+history-profile past (what the planner observes) and takes the fork's ego trajectory as its
+``future``; the history profile's own continuation becomes ``pref.counterfactual_future`` (the
+normal counterfactual of preference mining). The style is then a minor mode of the futures given
+a normal-looking observation: the paper's data setting (docs/data.md). The agents' futures stay
+those of the unforked world.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ class EpisodeSpec:
     suite: ScenarioSuite
     prune: bool = True
     counterfactual: StyleProfile | None = None  # also roll the same situation out with this profile
+    history: StyleProfile | None = None  # switch episode: this profile drives; ``style`` drives each scene's future
 
 
 def lane_geometry(road, x_lo: float, x_hi: float) -> list[Lane]:
@@ -97,7 +107,7 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
     """Run one episode and return its recording (None when the ego crashed before any scene)."""
     suite = spec.suite
     env = make_env(suite, spec.seed)
-    road, ego = install_ego(env, spec.style)
+    road, ego = install_ego(env, spec.history or spec.style)
     dt = 1.0 / suite.simulation_frequency
     t_end = suite.warmup_s + suite.scene_stride_s * (suite.scenes_per_episode - 1) + 4.0
     n_frames = int(round(t_end / dt)) + 1
@@ -126,7 +136,8 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
         int(round((suite.warmup_s + i * suite.scene_stride_s) / dt)) for i in range(suite.scenes_per_episode)
     }
     counterfactuals: dict[int, np.ndarray] = {}
-    cf_cls = spec.counterfactual.vehicle_class() if spec.counterfactual is not None else None
+    fork = spec.style if spec.history is not None else spec.counterfactual  # the profile of the forked ego
+    cf_cls = fork.vehicle_class() if fork is not None else None
     for f in range(n_frames):
         if f > 0:
             road.act()
@@ -135,7 +146,7 @@ def simulate_episode(spec: EpisodeSpec) -> Recording | None:
                 prune()
         record(f)
         if cf_cls is not None and f in scene_frames:
-            counterfactuals[f] = _counterfactual(road, ego, cf_cls, spec.counterfactual.target_speed, dt)
+            counterfactuals[f] = _counterfactual(road, ego, cf_cls, fork.target_speed, dt)
         x_lo, x_hi = min(x_lo, ego.position[0]), max(x_hi, ego.position[0])
         if ego.crashed and crashed_at is None:
             crashed_at = f
@@ -211,7 +222,13 @@ def episode_scenes(spec: EpisodeSpec, schema: SceneSchema) -> list[dict]:
             cf = rec.counterfactuals[f0]
             origin, h0 = rec.xy[0, f0], float(rec.heading[0, f0])
             local = np.concatenate([to_ego_frame(cf[:, :2], origin, h0), wrap_angle(cf[:, 2:3] - h0)], 1)
-            s[PREF.counterfactual] = local.astype(np.float32)
+            if spec.history is not None:  # switch: the fork is the styled future, the recording the counterfactual
+                s[PREF.counterfactual] = s[SCENE.future].copy()
+                s[SCENE.future] = local.astype(np.float32)
+            else:
+                s[PREF.counterfactual] = local.astype(np.float32)
+        elif spec.history is not None:
+            continue  # no fork at this frame (e.g. the ego crashed): no styled future
         s[SCENE.style] = np.int64(spec.style_index)
         s[SCENE.source] = np.int64(0)
         s[SCENE.recording_id] = np.int64(spec.episode)
@@ -233,8 +250,26 @@ def _init_worker() -> None:
     logging.getLogger("highway_env").setLevel(logging.ERROR)
 
 
+def split_switch(name: str) -> tuple[str | None, str]:
+    """``"normal>aggressive"`` -> ("normal", "aggressive") (history profile, future profile); ``"aggressive"`` ->
+    (None, "aggressive").
+
+    Example:
+        >>> split_switch("normal>aggressive"), split_switch("defensive")
+        (('normal', 'aggressive'), (None, 'defensive'))
+    """
+    hist, sep, fut = name.partition(">")
+    if not sep:
+        return None, name
+    if not hist.strip() or not fut.strip() or ">" in fut:
+        raise ValueError(f"switch style {name!r}: expected 'HISTORY>FUTURE', e.g. 'normal>aggressive'")
+    return hist.strip(), fut.strip()
+
+
 def parse_style_mixture(spec: str) -> list[tuple[str, float]]:
-    """``"normal:0.7,aggressive:0.15,defensive:0.15"`` -> [(name, weight)]; ``"aggressive"`` -> [(aggressive, 1)]."""
+    """``"normal:0.7,aggressive:0.15,defensive:0.15"`` -> [(name, weight)]; ``"aggressive"`` -> [(aggressive, 1)].
+
+    A name may be a switch ``HISTORY>FUTURE`` (``"normal:0.7,normal>aggressive:0.15"``)."""
     out = []
     for part in spec.split(","):
         part = part.strip()
@@ -254,7 +289,7 @@ def parse_style_mixture(spec: str) -> list[tuple[str, float]]:
 
 
 def generate_highway(
-    styles: list[tuple[StyleProfile, float]],
+    styles: list[tuple[StyleProfile, float]] | list[tuple[StyleProfile, float, StyleProfile | None]],
     suite: ScenarioSuite,
     num_scenes: int,
     *,
@@ -267,11 +302,13 @@ def generate_highway(
 ) -> tuple[list[dict], dict]:
     """Generate at least ``num_scenes`` scenes (trimmed to exactly that many).
 
-    ``styles``: profiles with mixture weights; each episode's style is drawn from them with a
-    generator seeded by ``seed``. Returns the scenes and generation metadata for the card.
+    ``styles``: profiles with mixture weights, optionally with a third entry, the history profile of
+    a switch episode (module docstring); each episode's style is drawn from them with a generator
+    seeded by ``seed``. Returns the scenes and generation metadata for the card.
     """
     schema = schema or SceneSchema()
-    weights = np.array([w for _, w in styles], dtype=float)
+    styles = [(e[0], e[1], e[2] if len(e) > 2 else None) for e in styles]
+    weights = np.array([w for _, w, _ in styles], dtype=float)
     weights /= weights.sum()
     rng = np.random.default_rng(seed)
     per_ep = suite.scenes_per_episode
@@ -286,6 +323,7 @@ def generate_highway(
             suite=suite,
             prune=prune,
             counterfactual=counterfactual,
+            history=styles[c][2],
         )
         for e, c in enumerate(choice)
     ]
@@ -315,12 +353,14 @@ def generate_highway(
     scenes = scenes[:num_scenes]
     meta = {
         "suite": suite.to_dict(),
-        "styles": [p.name for p, _ in styles],
-        "style_profiles": [p.to_dict() for p, _ in styles],
+        "styles": [p.name if h is None else f"{h.name}>{p.name}" for p, _, h in styles],
+        "style_profiles": [p.to_dict() for p, _, _ in styles],
+        "history_profiles": [None if h is None else h.to_dict() for _, _, h in styles],
         "style_weights": weights.tolist(),
         "seed": seed,
         "episodes": len({int(s[SCENE.recording_id]) for s in scenes}),
         "pruned": prune,
         "counterfactual": counterfactual.name if counterfactual is not None else None,
+        "switch": any(h is not None for _, _, h in styles),
     }
     return scenes, meta

@@ -127,7 +127,8 @@ class RewardModelReward(nn.Module):
             cond = None
             if SCENE_UID_KEY in b.keys():  # encode each scene once and share it across its samples
                 uniq, inv = torch.unique(b.get(SCENE_UID_KEY), return_inverse=True)
-                first = torch.zeros(len(uniq), dtype=torch.long).scatter_(0, inv, torch.arange(len(inv)))
+                first = torch.zeros(len(uniq), dtype=torch.long, device=inv.device)
+                first.scatter_(0, inv, torch.arange(len(inv), device=inv.device))
                 cond = self.model.encoder(b[first])[inv]
             out.append(self.model(b, b.get(self.trajectory_key), cond))
         r = torch.cat(out)

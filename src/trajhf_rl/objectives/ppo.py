@@ -22,7 +22,9 @@ class DenoisingCritic(nn.Module):
 
     def __init__(self, step: PlannerStep, hidden: int = 128):
         super().__init__()
-        self.step = step
+        # the policy step is read, not owned: kept out of the module tree so that
+        # ``critic.parameters()`` holds the value head only (the planner's parameters belong to the policy)
+        self.__dict__["step"] = step
         d = step.planner.config.denoiser.dim
         n = step.planner.config.denoiser.horizon * 2
         self.net = nn.Sequential(

@@ -10,6 +10,42 @@ import numpy as np
 import torch
 
 
+def unique_parameters(params) -> list[torch.nn.Parameter]:
+    """``params`` as a list, refusing a parameter that appears twice (it would take two optimiser steps).
+
+    Example:
+        >>> lin = torch.nn.Linear(2, 2)
+        >>> len(unique_parameters(lin.parameters()))
+        2
+        >>> unique_parameters([lin.weight, lin.weight])
+        Traceback (most recent call last):
+        ...
+        ValueError: 1 parameter(s) appear more than once among the parameters given to the optimiser (shapes [(2, 2)])
+    """
+    out, seen, dup = [], set(), []
+    for p in params:
+        if id(p) in seen:
+            dup.append(tuple(p.shape))
+            continue
+        seen.add(id(p))
+        out.append(p)
+    if dup:
+        raise ValueError(
+            f"{len(dup)} parameter(s) appear more than once among the parameters given to the optimiser (shapes {dup})"
+        )
+    return out
+
+
+def make_optimizer(params, lr: float, kind: str = "adam") -> torch.optim.Optimizer:
+    """Adam (or AdamW) over ``params``, each exactly once (see :func:`unique_parameters`)."""
+    params = unique_parameters(params)
+    if kind == "adam":
+        return torch.optim.Adam(params, lr=lr)
+    if kind == "adamw":
+        return torch.optim.AdamW(params, lr=lr)
+    raise ValueError(f"optimiser kind must be 'adam' or 'adamw', got {kind!r}")
+
+
 def seed_everything(seed: int) -> torch.Generator:
     """Seed python, numpy and torch; return a torch Generator seeded with ``seed``."""
     random.seed(seed)

@@ -19,7 +19,15 @@ grpo:
   group_size: 8                     # K chains per scene
   shared_noise: true                # the K chains of a scene start from the same x_T (paper)
   gamma: 0.99                       # denoising discount
-  alpha: 0.1                        # BC weight
+  alpha: 0.1                        # regulariser weight
+  regularizer: bc                   # bc: the paper's sampled BC on reference chains | kl: analytic per-step KL to
+                                    # the reference on the visited states (no sampling noise; docs/dpgrpo.md)
+  regularizer_data: null            # a dataset (e.g. normal driving) whose train scenes join the regulariser's batch
+  regularizer_scenes: 0             # scenes of regularizer_data per iteration (0: the regulariser sees D_p only)
+  reward_on: mean                   # mean: reward of the noise-free last-step mean | sample: of the sampled x_0 (paper)
+  reward_form: raw                  # raw | sigmoid | peak: the reward against the scene's ground-truth reward (envs/rewards.py)
+  reward_temperature: 1.0           # temperature of the sigmoid / peak form (reward units)
+  adv_std_floor: 0.0                # floor on the within-group reward std in the advantage (0: the paper's)
   clip_epsilon: null                # ratio clip (needed for epochs > 1)
   epochs: 1
   lr: 1.0e-4                        # the learning rate of every objective

@@ -22,8 +22,8 @@ from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from trajhf_rl.data.dataset import SceneDataset
-from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
-from trajhf_rl.envs.rewards import NegativeADEReward, RewardModelReward, StyleRuleReward
+from trajhf_rl.envs.denoising import DenoisingEnv, SceneSource, make_policy
+from trajhf_rl.envs.rewards import AnchoredReward, NegativeADEReward, RewardModelReward, StyleRuleReward
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.evaluation.rewards_eval import mean_reward_of_samples
@@ -97,15 +97,21 @@ class _NullLogger:
 
 
 def make_reward(cfg: dict, device: torch.device | None = None):
+    """The base reward (``reward``), in the form ``grpo.reward_form`` against the scene's ground truth."""
     if cfg["reward"] == "ade":
-        return NegativeADEReward()
-    if cfg["reward"] == "style_rule":
-        return StyleRuleReward(cfg["style"])
-    if cfg["reward"] == "rm":
+        base = NegativeADEReward()
+    elif cfg["reward"] == "style_rule":
+        base = StyleRuleReward(cfg["style"])
+    elif cfg["reward"] == "rm":
         if not cfg.get("reward_model"):
             raise ValueError("reward=rm needs reward_model=<reward-model checkpoint folder>")
-        return RewardModelReward(load_reward_model(cfg["reward_model"]).to(device or "cpu"), normalize=True)
-    raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade', 'style_rule' or 'rm')")
+        base = RewardModelReward(load_reward_model(cfg["reward_model"]).to(device or "cpu"), normalize=True)
+    else:
+        raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade', 'style_rule' or 'rm')")
+    form = str(cfg["grpo"].get("reward_form", "raw"))
+    if form == "raw":
+        return base
+    return AnchoredReward(base, form=form, temperature=float(cfg["grpo"].get("reward_temperature", 1.0)))
 
 
 def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int | None = None) -> dict:
@@ -211,6 +217,7 @@ def main(argv: list[str] | None = None) -> dict:
         cache=cache,
         seed=seed + 1000 * info.rank,  # every rank collects its own scenes and noise
         device=device,
+        reward_on=str(gc.get("reward_on", "mean")),
     )
     policy = make_policy(
         planner,
@@ -220,13 +227,22 @@ def main(argv: list[str] | None = None) -> dict:
         spec=env.action_spec,
         amp=amp,
     )
-    advantage = GroupRelativeAdvantage(gamma=float(gc["gamma"]))
+    advantage = GroupRelativeAdvantage(gamma=float(gc["gamma"]), std_floor=float(gc.get("adv_std_floor", 0.0)))
+    reg_source = None
+    if gc.get("regularizer_data") and int(gc.get("regularizer_scenes", 0)) > 0:
+        rds = SceneDataset(gc["regularizer_data"])
+        if rds.schema != planner.schema:
+            raise ValueError(f"grpo.regularizer_data={gc['regularizer_data']}: scene schema differs from the planner's")
+        reg_source = SceneSource(rds.split("train"), torch.Generator().manual_seed(seed + 17 + info.rank))
     loss_fn = DPGRPOLoss(
         policy,
         alpha=float(gc["alpha"]),
         clip_epsilon=gc["clip_epsilon"],
         bc_chains=int(gc["bc_chains"]),
         generator=torch.Generator(device=device).manual_seed(seed + 7 + info.rank),
+        regularizer=str(gc.get("regularizer", "bc")),
+        regularizer_source=reg_source,
+        regularizer_scenes=int(gc.get("regularizer_scenes", 0)) if reg_source is not None else 0,
     )
     params = [p for p in planner.parameters() if p.requires_grad]
     if objective == "ppo":
@@ -255,6 +271,8 @@ def main(argv: list[str] | None = None) -> dict:
         env.rng.set_state(state["env_rng"])
         env.source.generator.set_state(state["source_rng"])
         loss_fn.generator.set_state(state["loss_rng"])
+        if reg_source is not None and state.get("reg_rng") is not None:
+            reg_source.generator.set_state(state["reg_rng"])
         if objective == "ppo" and state.get("critic") is not None:
             critic.load_state_dict(state["critic"])
         it, stage, refresh_step, before = state["iteration"], state["stage"], state["refresh_step"], state["before"]
@@ -276,6 +294,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "env_rng": env.rng.get_state(),
                 "source_rng": env.source.generator.get_state(),
                 "loss_rng": loss_fn.generator.get_state(),
+                "reg_rng": reg_source.generator.get_state() if reg_source is not None else None,
                 "critic": critic.state_dict() if objective == "ppo" else None,
                 "iteration": it,
                 "stage": stage,
@@ -337,6 +356,8 @@ def main(argv: list[str] | None = None) -> dict:
             it += 1
             m.update({f"train/{k}": v.item() for k, v in losses.items()})
             m["train/reward_mean"] = batch.get(("next", "reward"))[..., -1, 0].mean().item()
+            if "reward_group_std" in batch.keys():
+                m["train/reward_group_std"] = batch.get("reward_group_std")[..., -1, 0].mean().item()
             if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == iterations):
                 m.update(evaluate(planner, val, reward, cfg))
             logger.log_metrics(m, step=it)

@@ -35,6 +35,9 @@ from trajhf_rl.keys import PREF, SCENE
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
 from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss
+from trajhf_rl.preferences.hard_negatives import KINDS as HARD_KINDS
+from trajhf_rl.preferences.hard_negatives import KIND_KEY as HARD_KIND
+from trajhf_rl.preferences.hard_negatives import hard_negative_pairs
 from trajhf_rl.preferences.pairs import build_pairs, planner_samples, train_autoencoder
 from trajhf_rl.training.config import load_config
 from trajhf_rl.training.device import autocast, check_amp, resolve_device
@@ -66,9 +69,21 @@ def make_pairs(planner, splits: dict, cfg: dict, seed: int) -> tuple[dict, list]
         )
         ae.eval()
     pairs = {s: build_pairs(splits[s], raw[s], ae) for s in splits}
+    if cfg["reward_model"].get("hard_negatives", False):  # x_c against perturbations of itself (hard_negatives.py)
+        for i, s in enumerate(splits):
+            pairs[f"hard_{s}"] = hard_negative_pairs(splits[s], seed=seed + 50 + i)
     if cfg["reward_model"].get("mirror", False):  # the lateral mirror of every training pair, as more pairs
-        pairs["train"] = torch.cat([pairs["train"], mirror_scenes(pairs["train"])])
+        for s in ("train", "hard_train"):
+            if s in pairs:
+                pairs[s] = torch.cat([pairs[s], mirror_scenes(pairs[s])])
     return pairs, ae_hist
+
+
+def _with_hard(pairs: dict, split: str):
+    """The split's pairs plus its hard negatives (when built)."""
+    if f"hard_{split}" in pairs:
+        return torch.cat([pairs[split], pairs[f"hard_{split}"].exclude(HARD_KIND)])
+    return pairs[split]
 
 
 def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logger=None, progress: bool = False):
@@ -97,7 +112,7 @@ def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logg
         lr=float(rc["lr"]),
         weight_decay=float(rc.get("weight_decay", 0.0)),
     )
-    train = pairs["train"]
+    train, val_pairs = _with_hard(pairs, "train"), _with_hard(pairs, "val")
     n_train = train.batch_size[0]
     bs = min(int(rc["batch_size"]), n_train)
     best, best_state, bad, step, epoch = (-1.0, float("inf")), None, 0, 0, 0
@@ -120,7 +135,7 @@ def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logg
         with torch.no_grad():
             model.eval()
             with autocast(device, amp):
-                val = loss_fn(pairs["val"].to(device))
+                val = loss_fn(val_pairs.to(device))
         score = (val["reward_accuracy"].item(), -(val["loss_bt"] + val["loss_margin"]).item())
         if logger is not None:
             logger.log_metrics({"eval/reward_accuracy": score[0], "eval/loss": -score[1]}, step=step)
@@ -218,6 +233,11 @@ def main(argv: list[str] | None = None) -> dict:
     for s in ("train", "val", "test"):
         res[f"{s}_accuracy"] = pairwise_accuracy(model, pairs[s])
     res["test_accuracy_raw"] = pairwise_accuracy(model, pairs["test"], rejected_key=PREF.raw)
+    if "hard_test" in pairs:  # x_c against each kind of hard negative, held out
+        hard = pairs["hard_test"]
+        for i, kind in enumerate(HARD_KINDS):
+            rows = hard[hard.get(HARD_KIND) == i]
+            res[f"test_accuracy_hard_{kind}"] = pairwise_accuracy(model, rows) if rows.batch_size[0] else None
     cal = calibration(model, pairs["test"])
     res["calibration"] = cal
     save_calibration_plot(cal, out / "calibration.png", title=f"{Path(cfg['dp']).name} test pairs")

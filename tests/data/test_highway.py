@@ -85,3 +85,26 @@ def test_counterfactual_with_the_same_profile_reproduces_the_future():
     )
     assert all(np.abs(a[SCENE.future] - b[PREF.counterfactual]).max() > 1.0 for a, b in zip(sc, other, strict=True))
     assert meta["counterfactual"] == "aggressive"
+
+
+def test_switch_episode_keeps_the_normal_past_and_takes_the_styled_fork():
+    """normal>aggressive: the same history as a normal episode of the same seed, that episode's future as
+    the counterfactual, and the fork of an aggressive ego (what `--counterfactual aggressive` rolls out)
+    as the future."""
+    from trajhf_rl.data.highway import split_switch
+    from trajhf_rl.keys import PREF
+
+    suite = ScenarioSuite.load("highway")
+    normal, aggr = StyleProfile.load("normal"), StyleProfile.load("aggressive")
+    sw, meta = generate_highway([(aggr, 1.0, normal)], suite, 4, seed=5, progress=False)
+    ref, _ = generate_highway([(normal, 1.0)], suite, 4, seed=5, progress=False, counterfactual=aggr)
+    for s, r in zip(sw, ref, strict=True):
+        np.testing.assert_array_equal(s[SCENE.ego_history], r[SCENE.ego_history])
+        np.testing.assert_array_equal(s[SCENE.ego_state], r[SCENE.ego_state])
+        np.testing.assert_array_equal(s[PREF.counterfactual], r[SCENE.future])
+        np.testing.assert_array_equal(s[SCENE.future], r[PREF.counterfactual])
+    assert any(np.abs(s[SCENE.future] - s[PREF.counterfactual]).max() > 0.5 for s in sw)
+    assert meta["styles"] == ["normal>aggressive"] and meta["switch"]
+    assert split_switch("normal>defensive") == ("normal", "defensive")
+    with pytest.raises(ValueError, match="HISTORY>FUTURE"):
+        split_switch("normal>")

@@ -155,3 +155,22 @@ def test_torch_distributed_collector(scenes, tmp_path):
     shapes = [tuple(b.batch_size) for b in col]
     col.shutdown()
     assert shapes == [(2, 8, 10), (2, 8, 10)]
+
+
+def test_reward_is_scored_on_the_last_step_mean_or_the_sample(scenes):
+    """reward_on='mean' scores the noise-free loc of the last step, 'sample' the sampled x_0; the next
+    state is the sampled action either way (the std floor stays in the log-prob)."""
+    for reward_on in ("mean", "sample"):
+        planner, cache, env, policy = make(scenes, reward_on=reward_on)
+        b = next(
+            iter(Collector(env, policy, frames_per_batch=120, total_frames=120, auto_register_policy_transforms=False))
+        )
+        last = b[:, -1]
+        x0 = last["loc"] if reward_on == "mean" else last["action"]
+        expected = env.reward_of(last["scene_uid"], x0)
+        torch.testing.assert_close(last["next", "reward"][:, 0], expected)
+        other = env.reward_of(last["scene_uid"], last["action"] if reward_on == "mean" else last["loc"])
+        assert not torch.allclose(other, expected)  # the floor's noise moves the reward
+        assert torch.equal(last["next", "x_t"], last["action"])
+    with pytest.raises(ValueError, match="reward_on"):
+        make(scenes, reward_on="median")

@@ -146,3 +146,100 @@ def test_ratio_clip(scenes):
         out["loss_rl"].backward()
         opt.step()
     assert loss(batch)["clip_fraction"].item() > 0
+
+
+def test_group_advantage_std_floor_closed_form():
+    """A = (r - mean) / (max(std, floor) + eps): a near-tied group gets a small advantage, not +-1."""
+    r = torch.zeros(4, 2)
+    r[:, -1] = torch.tensor([1.0, 1.002, 0.0, 4.0])
+    td = TensorDict(
+        {"group_id": torch.tensor([0, 0, 1, 1])[:, None].expand(4, 2), "next": {"reward": r.unsqueeze(-1)}},
+        batch_size=[4, 2],
+    )
+    out = GroupRelativeAdvantage(gamma=1.0, std_floor=0.5)(td.clone())
+    std0 = torch.tensor([1.0, 1.002]).std().item()  # ~0.0014, under the floor
+    torch.testing.assert_close(out["advantage"][:2, -1, 0], torch.tensor([-0.001, 0.001]) / 0.5, atol=1e-5, rtol=0)
+    std1 = torch.tensor([0.0, 4.0]).std().item()  # 2.83, above the floor: the paper's form
+    torch.testing.assert_close(out["advantage"][2:, -1, 0], torch.tensor([-2.0, 2.0]) / std1, atol=1e-5, rtol=0)
+    torch.testing.assert_close(out["reward_group_std"][:, 0, 0], torch.tensor([std0, std0, std1, std1]))
+    paper = GroupRelativeAdvantage(gamma=1.0)(td.clone())["advantage"][:2, -1, 0]
+    assert paper.abs().min() > 0.7  # without the floor the 0.002 spread is blown up to ~ +-0.71
+    with pytest.raises(ValueError, match="std_floor"):
+        GroupRelativeAdvantage(std_floor=-1.0)
+
+
+def _perturb(planner, scale=0.05):
+    with torch.no_grad():
+        for p in planner.net.parameters():
+            p.add_(scale * torch.randn_like(p))
+
+
+def test_kl_regulariser_closed_form_and_pulls_back_to_the_reference(scenes):
+    """loss_kl = alpha * mean_transitions sum_{L,2} (mu_theta - mu_ref)^2 / (2 s^2), and its steps shrink
+    the drift: a flipped sign or inputs from the wrong parameters would grow it or not match."""
+    planner, env, policy, loss = setup(scenes, alpha=2.0, regularizer="kl")
+    torch.manual_seed(1)
+    _perturb(planner)
+    batch = next(collect(env, policy, 1))
+    GroupRelativeAdvantage()(batch)
+    out = loss(batch)
+    td = batch.reshape(-1)
+    obs = td.select("x_t", "t", "scene_uid")
+    with torch.no_grad():
+        mu = policy.get_dist(obs.clone()).mean
+        s = policy.get_dist(obs.clone()).base_dist.scale
+        with loss.ref_params.to_module(planner):
+            mu_ref = policy.get_dist(obs.clone()).mean
+    expected = 2.0 * ((mu - mu_ref) ** 2 / (2 * s**2)).sum((-1, -2)).mean()
+    torch.testing.assert_close(out["loss_kl"].detach(), expected, rtol=1e-4, atol=1e-6)
+    assert "loss_bc" not in out.keys()
+    opt = torch.optim.SGD(planner.parameters(), lr=1e-3)
+    kls = []
+    for _ in range(15):
+        o = loss(batch)
+        kls.append(o["kl_ref"].item())
+        opt.zero_grad()
+        o["loss_kl"].backward()
+        opt.step()
+    assert kls[-1] < 0.7 * kls[0]
+
+
+def test_kl_regulariser_on_mixed_scenes_holds_the_extra_scenes(scenes, highway_scenes):
+    """With a regulariser source, the extra (normal-driving) scenes enter the KL on the policy's own
+    states there: stepping the regulariser alone brings the policy back toward the reference on them."""
+    extra = stack_scenes(highway_scenes[0], SceneSchema())[4:12]
+    planner, env, policy, loss = setup(
+        scenes, alpha=1.0, regularizer="kl", regularizer_source=extra, regularizer_scenes=4
+    )
+    torch.manual_seed(2)
+    _perturb(planner)
+    batch = next(collect(env, policy, 1))
+    GroupRelativeAdvantage()(batch)
+
+    def drift_on_extra():
+        with torch.no_grad():
+            g = torch.Generator().manual_seed(0)
+            x = torch.randn(8, 1, planner.config.denoiser.horizon, 2, generator=g)
+            t = torch.full((8, 1), 3)
+            cond = planner.encode(extra)
+            mu = planner.step_distribution(x, t, cond, 0.1)[0]
+            with loss.ref_params.to_module(planner):
+                mu_ref = planner.step_distribution(x, t, cond, 0.1)[0]
+            return (mu - mu_ref).pow(2).sum().item()
+
+    before = drift_on_extra()
+    n_cache = len(loss.step.cache)
+    out = loss(batch)
+    assert len(loss.step.cache) > n_cache  # the extra scenes were added under their own ids
+    assert out["loss_kl"].item() > 0
+    opt = torch.optim.SGD(planner.parameters(), lr=1e-3)
+    for _ in range(15):
+        o = loss(batch)
+        opt.zero_grad()
+        o["loss_kl"].backward()
+        opt.step()
+    assert drift_on_extra() < 0.8 * before
+    with pytest.raises(ValueError, match="regularizer_source"):
+        DPGRPOLoss(policy, regularizer="kl", regularizer_scenes=2)
+    with pytest.raises(ValueError, match="regularizer must be"):
+        DPGRPOLoss(policy, regularizer="l2")

@@ -1,7 +1,15 @@
 """The denoising chain as a T-step TorchRL environment, and the planner step as its policy.
 
-MDP (METHOD.md section 6): state psi_t = (o, x_{T-t}), action a_t = x_{T-t-1}, deterministic
+MDP (docs/method.md): state psi_t = (o, x_{T-t}), action a_t = x_{T-t-1}, deterministic
 transition psi_{t+1} = (o, a_t), reward r(o, x_0) at the last step, zero before.
+
+Which x_0 the reward scores (``reward_on``): ``"mean"`` (default) scores the policy's noise-free
+mean of the last step (the ``loc`` the actor writes beside its action), so the reward model sees
+plans like the ones it was trained on and like the deterministic plan that drives; the last
+step's std floor then stays only in the log-prob. ``"sample"`` scores the sampled action, the
+paper's formulation, whose N(0, floor^2) last-step noise roughly doubles the acceleration and jerk
+of the plan (docs/dpgrpo.md). Without a ``loc`` in the input (e.g. a random action) the action is
+scored.
 
 Batch layout: ``num_scenes`` B scenes, each repeated ``group_size`` K times as a group, so the
 env's batch size is N = B*K with the K rows of a scene contiguous (row = b*K + k).
@@ -117,12 +125,17 @@ class DenoisingEnv(EnvBase):
         cache: SceneCache | None = None,
         seed: int = 0,
         device: torch.device | str | None = None,
+        reward_on: str = "mean",
+        mean_key: str = "loc",
     ):
+        if reward_on not in ("mean", "sample"):
+            raise ValueError(f"reward_on must be 'mean' or 'sample', got {reward_on!r}")
         n = num_scenes * group_size
         if device is None:  # where the planner lives
             device = next(planner.parameters()).device
         super().__init__(batch_size=torch.Size([n]), device=device)
         self.planner, self.reward_fn = planner, reward
+        self.reward_on, self.mean_key = reward_on, mean_key
         self.num_scenes, self.group_size, self.shared_noise = num_scenes, group_size, shared_noise
         self.cache = cache if cache is not None else SceneCache()
         self.rng = torch.Generator().manual_seed(seed)
@@ -189,7 +202,10 @@ class DenoisingEnv(EnvBase):
         done = t == 0
         reward = torch.zeros(t.shape, dtype=torch.float32, device=t.device)
         if done.any():
-            reward = self.reward_of(tensordict.get("scene_uid"), action).unsqueeze(-1) * done
+            x0 = action
+            if self.reward_on == "mean" and self.mean_key in tensordict.keys():
+                x0 = tensordict.get(self.mean_key)
+            reward = self.reward_of(tensordict.get("scene_uid"), x0).unsqueeze(-1) * done
         return TensorDict(
             {
                 "x_t": action.clone(),

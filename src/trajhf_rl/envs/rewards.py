@@ -99,6 +99,75 @@ class NormalizedReward(nn.Module):
         return (self.reward(td) - self.mean) / self.std
 
 
+REWARD_FORMS = ("raw", "sigmoid", "peak")
+
+
+class AnchoredReward(nn.Module):
+    """A reward scored against the same reward of the scene's style ground truth (the anchor).
+
+    With ``d = (r(x) - r(x_anchor)) / temperature``:
+
+    - ``form="raw"``: ``r(x)`` (no anchor);
+    - ``form="sigmoid"``: ``sigmoid(d)``, bounded in (0, 1): 0.5 at the ground truth's level, and a
+      plan the reward model rates far above the human trajectory gains almost nothing more;
+    - ``form="peak"``: ``exp(-d^2 / 2)``: highest at the ground truth's level, so over-shooting
+      it (the usual reward hack) is penalised as much as falling short.
+
+    The anchor is ``anchor_key`` of the scene (default its recorded ``future``: in D_p, the
+    style trajectory x_c). Rows sharing ``scene_uid`` are anchored once per scene.
+
+    Example:
+        >>> from trajhf_rl.data.schema import empty_scenes
+        >>> td = empty_scenes(2); td["trajectory"] = td["future"].clone(); td["trajectory"][1, :, 1] += 2
+        >>> r = AnchoredReward(NegativeADEReward(), form="sigmoid", temperature=1.0)(td)
+        >>> [round(v, 3) for v in r.tolist()]
+        [0.5, 0.119]
+    """
+
+    def __init__(
+        self,
+        reward: nn.Module,
+        *,
+        form: str = "sigmoid",
+        temperature: float = 1.0,
+        anchor_key=SCENE.future,
+        trajectory_key=TRAJECTORY_KEY,
+    ):
+        super().__init__()
+        if form not in REWARD_FORMS:
+            raise ValueError(f"reward form must be one of {', '.join(REWARD_FORMS)}, got {form!r}")
+        if not temperature > 0:
+            raise ValueError(f"reward temperature must be > 0, got {temperature}")
+        self.reward, self.form, self.temperature = reward, form, float(temperature)
+        self.anchor_key, self.trajectory_key = anchor_key, trajectory_key
+
+    @torch.no_grad()
+    def anchor(self, td: TensorDict) -> torch.Tensor:
+        """r(x_anchor) [N] for the rows of ``td`` (once per scene when ``scene_uid`` is given)."""
+        if SCENE_UID_KEY in td.keys():
+            uid = td.get(SCENE_UID_KEY)
+            uniq, inv = torch.unique(uid, return_inverse=True)
+            first = torch.zeros(len(uniq), dtype=torch.long, device=inv.device)
+            first.scatter_(0, inv, torch.arange(len(inv), device=inv.device))
+            rows = td[first].clone()
+        else:
+            rows, inv = td.clone(), None
+        anchor = rows.get(self.anchor_key)
+        rows.set(self.trajectory_key, anchor.clone())
+        r = self.reward(rows).float()
+        return r if inv is None else r[inv]
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        r = self.reward(td).float()
+        if self.form == "raw":
+            return r
+        d = (r - self.anchor(td)) / self.temperature
+        if self.form == "sigmoid":
+            return torch.sigmoid(d)
+        return torch.exp(-0.5 * d * d)
+
+
 class RewardModelReward(nn.Module):
     """A trained Bradley-Terry reward model as the DenoisingEnv reward (batched, no grad).
 

@@ -9,7 +9,8 @@ With a ``store`` (the scene split the env samples from, e.g. a memmap TensorDict
 the row index in that store, so any process can recover a scene that its own cache has never
 seen: this is what lets TorchRL's multi-process collectors run the env and the policy in
 workers while the loss runs in the main process. The cache keeps the last ``capacity``
-batches.
+batches, plus one batch per named ``slot`` (e.g. the regulariser's extra scenes), which only the
+next batch added to the same slot replaces.
 """
 
 from __future__ import annotations
@@ -40,23 +41,41 @@ class SceneCache:
         self._index: dict[int, tuple[int, int]] = {}
         self._next_key = 0
         self._next_uid = 0
+        self._slots: dict[str, int] = {}
 
-    def add(self, scenes: TensorDict, cond: TensorDict | None, uids: torch.Tensor | None = None) -> torch.Tensor:
-        """Store a batch [B] under ``uids`` (default: fresh running ids); return the uids."""
+    def _drop(self, key: int) -> None:
+        ou = self._batches.pop(key)[0]
+        for u in ou.tolist():
+            if self._index.get(u, (None,))[0] == key:
+                del self._index[u]
+
+    def add(
+        self,
+        scenes: TensorDict,
+        cond: TensorDict | None,
+        uids: torch.Tensor | None = None,
+        *,
+        slot: str | None = None,
+    ) -> torch.Tensor:
+        """Store a batch [B] under ``uids`` (default: fresh running ids); return the uids.
+
+        With ``slot``, the batch replaces the slot's previous batch and is never evicted by capacity."""
         b = scenes.batch_size[0]
         if uids is None:
             uids = torch.arange(self._next_uid, self._next_uid + b)
             self._next_uid += b
         key = self._next_key
         self._next_key += 1
+        if slot is not None and slot in self._slots:
+            self._drop(self._slots[slot])
         self._batches[key] = (uids, scenes, cond)
         for row, u in enumerate(uids.tolist()):
             self._index[u] = (key, row)
-        while len(self._batches) > self.capacity:
-            old, (ou, _, _) = self._batches.popitem(last=False)
-            for u in ou.tolist():
-                if self._index.get(u, (None,))[0] == old:
-                    del self._index[u]
+        if slot is not None:
+            self._slots[slot] = key
+        pinned = set(self._slots.values())
+        while len(self._batches) - len(pinned) > self.capacity:
+            self._drop(next(k for k in self._batches if k not in pinned))
         return uids
 
     def put_conditions(self, uids: torch.Tensor, cond: TensorDict) -> None:
@@ -97,6 +116,7 @@ class SceneCache:
         """Forget every batch (e.g. after the encoder weights changed)."""
         self._batches.clear()
         self._index.clear()
+        self._slots.clear()
 
     def __len__(self) -> int:
         return len(self._index)

@@ -2,16 +2,27 @@
 
 Formulas (METHOD.md section 6; the paper's notation):
 
-- group advantage ``A_k = (r_k - mean(r_1..K)) / (std(r_1..K) + eps)`` with the *unbiased*
-  std (ddof = 1, as TorchRL's ``MCAdvantage``), eps = 1e-6; equal rewards give A = 0;
+- group advantage ``A_k = (r_k - mean(r_1..K)) / (max(std(r_1..K), std_floor) + eps)`` with the
+  *unbiased* std (ddof = 1, as TorchRL's ``MCAdvantage``), eps = 1e-6; equal rewards give A = 0.
+  ``std_floor = 0`` is the paper's form, where any tiny spread becomes A = +-1 and the push never
+  fades as the reward saturates; a floor (in reward units) lets a group whose samples score alike
+  get a small advantage. The within-group std itself is written as ``reward_group_std``;
 - broadcast to the T steps of a chain with the denoising discount ``gamma^(T-1-t)``, t = 0..T-1
   the MDP step (the step that produces x_0 has weight 1);
 - ``L_RL = -(1/(K T)) sum_k sum_t log pi_theta(a_t^k | psi_t^k) gamma^(T-1-t) A_k`` (averaged
   over all groups of the batch as well); with ``clip_epsilon`` the log-prob is replaced by the
   clipped importance ratio to the collecting policy (PPO-style), which allows several epochs
   per batch;
-- ``L_BC = -(1/T) sum_t log pi_theta(a_t | psi_t)`` over chains drawn from the *frozen
-  reference* policy; total ``L = L_RL + alpha L_BC`` (alpha = 0.1).
+- the regulariser, ``regularizer="bc"`` (the paper's): ``L_BC = -(1/T) sum_t log pi_theta(a_t | psi_t)``
+  over chains drawn from the *frozen reference* policy; ``regularizer="kl"``: the analytic per-step
+  ``KL(pi_theta || pi_ref) = ||mu_theta - mu_ref||^2 / (2 s^2)`` (equal-std Gaussians) on the
+  states the batch visited. BC's gradient is zero in expectation at theta = ref and noisy around
+  it; the KL has no sampling noise and pulls in proportion to the drift. Total
+  ``L = L_RL + alpha L_reg``.
+- ``regularizer_source`` (optional): a scene source (e.g. normal driving) of which
+  ``regularizer_scenes`` scenes are drawn per call and added to the regulariser's batch, so it
+  also holds the planner where the style should *not* change. Their states come from chains of
+  the current policy (for ``kl``) or of the reference (for ``bc``).
 
 How the BC chains are sampled: at every loss call, for every unique scene of the batch,
 ``bc_chains`` chains (default 1) are drawn with the reference parameters (swapped into the
@@ -23,6 +34,7 @@ the current policy with gradients.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -31,8 +43,10 @@ from tensordict.nn import TensorDictParams
 from torch import nn
 from torchrl.objectives import LossModule
 
-from trajhf_rl.envs.denoising import PlannerStep
+from trajhf_rl.envs.denoising import PlannerStep, SceneSource
 from trajhf_rl.modules.planner import DiffusionPlanner
+
+_REG_UID_BASE = 1 << 50  # scene ids of the regulariser's extra scenes (the env's ids are row indices or small)
 
 
 class GroupRelativeAdvantage(nn.Module):
@@ -56,12 +70,15 @@ class GroupRelativeAdvantage(nn.Module):
         *,
         gamma: float = 0.99,
         eps: float = 1e-6,
+        std_floor: float = 0.0,
         reward_key=("next", "reward"),
         group_key="group_id",
         advantage_key="advantage",
     ):
         super().__init__()
-        self.gamma, self.eps = gamma, eps
+        if std_floor < 0:
+            raise ValueError(f"std_floor must be >= 0, got {std_floor}")
+        self.gamma, self.eps, self.std_floor = gamma, eps, std_floor
         self.reward_key, self.group_key, self.advantage_key = reward_key, group_key, advantage_key
 
     @torch.no_grad()
@@ -77,9 +94,11 @@ class GroupRelativeAdvantage(nn.Module):
         cnt = torch.zeros(len(uniq), device=dev).index_add_(0, inv, torch.ones(n, device=dev))
         mean = torch.zeros(len(uniq), device=dev).index_add_(0, inv, r) / cnt
         var = torch.zeros(len(uniq), device=dev).index_add_(0, inv, (r - mean[inv]) ** 2) / (cnt - 1).clamp_min(1)
-        a = (r - mean[inv]) / (var.sqrt()[inv] + self.eps)
+        std = var.sqrt()[inv]
+        a = (r - mean[inv]) / (std.clamp_min(self.std_floor) + self.eps)
         disc = self.gamma ** torch.arange(T - 1, -1, -1, dtype=torch.float32, device=dev)
         td.set(self.advantage_key, (a[:, None] * disc[None]).reshape(*lead, T, 1))
+        td.set("reward_group_std", std.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
         td.set("return", r.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
         return td
 
@@ -91,14 +110,20 @@ class DPGRPOLoss(LossModule):
         actor_network: the ``ProbabilisticActor`` from :func:`trajhf_rl.envs.denoising.make_policy`.
 
     Keyword Args:
-        alpha: BC weight (0.1; 0 disables the BC term).
+        alpha: regulariser weight (0.1; 0 disables the regulariser).
+        regularizer: ``"bc"`` (sampled BC on reference chains, the paper's) or ``"kl"`` (analytic KL to
+            the reference on the batch's states).
+        regularizer_source: optional scene source (a TensorDict of scenes, e.g. normal driving, or a
+            :class:`~trajhf_rl.envs.denoising.SceneSource`) mixed into the regulariser's batch.
+        regularizer_scenes: scenes drawn from ``regularizer_source`` per call.
         clip_epsilon: ratio clip for several epochs per batch (None: plain log-prob weighting).
         bc_chains: reference chains per unique scene for the BC term.
         log_prob_reduction: ``"sum"`` (exact density) or ``"mean"`` over the L x 2 action entries.
 
-    Output keys: ``loss_rl``, ``loss_bc`` (differentiable); detached ``clip_fraction``,
+    Output keys: ``loss_rl`` and ``loss_bc`` or ``loss_kl`` (differentiable); detached ``clip_fraction``,
     ``kl_ref`` (mean KL(pi_theta || pi_ref) per step, closed form for equal-std Gaussians),
-    ``ratio``, ``advantage_mean``, ``advantage_std``, ``reward_mean``, ``reward_std``, ``log_prob``.
+    ``ratio``, ``advantage_mean``, ``advantage_std``, ``reward_mean``, ``reward_std``, ``log_prob`` and
+    ``reward_group_std`` (the mean within-group reward std, from :class:`GroupRelativeAdvantage`).
 
     Example:
         >>> # see tests/objectives/test_grpo.py and docs/dpgrpo.md for a full collector + loss loop
@@ -126,6 +151,9 @@ class DPGRPOLoss(LossModule):
         bc_chains: int = 1,
         log_prob_reduction: str = "sum",
         generator: torch.Generator | None = None,
+        regularizer: str = "bc",
+        regularizer_source=None,
+        regularizer_scenes: int = 0,
     ):
         super().__init__()
         self._set_deprecated_ctor_keys()
@@ -134,6 +162,10 @@ class DPGRPOLoss(LossModule):
             raise TypeError("actor_network must come from trajhf_rl.envs.denoising.make_policy")
         if log_prob_reduction not in ("sum", "mean"):
             raise ValueError(f"log_prob_reduction must be 'sum' or 'mean', got {log_prob_reduction!r}")
+        if regularizer not in ("bc", "kl"):
+            raise ValueError(f"regularizer must be 'bc' or 'kl', got {regularizer!r}")
+        if regularizer_scenes and regularizer_source is None:
+            raise ValueError("regularizer_scenes > 0 needs a regularizer_source (e.g. normal-driving scenes)")
         self.actor_network = actor_network
         self.step: PlannerStep = step
         self.planner: DiffusionPlanner = step.planner
@@ -142,6 +174,11 @@ class DPGRPOLoss(LossModule):
         self.generator = generator or torch.Generator(device=next(self.planner.parameters()).device).manual_seed(0)
         ref = TensorDict.from_module(self.planner).detach().clone()
         self.ref_params = TensorDictParams(ref, no_convert=True)
+        self.regularizer, self.regularizer_scenes = regularizer, int(regularizer_scenes)
+        if regularizer_source is not None and not isinstance(regularizer_source, SceneSource):
+            regularizer_source = SceneSource(regularizer_source, torch.Generator().manual_seed(17))
+        self.regularizer_source = regularizer_source
+        self._reg_uid = _REG_UID_BASE  # ids of the regulariser's scenes in the cache, apart from the env's
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -155,10 +192,11 @@ class DPGRPOLoss(LossModule):
         return self.actor_network.get_dist(td)
 
     @torch.no_grad()
-    def reference_chains(self, uids: torch.Tensor) -> TensorDict:
-        """BC transitions from the frozen reference: TensorDict [U * bc_chains * T] of (x_t, t, scene_uid, action)."""
-        scenes = self.step.cache.scenes(uids)
-        with self.ref_params.to_module(self.planner):
+    def reference_chains(self, uids: torch.Tensor, *, reference: bool = True) -> TensorDict:
+        """BC transitions from the frozen reference (or, ``reference=False``, from the current policy):
+        TensorDict [U * bc_chains * T] of (x_t, t, scene_uid, action)."""
+        scenes = self.step.cache.scenes(uids).to(next(self.planner.parameters()).device)
+        with self.ref_params.to_module(self.planner) if reference else contextlib.nullcontext():
             out = self.planner.sample(
                 scenes,
                 self.bc_chains,
@@ -178,15 +216,51 @@ class DPGRPOLoss(LossModule):
         k = self.tensor_keys
         return TensorDict({k.x_t: x_t, k.t: t, k.scene_uid: uid, k.action: act}, batch_size=[u * c * T])
 
+    @torch.no_grad()
+    def regularizer_uids(self) -> torch.Tensor | None:
+        """Draw ``regularizer_scenes`` scenes from the regulariser's source into the policy's cache; their uids."""
+        if self.regularizer_source is None or self.regularizer_scenes <= 0:
+            return None
+        scenes, _ = self.regularizer_source(self.regularizer_scenes)
+        scenes = scenes.to(next(self.planner.parameters()).device)
+        uids = torch.arange(self._reg_uid, self._reg_uid + scenes.batch_size[0])
+        self._reg_uid += scenes.batch_size[0]
+        self.step.cache.add(scenes, self.planner.encode(scenes), uids, slot="regularizer")
+        return uids
+
+    def _kl(self, dist, ref_loc: torch.Tensor) -> torch.Tensor:
+        """Per-transition KL(pi_theta || pi_ref) of the equal-std Gaussian steps, summed over L x 2."""
+        scale = dist.base_dist.scale.detach()
+        return ((dist.mean - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2))
+
+    def _regularizer(self, td: TensorDictBase, dist, ref_loc: torch.Tensor) -> torch.Tensor:
+        k = self.tensor_keys
+        extra = self.regularizer_uids()
+        if self.regularizer == "bc":
+            uids = torch.unique(td.get(k.scene_uid))
+            if extra is not None:
+                uids = torch.cat([uids.cpu(), extra])
+            bc = self.reference_chains(uids)
+            bc_lp = self._dist(bc.select(k.x_t, k.t, k.scene_uid)).log_prob(bc.get(k.action))
+            return -self._scale(bc_lp).mean()
+        kl = self._kl(dist, ref_loc)
+        if extra is None:
+            return self._scale(kl).mean()
+        own = self.reference_chains(extra, reference=False)  # the current policy's states on those scenes
+        obs = own.select(k.x_t, k.t, k.scene_uid)
+        with torch.no_grad(), self.ref_params.to_module(self.planner):
+            own_ref = self._dist(obs.clone()).mean
+        kl_extra = self._kl(self._dist(obs.clone()), own_ref)
+        return self._scale(torch.cat([kl, kl_extra])).mean()
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
         td = tensordict.reshape(-1)
         adv = td.get(k.advantage).reshape(-1)
         old_lp = td.get(k.sample_log_prob).reshape(-1)
-        # reference means for the KL diagnostic and BC chains, under the frozen parameters
+        # reference means for the KL (diagnostic, or the regulariser), under the frozen parameters
         with torch.no_grad(), self.ref_params.to_module(self.planner):
             ref_loc = self._dist(td.select(k.x_t, k.t, k.scene_uid).clone()).mean
-        bc = self.reference_chains(torch.unique(td.get(k.scene_uid))) if self.alpha > 0 else None
         dist = self._dist(td.select(k.x_t, k.t, k.scene_uid).clone())
         lp = dist.log_prob(td.get(k.action))
         log_ratio = lp - old_lp
@@ -199,13 +273,13 @@ class DPGRPOLoss(LossModule):
             loss_rl = -torch.min(ratio * adv, clipped * adv).mean()
             clip_fraction = ((ratio - 1).abs() > self.clip_epsilon).float().mean()
         out = TensorDict({"loss_rl": loss_rl}, batch_size=[])
-        if bc is not None:
-            bc_lp = self._dist(bc.select(k.x_t, k.t, k.scene_uid)).log_prob(bc.get(k.action))
-            out.set("loss_bc", -self.alpha * self._scale(bc_lp).mean())
+        reg_key = f"loss_{self.regularizer}"
+        if self.alpha > 0:
+            out.set(reg_key, self.alpha * self._regularizer(td, dist, ref_loc))
         else:
-            out.set("loss_bc", torch.zeros((), device=lp.device))
-        scale = dist.base_dist.scale.detach()
-        kl = ((dist.mean.detach() - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2))
+            out.set(reg_key, torch.zeros((), device=lp.device))
+        with torch.no_grad():
+            kl = self._kl(dist, ref_loc)
         r = td.get(k.reward).reshape(-1)[td.get(k.done).reshape(-1)]  # terminal rewards (0 is a valid reward)
         out.update(
             {
@@ -217,6 +291,9 @@ class DPGRPOLoss(LossModule):
                 "advantage_std": adv.std(),
                 "reward_mean": r.mean() if r.numel() else torch.zeros((), device=lp.device),
                 "reward_std": r.std() if r.numel() > 1 else torch.zeros((), device=lp.device),
+                "reward_group_std": td.get("reward_group_std").mean()
+                if "reward_group_std" in td.keys()
+                else torch.zeros((), device=lp.device),
             }
         )
         return out

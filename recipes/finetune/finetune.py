@@ -89,6 +89,21 @@ def offline_stage(cfg, objective, planner, train, params, opt, info, logger, it,
     return it
 
 
+def train_tail(path: Path, iterations: int, last: int = 10) -> dict:
+    """Means of the training diagnostics (reward, KL to the reference, group std, losses) over the last
+    ``last`` RL iterations (a resumed run may have logged an iteration twice: the latest entry counts)."""
+    if not path.is_file():
+        return {}
+    rows: dict[int, dict] = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            rows[int(r["it"])] = r
+    keep = [rows[i] for i in sorted(rows) if i > iterations - last]
+    keys = sorted({k for r in keep for k in r if k != "it"})
+    return {k.removeprefix("train/"): sum(r[k] for r in keep if k in r) / sum(k in r for r in keep) for k in keys}
+
+
 class _NullLogger:
     """What ranks other than 0 log to: nothing."""
 
@@ -150,7 +165,7 @@ def resolve_inputs(cfg: dict) -> dict:
     base = Path(str(cfg["pipeline"]).format(style=cfg["style"]))
     paths = {
         "pretrained": base / "pretrain" / "model",
-        "data": base / "dp",
+        "data": base / "dp_rl" if (base / "dp_rl").exists() else base / "dp",  # RL's half when D_p was split
         "reward_model": base / "reward_model" / "model",
         "eval_data": base / "data" / str(cfg["style"]),
     }
@@ -330,6 +345,7 @@ def main(argv: list[str] | None = None) -> dict:
             auto_register_policy_transforms=False,
         )
         bar = tqdm(total=iterations, initial=it, desc=objective, disable=not cfg["progress"] or not info.is_main)
+        tail_file = out / "train_tail.jsonl"  # the last iterations' diagnostics, for summary.json
         t_collect = time.perf_counter()
         for batch in collector:
             m: dict = {"time/collect": time.perf_counter() - t_collect}
@@ -361,6 +377,9 @@ def main(argv: list[str] | None = None) -> dict:
             if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == iterations):
                 m.update(evaluate(planner, val, reward, cfg))
             logger.log_metrics(m, step=it)
+            if info.is_main:
+                with open(tail_file, "a") as f:
+                    f.write(json.dumps({"it": it, **{k: v for k, v in m.items() if k.startswith("train/")}}) + "\n")
             bar.update(1)
             bar.set_postfix(reward=f"{m['train/reward_mean']:.3f}", kl=f"{m['train/kl_ref']:.3f}")
             if it % int(cfg["checkpoint"]["every"]) == 0:
@@ -414,6 +433,7 @@ def main(argv: list[str] | None = None) -> dict:
         "after": after,
         "iterations": iterations,
         "refresh_steps": n_refresh,
+        "train_final": train_tail(out / "train_tail.jsonl", iterations),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     cleanup(info)

@@ -30,17 +30,28 @@ mine:
   reject_below: 0.3                 # model rejection: drop scenes the planner covers (minADE@8, m)
   split: all                        # source=commonroad: which split of the recordings to mine (all: the data are few)
 reward_model:
+  disjoint: true                    # fit the reward model on one half of D_p's recordings (OUT/dp_rm) and finetune
+                                    # on the other (OUT/dp_rl): RL rewards are out of sample (false: both on D_p)
   epochs: 50                        # early stopping (patience 10) usually ends highway training within 15
   q:                                # planner samples x_raw per preference scene, by source
     highway: 3                      # the paper's q
     commonroad: 5                   # ~100 NGSIM preference scenes: 5 lifts the CV accuracy (docs/reward_model.md)
-finetune:
+finetune:                           # any key of recipes/finetune/config.yaml: bare for its grpo section (lr ->
+                                    # grpo.lr), with its section otherwise (ppo.kl_coef, refresh.lr), or top-level
+                                    # (objective, device, amp, logger); docs/dpgrpo.md has the measurements behind
+                                    # these defaults
   iterations: 80
   num_scenes: 16
   group_size: 8
-  lr: 1.0e-4                        # with lr 3e-4 and alpha 0.1 the policy hacks the reward model (docs/pipeline.md)
-  alpha: 1.0                        # BC weight; alpha 0.1 triples meanADE here (docs/pipeline.md)
-  refresh_steps: 50                 # supervised eps-MSE refresh on D_p after RL
+  lr: 1.0e-4
+  alpha: 1.0                        # regulariser weight
+  regularizer: kl                   # analytic per-step KL to the reference (bc: the paper's sampled BC)
+  regularizer_scenes: 16            # normal-driving scenes (OUT/data/normal, train split) in the regulariser's batch
+  reward_on: mean                   # reward of the noise-free last-step mean (sample: the paper's)
+  reward_form: sigmoid              # the reward model's score against the style ground truth's (raw: the paper's)
+  reward_temperature: 1.0
+  adv_std_floor: 0.05               # floor on the within-group reward std (0: the paper's)
+  refresh_steps: 0                  # supervised eps-MSE refresh on D_p after RL (the paper's is on; 0: RL alone)
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split

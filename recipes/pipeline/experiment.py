@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = Path(__file__).with_name("experiment.yaml")
 METRICS = ("min_ade", "mean_ade", "min_fde", "mean_fde", "diversity")
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
-ROW_NAMES = {"wo_ft": "w/o FT", "sl": "SL", "grpo": "RL (DPGRPO)", "ppo": "PPO", "dpo": "DPO"}
+WO_FT = "w/o FT"
 
 
 def ci95(values) -> tuple[float, float]:
@@ -53,64 +53,98 @@ def style_entry(cfg: dict, name: str) -> tuple[Path, str]:
 
 
 def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, extra: dict) -> list[str]:
+    """The finetune recipe's command line of one job: the style's pipeline folder, ``rl`` (the
+    settings every run shares) and the row's or ablation point's overrides (``extra``)."""
     base, target = style_entry(cfg, style)
-    rl = cfg["rl"]
     args = {
         "style": target,
         "pretrained": base / "pretrain" / "model",
-        "data": base / "dp",
+        "data": base / "dp_rl" if (base / "dp_rl").exists() else base / "dp",
         "eval_data": base / "data" / target,
         "out": out,
         "objective": objective,
         "reward": "rm",
         "reward_model": base / "reward_model" / "model",
         "seed": seed,
-        "grpo.lr": rl["lr"],
-        "grpo.alpha": rl["alpha"],
-        "grpo.iterations": rl["iterations"],
-        "refresh.steps": rl["refresh_steps"],
         "eval.every": 100000,
         "eval.max_scenes": 16,
         "eval.test_max_scenes": 16,
         "checkpoint.every": 20,
         "threads": 1,
         "progress": "false",
-        **(cfg.get("common") or {}),
-        **extra,
+        **flatten(cfg.get("rl") or {}),
+        **flatten(extra),
     }
-    return [f"{k}={v}" for k, v in args.items()]
+    if int(args.get("grpo.regularizer_scenes", 0) or 0) > 0 and not args.get("grpo.regularizer_data"):
+        args["grpo.regularizer_data"] = base / "data" / "normal"  # the style's normal-driving train scenes
+    return [f"{k}={'null' if v is None else v}" for k, v in args.items()]
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    """Nested sections to dotted keys: {grpo: {lr: 1}} -> {"grpo.lr": 1} (dotted keys pass through)."""
+    out: dict = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def row_spec(cfg: dict, tag: str) -> dict:
+    """A ``rows`` entry: {name, objective, set}."""
+    r = cfg["rows"][tag]
+    return {"name": r.get("name", tag), "objective": r.get("objective", "grpo"), "set": dict(r.get("set") or {})}
+
+
+def ablation_styles(cfg: dict, ab: dict) -> list[str]:
+    st = ab.get("styles", "all")
+    names = list(cfg["styles"]) if st == "all" else [st] if isinstance(st, str) else list(st)
+    return [n for n in names if n in cfg["styles"]]
 
 
 def build_jobs(cfg: dict) -> list[dict]:
-    """Every finetune run: {style, tag, objective, seed, extra}; tags name the row or ablation point."""
-    jobs = []
+    """Every finetune run: {style, tag, objective, seed, extra}; tags name the row or ablation point.
+
+    An ablation point is its base row with the point's overrides; a point that changes nothing of
+    the base row is that row's job (not run twice)."""
+    jobs, seen = [], set()
     seeds = range(int(cfg["seeds"]))
+
+    def add(style, tag, objective, extra, s):
+        key = (style, tag, s)
+        if key not in seen:
+            seen.add(key)
+            jobs.append({"style": style, "tag": tag, "objective": objective, "seed": s, "extra": extra})
+
     for style in cfg["styles"]:
-        for row in cfg["rows"]:
+        for tag in cfg["rows"]:
+            r = row_spec(cfg, tag)
             for s in seeds:
-                jobs.append({"style": style, "tag": row, "objective": row, "seed": s, "extra": {}})
-    # the ablations: one grpo run per value and seed; the value the RL row already covers is skipped
-    for key, values, tag, override, covered in (
-        ("alpha_ablation", "values", "alpha", "grpo.alpha", float(cfg["rl"]["alpha"])),
-        ("scale_ablation", "fractions", "data", "data_fraction", 1.0),
-    ):
-        ab = cfg.get(key)
-        if not ab or ab["style"] not in cfg["styles"]:
-            continue
-        for v in ab[values]:
-            if float(v) == covered:
-                continue
-            for s in seeds:
-                jobs.append(
-                    {"style": ab["style"], "tag": f"{tag}{v}", "objective": "grpo", "seed": s, "extra": {override: v}}
-                )
+                add(style, tag, r["objective"], r["set"], s)
+    for ab_name, ab in (cfg.get("ablations") or {}).items():
+        base = row_spec(cfg, ab["base"])
+        for style in ablation_styles(cfg, ab):
+            for label, ov in ab["points"].items():
+                tag = point_tag(cfg, ab_name, ab, label)
+                for s in seeds:
+                    add(style, tag, base["objective"], {**base["set"], **(ov or {})}, s)
     bs = cfg.get("dpo_beta_sweep")
     if bs and bs["style"] in cfg["styles"]:
+        dpo = row_spec(cfg, "dpo") if "dpo" in cfg["rows"] else {"set": {}}
         for b in bs["values"]:
-            jobs.append(
-                {"style": bs["style"], "tag": f"beta{b}", "objective": "dpo", "seed": 0, "extra": {"dpo.beta": b}}
-            )
+            add(bs["style"], f"beta{b}", "dpo", {**dpo["set"], "dpo.beta": b}, 0)
     return jobs
+
+
+def point_tag(cfg: dict, ab_name: str, ab: dict, label: str) -> str:
+    """The job tag of an ablation point: the base row's tag when the point is the shared default."""
+    ov = ab["points"][label] or {}
+    base = row_spec(cfg, ab["base"])
+    merged = {**flatten(cfg.get("rl") or {}), **flatten(base["set"])}
+    if all(str(merged.get(k)) == str(v) for k, v in flatten(ov).items()):
+        return ab["base"]
+    return f"{ab_name}-{label}"
 
 
 def job_dir(cfg: dict, job: dict) -> Path:
@@ -119,10 +153,16 @@ def job_dir(cfg: dict, job: dict) -> Path:
 
 def run_finetune(cfg: dict, job: dict) -> dict:
     out = job_dir(cfg, job)
+    args = finetune_args(cfg, job["style"], job["objective"], job["seed"], out, job["extra"])
+    recorded = out / "args.json"
+    if recorded.is_file() and json.loads(recorded.read_text()) != args:  # the job changed: run it again
+        import shutil
+
+        shutil.rmtree(out)
     if (out / "summary.json").is_file():
         return {**job, "seconds": 0.0, "skipped": True}
     out.mkdir(parents=True, exist_ok=True)
-    args = finetune_args(cfg, job["style"], job["objective"], job["seed"], out, job["extra"])
+    recorded.write_text(json.dumps(args))
     t0 = time.perf_counter()
     with open(out / "stdout.log", "w") as log:
         r = subprocess.run(
@@ -150,11 +190,15 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     torch.set_num_threads(1)
     base, target = style_entry(cfg, style)
     cache = Path(cfg["out"]) / "eval" / style / tag / f"seed{seed}.json"
+    jd = job_dir(cfg, {"style": style, "tag": tag, "seed": seed})
+    key = (jd / "args.json").read_text() if tag != "wo_ft" else str(base)
     ref_files = [
         Path(cfg["out"]) / "eval" / style / "wo_ft" / f"plans_seed{seed}_{sp}.pt" for sp in ("style", "normal")
     ]
     if cache.is_file() and (tag != "wo_ft" or all(f.is_file() for f in ref_files)):
-        return json.loads(cache.read_text())
+        cached = json.loads(cache.read_text())
+        if cached.get("key") == key:  # evaluated with these finetune arguments
+            return cached
     name = tag if tag != "wo_ft" else "w/o FT"
     if tag == "wo_ft":
         model = load_planner(base / "pretrain" / "model")
@@ -162,7 +206,9 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
         model = load_planner(job_dir(cfg, {"style": style, "tag": tag, "seed": seed}) / "model")
     judge = load_reward_model(base / "judge_model" / "model")
     ec = cfg["evaluate"]
-    res: dict = {"style": style, "tag": tag, "seed": seed, "splits": {}}
+    res: dict = {"style": style, "tag": tag, "seed": seed, "splits": {}, "key": key}
+    if tag != "wo_ft":
+        res["train_final"] = json.loads((jd / "summary.json").read_text()).get("train_final", {})
     for split, ds in (("style", base / "data" / target), ("normal", base / "data" / "normal")):
         test = SceneDataset(ds).split("test")[: int(ec["max_scenes"])]
         rows, plans = compare_planners({name: model}, test, k=int(ec["k"]), seed=seed)
@@ -173,8 +219,12 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
             ref_file.with_suffix(".tmp").replace(ref_file)  # atomic: readers never see half a file
         else:  # BOE against w/o FT's plans on the same scenes with the same sampling seed
             ref = _wait_for(ref_file)
-            rows[name]["boe_oracle"] = boe(style_oracle_judge(test, plans[name][0], ref))["boe"]
-            rows[name]["boe_rm_judge"] = boe(reward_model_judge(judge, test, plans[name][0], ref))["boe"]
+            for key, j in (
+                ("boe_oracle", style_oracle_judge(test, plans[name][0], ref)),
+                ("boe_rm_judge", reward_model_judge(judge, test, plans[name][0], ref)),
+            ):
+                b = boe(j)
+                rows[name][key], rows[name][f"{key}_wins"], rows[name][f"{key}_ties"] = b["boe"], b["wins"], b["ties"]
         r = {k: v for k, v in rows[name].items() if k != "scenes"}
         r["speed_gt_mean"] = rows["speed_gt_mean"]
         if split == "style":  # the velocity distribution of the plans (and the ground truth) on the style split
@@ -201,10 +251,32 @@ def _wait_for(path: Path, timeout_s: float = 3600.0) -> torch.Tensor:
 # ----------------------------------------------------------------------------- report
 
 
+AGG_KEYS = (
+    "min_ade",
+    "em_ade",
+    "mean_ade",
+    "min_fde",
+    "mean_fde",
+    "diversity",
+    "boe_oracle",
+    "boe_oracle_wins",
+    "boe_oracle_ties",
+    "boe_rm_judge",
+    "boe_rm_judge_wins",
+    "speed_mean",
+)
+TRAIN_KEYS = ("kl_ref", "reward_group_std", "reward_mean")
+
+
 def aggregate(evals: list[dict], split: str) -> dict:
     out: dict = {}
-    for key in (*METRICS, "boe_oracle", "boe_rm_judge", "speed_mean", "em_ade"):
+    for key in AGG_KEYS:
         vals = [e["splits"][split].get(key) for e in evals]
+        if any(v is not None for v in vals):
+            m, h = ci95([v for v in vals if v is not None])
+            out[key] = {"mean": m, "ci95": h, "n": sum(v is not None for v in vals)}
+    for key in TRAIN_KEYS:  # the last RL iterations' diagnostics (from the finetune's summary.json)
+        vals = [(e.get("train_final") or {}).get(key) for e in evals]
         if any(v is not None for v in vals):
             m, h = ci95([v for v in vals if v is not None])
             out[key] = {"mean": m, "ci95": h, "n": sum(v is not None for v in vals)}
@@ -219,15 +291,34 @@ def fmt(cell: dict | None, digits: int = 3) -> str:
     return f"{cell['mean']:.{digits}f} ± {cell['ci95']:.{digits}f}"
 
 
+COLUMNS = (
+    ("minADE", "min_ade", 3),
+    ("EM ADE", "em_ade", 3),
+    ("meanADE", "mean_ade", 3),
+    ("minFDE", "min_fde", 3),
+    ("Diversity", "diversity", 3),
+    ("BOE (oracle)", "boe_oracle", 2),
+    ("oracle wins", "boe_oracle_wins", 2),
+    ("oracle ties", "boe_oracle_ties", 2),
+    ("BOE (RM judge)", "boe_rm_judge", 2),
+    ("mean speed", "speed_mean", 2),
+    ("KL to ref", "kl_ref", 2),
+    ("group reward std", "reward_group_std", 3),
+)
+
+
 def table(rows: dict[str, dict], first: str) -> list[str]:
-    lines = [
-        f"| {first} | minADE | meanADE | minFDE | meanFDE | Diversity | BOE (oracle) | BOE (RM judge) | mean speed |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    lines = [f"| {first} | " + " | ".join(c[0] for c in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for name, a in rows.items():
-        cells = [fmt(a.get(m)) for m in (*METRICS, "boe_oracle", "boe_rm_judge")] + [fmt(a.get("speed_mean"), 2)]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | " + " | ".join(fmt(a.get(k), d) for _, k, d in COLUMNS) + " |")
     return lines
+
+
+def change(a: dict, b: dict, key: str) -> str:
+    """Relative change of ``key`` from b to a, in %."""
+    if not a.get(key) or not b.get(key):
+        return "-"
+    return f"{100 * (a[key]['mean'] - b[key]['mean']) / b[key]['mean']:+.1f} %"
 
 
 def wasserstein_table(evals_by_row: dict[str, list[dict]]) -> list[str]:
@@ -338,76 +429,77 @@ def main(argv: list[str] | None = None) -> dict:
     def group(style, tag):
         return [evals[(style, tag, sd)] for sd in seeds if (style, tag, sd) in evals]
 
-    results: dict = {"config": cfg, "styles": {}, "ablations": {}}
+    results: dict = {"config": cfg, "code_version": code_version(), "styles": {}, "ablations": {}}
     md = [
         "# Results: TrajHF comparisons and ablations on our data",
         "",
-        "Written by `recipes/pipeline/experiment.py` from the runs in "
+        f"Code version `{results['code_version']}`. Written by `recipes/pipeline/experiment.py` from the runs in "
         f"`{out}`; every figure is the mean over {len(seeds)} seeds with a 95 % Student-t interval "
-        "(± half-width). BOE is against w/o FT on the same scenes (ties count as better-or-equal).",
+        "(± half-width). BOE is against w/o FT on the same scenes: BOE = wins + ties, with both shares "
+        "beside it. `KL to ref` and `group reward std` are the means over the last 10 RL iterations.",
+        "",
+        "Rows: " + "; ".join(f"`{row_spec(cfg, t)['name']}` ({row_doc(cfg, t)})" for t in cfg["rows"]) + ".",
         "",
     ]
     for style in cfg["styles"]:
         folder, target = style_entry(cfg, style)
         tags = ["wo_ft", *cfg["rows"]]
+        names = {"wo_ft": WO_FT, **{t: row_spec(cfg, t)["name"] for t in cfg["rows"]}}
         splits = (("style", f"{target} (style)"), ("normal", "normal"))
         st: dict = {}
         for split, _ in splits:
-            st[split] = {ROW_NAMES[t]: aggregate(group(style, t), split) for t in tags}
+            st[split] = {names[t]: aggregate(group(style, t), split) for t in tags}
         results["styles"][style] = st
         md += [f"## {style}", "", f"Pipeline folder: `{folder}`; target style `{target}`.", ""]
         for split, label in splits:
             md += [f"### {label} test split", "", *table(st[split], "model"), ""]
-        base = st["style"]["w/o FT"]
-        rl = st["style"]["RL (DPGRPO)"]
-        sl = st["style"].get("SL")
-        if base.get("min_ade") and rl.get("min_ade"):
-            d_ade = 100 * (rl["min_ade"]["mean"] - base["min_ade"]["mean"]) / base["min_ade"]["mean"]
-            d_fde = 100 * (rl["min_fde"]["mean"] - base["min_fde"]["mean"]) / base["min_fde"]["mean"]
+        base = st["style"][WO_FT]
+        for name in names.values():
+            if name == WO_FT or not st["style"][name].get("min_ade"):
+                continue
+            a = st["style"][name]
             md.append(
-                f"DPGRPO vs w/o FT on the {target} split: minADE {d_ade:+.1f} %, minFDE {d_fde:+.1f} %, "
-                f"BOE (oracle) {fmt(rl.get('boe_oracle'))}, BOE (RM judge) {fmt(rl.get('boe_rm_judge'))}."
+                f"- {name} vs w/o FT on the {target} split: EM ADE {change(a, base, 'em_ade')}, meanADE "
+                f"{change(a, base, 'mean_ade')}, minADE {change(a, base, 'min_ade')}; "
+                f"oracle BOE {fmt(a.get('boe_oracle'))} "
+                f"(wins {fmt(a.get('boe_oracle_wins'))}); normal-split minADE {fmt(st['normal'][name].get('min_ade'))} "
+                f"against w/o FT's {fmt(st['normal'][WO_FT].get('min_ade'))} "
+                f"({ratio(st['normal'][name], st['normal'][WO_FT], 'min_ade')})."
             )
-            results["styles"][style]["dpgrpo_vs_wo_ft_pct"] = {"min_ade": d_ade, "min_fde": d_fde}
-        if sl and rl.get("min_ade"):
-            for split, label in splits:
-                a, b = st[split]["RL (DPGRPO)"]["min_ade"], st[split]["SL"]["min_ade"]
-                order = "RL < SL" if a["mean"] < b["mean"] else "RL >= SL"
-                md.append(f"minADE on the {label} split: RL {fmt(a)} vs SL {fmt(b)} ({order}).")
         md.append("")
-        by_row = {ROW_NAMES[t]: group(style, t) for t in tags}
+        by_row = {names[t]: group(style, t) for t in tags}
         fig = figs / f"velocity_{style.replace('@', '_')}.png"
         velocity_plot(by_row, target, fig)
         md += [f"Velocity distributions ({target} split, EM plans): ![velocity]({_rel(fig, cfg)})", ""]
         md += wasserstein_table(by_row) + [""]
 
-    ab = cfg.get("alpha_ablation")
-    if ab and ab["style"] in cfg["styles"]:
-        s = ab["style"]
-        pts = []
-        for a in ab["values"]:
-            tag = "grpo" if float(a) == float(cfg["rl"]["alpha"]) else f"alpha{a}"
-            pts.append((float(a), aggregate(group(s, tag), "style")))
-        results["ablations"]["alpha"] = {str(a): p for a, p in pts}
-        md += [f"## BC-weight ablation ({s} split)", "", *table({f"alpha = {a}": p for a, p in pts}, "alpha"), ""]
-        ablation_plot(pts, "BC weight alpha", figs / "ablation_alpha.png", logx=True)
-        md += [f"![alpha]({_rel(figs / 'ablation_alpha.png', cfg)})", ""]
-    sc = cfg.get("scale_ablation")
-    if sc and sc["style"] in cfg["styles"]:
-        s = sc["style"]
-        pts = []
-        for f in sc["fractions"]:
-            tag = "grpo" if float(f) == 1.0 else f"data{f}"
-            pts.append((float(f), aggregate(group(s, tag), "style")))
-        results["ablations"]["data_scale"] = {str(f): p for f, p in pts}
-        md += [
-            f"## Data-scale ablation ({s} split)",
-            "",
-            *table({f"{int(100 * f)} % of D_p": p for f, p in pts}, "D_p"),
-            "",
-        ]
-        ablation_plot(pts, "share of D_p", figs / "ablation_data_scale.png")
-        md += [f"![data scale]({_rel(figs / 'ablation_data_scale.png', cfg)})", ""]
+    for ab_name, ab in (cfg.get("ablations") or {}).items():
+        results["ablations"][ab_name] = {}
+        base_name = row_spec(cfg, ab["base"])["name"]
+        for style in ablation_styles(cfg, ab):
+            rows = {}
+            for label in ab["points"]:
+                tag = point_tag(cfg, ab_name, ab, label)
+                shown = f"{label} ({base_name})" if tag == ab["base"] else label
+                rows[shown] = {sp: aggregate(group(style, tag), sp) for sp in ("style", "normal")}
+            results["ablations"][ab_name][style] = rows
+            md += [
+                f"### Ablation: {ab.get('title', ab_name)} ({style})",
+                "",
+                f"Each point is the `{base_name}` row with: "
+                + "; ".join(f"{lb}: `{ov}`" for lb, ov in ab["points"].items())
+                + ". Style split, then the normal split's minADE and meanADE.",
+                "",
+                *table({k: v["style"] for k, v in rows.items()}, ab.get("title", ab_name)),
+                "",
+                "| point | normal minADE | normal meanADE |",
+                "|---|---|---|",
+                *[
+                    f"| {k} | {fmt(v['normal'].get('min_ade'))} | {fmt(v['normal'].get('mean_ade'))} |"
+                    for k, v in rows.items()
+                ],
+                "",
+            ]
     bs = cfg.get("dpo_beta_sweep")
     if bs and bs["style"] in cfg["styles"]:
         s = bs["style"]
@@ -429,6 +521,30 @@ def main(argv: list[str] | None = None) -> dict:
         Path(cfg["docs"]).write_text(text)
     print(text)
     return results
+
+
+def ratio(a: dict, b: dict, key: str) -> str:
+    if not a.get(key) or not b.get(key) or not b[key]["mean"]:
+        return "-"
+    return f"{a[key]['mean'] / b[key]['mean']:.2f}x"
+
+
+def row_doc(cfg: dict, tag: str) -> str:
+    r = row_spec(cfg, tag)
+    extra = ", ".join(f"{k}={v}" for k, v in flatten(r["set"]).items())
+    return f"objective={r['objective']}" + (f", {extra}" if extra else "")
+
+
+def code_version() -> str:
+    """The git commit of the code (with ``+dirty`` when the working tree has changes)."""
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "src", "recipes", "envs"], cwd=REPO, capture_output=True, text=True
+        )
+        return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except OSError:
+        return "unknown"
 
 
 def _rel(path: Path, cfg: dict) -> str:

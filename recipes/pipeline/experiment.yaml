@@ -1,9 +1,10 @@
-# The paper's comparisons and ablations on our data (issue: objectives and pipeline).
+# The paper's comparisons and ablations on our data.
 #   python recipes/pipeline/experiment.py [key=value ...]
 # Every style points at a finished pipeline folder (`trajhf-rl pipeline --style S --out DIR`): its
-# pretrained planner, D_p, reward model (the RL reward) and judge reward model (another seed and
-# split) are reused; only finetuning and evaluation run here. Results: OUT/results.json and
-# OUT/results.md (and the Markdown copied to `docs`), plots under `figures`. Runs resume.
+# pretrained planner, D_p (RL's half, dp_rl, when the pipeline split it), reward model (the RL reward)
+# and judge reward model (another seed and split) are reused; only finetuning and evaluation run here.
+# Results: OUT/results.json and OUT/results.md (and the Markdown copied to `docs`), plots under
+# `figures`. Runs resume; a job whose arguments changed runs again.
 styles:
   aggressive: runs/pipeline-aggressive
   defensive: runs/pipeline-defensive
@@ -12,27 +13,71 @@ docs: null                          # e.g. docs/results.md: where the Markdown r
 figures: null                       # e.g. docs/figures/experiments (default: OUT/figures)
 seeds: 3
 workers: 2                          # finetune/evaluation processes (one torch thread each)
-rows: [sl, grpo, ppo, dpo]          # Table 2 rows besides w/o FT
-rl:                                 # the RL (DPGRPO) row; also the base of the ablations
-  lr: 1.0e-4
-  alpha: 1.0
-  refresh_steps: 50
-  iterations: 80
-common:                             # every finetune run (any recipes/finetune key)
-  grpo.num_scenes: 16
-  grpo.group_size: 8
-  offline.steps: 200
-  ppo.kl_coef: 0.1
-  dpo.beta: 50.0
-alpha_ablation:                     # BC weight, on one style (the RL row supplies rl.alpha)
-  style: aggressive
-  values: [1.0, 0.5, 0.1, 0.01, 0.001]
-scale_ablation:                     # share of D_p (the RL row supplies 1.0)
-  style: aggressive
-  fractions: [0.1, 0.5, 1.0]
-dpo_beta_sweep:                     # Diffusion-DPO beta, one seed
-  style: aggressive
-  values: [5.0, 50.0, 500.0, 5000.0]
+rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults
+  grpo:
+    lr: 1.0e-4
+    alpha: 1.0
+    iterations: 80
+    num_scenes: 16
+    group_size: 8
+    regularizer: kl
+    regularizer_scenes: 16          # from the style folder's data/normal train split
+    reward_on: mean
+    reward_form: sigmoid
+    reward_temperature: 1.0
+    adv_std_floor: 0.05
+  refresh: {steps: 0}
+  ppo: {kl_coef: 0.1}
+  dpo: {beta: 50.0}
+rows:                               # the comparison rows besides w/o FT: name, objective, overrides of `rl`
+  rl_alone: {name: RL alone, objective: grpo}
+  rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}}
+  refresh_only: {name: refresh only, objective: grpo, set: {grpo.iterations: 0, refresh.steps: 50}}
+  sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
+  ppo: {name: PPO, objective: ppo}
+  dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
+ablations:                          # each point: the base row with these overrides (a point equal to the base is its job)
+  reward_form:
+    title: reward form
+    base: rl_alone
+    styles: all
+    points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
+  reward_on:
+    title: reward on
+    base: rl_alone
+    styles: all
+    points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
+  std_floor:
+    title: group std floor
+    base: rl_alone
+    styles: all
+    points: {"0.05": {grpo.adv_std_floor: 0.05}, "0": {grpo.adv_std_floor: 0.0}}
+  regularizer:
+    title: regulariser
+    base: rl_alone
+    styles: all
+    points:
+      kl: {grpo.regularizer: kl}
+      bc: {grpo.regularizer: bc}
+  mixed_batch:
+    title: regulariser batch
+    base: rl_alone
+    styles: all
+    points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
+  alpha:
+    title: regulariser weight (KL)
+    base: rl_alone
+    styles: [aggressive]
+    points: {"0.1": {grpo.alpha: 0.1}, "0.3": {grpo.alpha: 0.3}, "1.0": {grpo.alpha: 1.0}, "3.0": {grpo.alpha: 3.0}}
+  paper:
+    title: the paper's DPGRPO
+    base: rl_alone
+    styles: all
+    points:
+      ours: {}
+      paper: {grpo.regularizer: bc, grpo.alpha: 0.1, grpo.regularizer_scenes: 0, grpo.reward_on: sample,
+              grpo.reward_form: raw, grpo.adv_std_floor: 0.0}
+dpo_beta_sweep: null                # e.g. {style: aggressive, values: [5.0, 50.0, 500.0]}: Diffusion-DPO beta, one seed
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split

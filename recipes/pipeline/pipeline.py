@@ -23,6 +23,7 @@ from trajhf_rl.cli import main as cli
 from trajhf_rl.data.dataset import SceneDataset, write_dataset
 from trajhf_rl.evaluation.comparison import compare_planners
 from trajhf_rl.evaluation.plots import save_scene_grid
+from trajhf_rl.keys import SCENE
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.training.config import load_config
@@ -40,7 +41,7 @@ SETTINGS = {
 METRICS = ("min_ade", "mean_ade", "min_fde", "mean_fde", "diversity", "em_ade", "em_fde")
 
 
-STAGES = ("data", "pretrain", "mine", "reward_model", "judge_model", "finetune")
+STAGES = ("data", "pretrain", "mine", "split", "reward_model", "judge_model", "finetune")
 
 
 class _StopAfter(Exception):
@@ -57,6 +58,68 @@ def _stage(name: str, done: Path, fn, log: dict) -> None:
         print(f"[pipeline] {name} done in {log[name]}", flush=True)
     if log.get("_until") == name:
         raise _StopAfter(name)
+
+
+FINETUNE_ALIASES = {"refresh_steps": "refresh.steps"}
+
+
+def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    out = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out += _flatten(v, f"{prefix}{k}.")
+        else:
+            out.append((f"{prefix}{k}", v))
+    return out
+
+
+def finetune_overrides(fc: dict, normal_data: Path | None = None) -> list[str]:
+    """The pipeline's ``finetune`` section as overrides of recipes/finetune/config.yaml: a key of the
+    recipe's ``grpo`` section may be given bare (``lr`` -> ``grpo.lr``), any other recipe key with its
+    section (``ppo.kl_coef``) or at the top level (``objective``, ``device``). ``grpo.regularizer_data``
+    left null, with ``regularizer_scenes`` > 0, is the pipeline's normal-driving dataset."""
+    import yaml
+
+    recipe = yaml.safe_load((Path(__file__).parents[1] / "finetune" / "config.yaml").read_text())
+    out, given = [], set()
+    for k, v in _flatten(fc):
+        head = k.split(".")[0]
+        if k in FINETUNE_ALIASES:
+            key = FINETUNE_ALIASES[k]
+        elif "." in k or (head in recipe and not isinstance(recipe[head], dict)):
+            key = k
+        elif k in recipe["grpo"]:
+            key = f"grpo.{k}"
+        else:
+            raise ValueError(f"finetune.{k}: not a key of recipes/finetune/config.yaml (nor of its grpo section)")
+        if key == "grpo.regularizer_data" and v is None:
+            continue
+        given.add(key)
+        out.append(f"{key}={'null' if v is None else v}")
+    if normal_data is not None and "grpo.regularizer_data" not in given and int(fc.get("regularizer_scenes", 0)) > 0:
+        out.append(f"grpo.regularizer_data={normal_data}")
+    return out
+
+
+def split_dp(dp: Path, dp_rm: Path, dp_rl: Path, seed: int) -> None:
+    """Partition D_p by recording into two halves: the reward model's (``dp_rm``) and RL's (``dp_rl``),
+    each with its own train/val/test split."""
+    src = SceneDataset(dp)
+    scenes = torch.cat([src.split(s)[:] for s in ("train", "val", "test")])
+    rec = scenes.get(SCENE.recording_id)
+    uniq = torch.unique(rec)
+    perm = uniq[torch.randperm(len(uniq), generator=torch.Generator().manual_seed(seed + 200))]
+    rm_recs = perm[: (len(perm) + 1) // 2]
+    in_rm = torch.isin(rec, rm_recs)
+    for path, mask, role in ((dp_rm, in_rm, "reward_model"), (dp_rl, ~in_rm, "rl")):
+        if not (path / "card.json").exists():
+            write_dataset(
+                path,
+                scenes[mask],
+                schema=src.schema,
+                meta={**src.card, "half_of": str(dp), "role": role},
+                split_seed=seed + 201,
+            )
 
 
 def _cli(args: list[str]) -> None:
@@ -189,6 +252,12 @@ def _run(cfg: dict) -> dict:
     )
     if source == "commonroad" and not (d / style).exists():
         (d / style).symlink_to(Path("..") / "dp")  # the style test split is D_p's test split
+    # the reward model and RL on disjoint recordings of D_p (reward_model.disjoint): RL then scores
+    # scenes whose pairs the reward model never fitted (out-of-sample rewards)
+    disjoint = bool(cfg["reward_model"].get("disjoint", False))
+    dp_rm, dp_rl = (out / "dp_rm", out / "dp_rl") if disjoint else (dp, dp)
+    if disjoint:
+        _stage("split", dp_rl / "card.json", lambda: split_dp(dp, dp_rm, dp_rl, seed), log)
     rm = out / "reward_model"
     rm_q = int(cfg["reward_model"]["q"][source])
     _stage(
@@ -197,7 +266,7 @@ def _run(cfg: dict) -> dict:
         lambda: load_recipe("reward_model/train").main(
             [
                 f"planner={pre / 'model'}",
-                f"dp={dp}",
+                f"dp={dp_rm}",
                 f"out={rm}",
                 f"reward_model.epochs={cfg['reward_model']['epochs']}",
                 f"q={rm_q}",
@@ -237,17 +306,12 @@ def _run(cfg: dict) -> dict:
         lambda: load_recipe("finetune/finetune").main(
             [
                 f"pretrained={pre / 'model'}",
-                f"data={dp}",
+                f"data={dp_rl}",
                 f"out={ft}",
                 "objective=grpo",
                 "reward=rm",
                 f"reward_model={rm / 'model'}",
-                f"grpo.iterations={fc['iterations']}",
-                f"grpo.num_scenes={fc['num_scenes']}",
-                f"grpo.group_size={fc['group_size']}",
-                f"grpo.lr={fc['lr']}",
-                f"grpo.alpha={fc['alpha']}",
-                f"refresh.steps={fc['refresh_steps']}",
+                *finetune_overrides(fc, normal_data=d / "normal"),
                 f"threads={th}",
                 f"seed={seed}",
                 "progress=false",
@@ -284,6 +348,11 @@ def _run(cfg: dict) -> dict:
         k: v for k, v in json.loads((rm / "results.json").read_text()).items() if k != "calibration"
     }
     results["mining"] = SceneDataset(dp).card["counts"]
+    if disjoint:
+        results["dp_halves"] = {
+            "reward_model": SceneDataset(dp_rm).card["num_scenes"],
+            "rl": SceneDataset(dp_rl).card["num_scenes"],
+        }
     (out / "report").mkdir(exist_ok=True)
     (out / "report" / "results.json").write_text(json.dumps(results, indent=2))
     md = report_markdown(results)

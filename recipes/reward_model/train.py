@@ -35,8 +35,8 @@ from trajhf_rl.keys import PREF, SCENE
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
 from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss
-from trajhf_rl.preferences.hard_negatives import KINDS as HARD_KINDS
 from trajhf_rl.preferences.hard_negatives import KIND_KEY as HARD_KIND
+from trajhf_rl.preferences.hard_negatives import KINDS as HARD_KINDS
 from trajhf_rl.preferences.hard_negatives import hard_negative_pairs
 from trajhf_rl.preferences.pairs import build_pairs, planner_samples, train_autoencoder
 from trajhf_rl.training.config import load_config

@@ -1,6 +1,8 @@
 import json
 from pathlib import Path
 
+import pytest
+
 from trajhf_rl.training.recipes import load_recipe
 
 REPO = Path(__file__).resolve().parents[2]
@@ -17,6 +19,7 @@ TINY = [
     "finetune.num_scenes=2",
     "finetune.group_size=2",
     "finetune.refresh_steps=1",
+    "finetune.regularizer_scenes=2",
     "evaluate.k=2",
     "evaluate.max_scenes=4",
     "threads=1",
@@ -43,7 +46,7 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
 
 
 def test_experiment_script_tables_intervals_and_resume(tmp_path):
-    """Two seeds of SL and DPGRPO plus one point of each ablation on a tiny pipeline folder."""
+    """Two seeds of SL and RL alone plus an ablation on a tiny pipeline folder; a changed job reruns."""
     base = tmp_path / "pipe"
     _recipe().main(["style=aggressive", f"out={base}", *TINY])
     out = tmp_path / "exp"
@@ -53,31 +56,38 @@ def test_experiment_script_tables_intervals_and_resume(tmp_path):
         f"docs={tmp_path / 'results.md'}",
         "seeds=2",
         "workers=2",
-        "rows=[sl, grpo]",
-        "rl.iterations=2",
-        "rl.refresh_steps=1",
-        "alpha_ablation.values=[1.0, 0.1]",
-        "scale_ablation.fractions=[0.5, 1.0]",
-        "dpo_beta_sweep.values=[5.0]",
+        "rows={rl_alone: {name: RL alone}, sl: {name: SL, objective: sl, set: {offline.steps: 2}}}",
+        "rl.grpo.iterations=2",
+        "rl.grpo.num_scenes=2",
+        "rl.grpo.group_size=2",
+        "rl.grpo.regularizer_scenes=2",
+        "ablations={floor: {base: rl_alone, points: {'0.05': {grpo.adv_std_floor: 0.05}, "
+        "'0': {grpo.adv_std_floor: 0.0}}}}",
+        "dpo_beta_sweep={style: aggressive, values: [5.0]}",
         "evaluate.k=2",
         "evaluate.max_scenes=4",
-        "common={grpo.num_scenes: 2, grpo.group_size: 2, offline.steps: 2, "
-        "offline.batch_size: 4, refresh.batch_size: 4}",
     ]
     exp = load_recipe("pipeline/experiment")
     res = exp.main(args)
     rows = res["styles"]["aggressive"]["style"]
-    assert set(rows) == {"w/o FT", "SL", "RL (DPGRPO)"}
-    cell = rows["RL (DPGRPO)"]["min_ade"]
+    assert set(rows) == {"w/o FT", "SL", "RL alone"}
+    cell = rows["RL alone"]["min_ade"]
     assert cell["n"] == 2 and cell["ci95"] >= 0  # a mean and an interval over the two seeds
     assert 0 <= rows["SL"]["boe_oracle"]["mean"] <= 1
-    assert set(res["ablations"]["alpha"]) == {"1.0", "0.1"} and set(res["ablations"]["data_scale"]) == {"0.5", "1.0"}
+    b = rows["RL alone"]
+    assert b["boe_oracle"]["mean"] == pytest.approx(b["boe_oracle_wins"]["mean"] + b["boe_oracle_ties"]["mean"])
+    assert rows["RL alone"]["kl_ref"]["n"] == 2 and "kl_ref" not in rows["SL"]  # RL diagnostics, RL rows only
+    points = res["ablations"]["floor"]["aggressive"]
+    assert set(points) == {"0.05 (RL alone)", "0"}
     text = (tmp_path / "results.md").read_text()
-    assert "## BC-weight ablation" in text and "W1(plan speeds, GT speeds)" in text and "beta = 5.0" in text
+    assert "Code version `" in text and "EM ADE" in text and "oracle wins" in text
+    assert "### Ablation: floor (aggressive)" in text and "beta = 5.0" in text
     assert (out / "figures" / "velocity_aggressive.png").is_file()
     again = exp.main(args)  # finished runs and evaluations are reused
     assert all(v == 0.0 for v in again["finetune_seconds"].values())
     assert again["styles"]["aggressive"]["style"]["SL"]["min_ade"] == rows["SL"]["min_ade"]
+    changed = exp.main([*args, "rl.grpo.lr=3.0e-4"])  # every RL job's arguments changed: they run again
+    assert all(v > 0 for k, v in changed["finetune_seconds"].items() if "/sl/" not in k and "beta" not in k)
 
 
 def test_pipeline_source_errors(tmp_path):

@@ -19,11 +19,14 @@ from trajhf_rl.data.style_stats import style_statistics
 
 
 def boe(judgments: torch.Tensor) -> dict:
-    """judgments [E, N] in {-1, 0, +1} (E evaluators, N scenes) -> BOE per evaluator and mean.
+    """judgments [E, N] in {-1, 0, +1} (E evaluators, N scenes) -> BOE per evaluator and mean, with
+    the shares of strict wins and of ties beside it (``boe = wins + ties``: a model identical to its
+    reference scores BOE 1 with no wins).
 
     Example:
-        >>> boe(torch.tensor([[1, 0, -1, 1], [1, 1, 1, -1]]))["boe"]
-        0.75
+        >>> r = boe(torch.tensor([[1, 0, -1, 1], [1, 1, 1, -1]]))
+        >>> r["boe"], r["wins"], r["ties"]
+        (0.75, 0.625, 0.125)
     """
     if judgments.ndim == 1:
         judgments = judgments.unsqueeze(0)
@@ -35,6 +38,7 @@ def boe(judgments: torch.Tensor) -> dict:
         "per_evaluator": per.tolist(),
         "scenes": int(judgments.shape[-1]),
         "ties": float((judgments == 0).float().mean()),
+        "wins": float((judgments > 0).float().mean()),
     }
 
 

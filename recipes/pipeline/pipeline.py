@@ -380,9 +380,23 @@ def report_markdown(res: dict) -> str:
             )
         lines.append("")
     rm = res["reward_model"]
+
+    def pct(key: str) -> str:
+        v = rm.get(key)
+        return "-" if v is None else f"{v:.3f}"
+
     lines += [
-        f"Reward model: held-out pairwise accuracy {rm['test_accuracy']:.3f} on {rm['pairs']['test']} test pairs; "
-        f"D_p: {res['mining'].get('kept')} preference scenes.",
+        f"Reward model: held-out pairwise accuracy {rm['test_accuracy']:.3f} on {rm['pairs']['test']} test pairs "
+        f"({pct('test_accuracy_raw')} against the raw planner samples); tell classifier (velocity statistics) "
+        f"{pct('tell_velocity_raw')} raw -> {pct('tell_velocity_autoencoded')} autoencoded, (with acceleration and "
+        f"jerk) {pct('tell_motion_raw')} -> {pct('tell_motion_autoencoded')}; hard negatives held out: over-styled "
+        f"{pct('test_accuracy_hard_overstyled')}, off-lane {pct('test_accuracy_hard_offlane')}, overlap "
+        f"{pct('test_accuracy_hard_overlap')}. D_p: {res['mining'].get('kept')} preference scenes"
+        + (
+            f" ({res['dp_halves']['reward_model']} for the reward model, {res['dp_halves']['rl']} for RL)."
+            if "dp_halves" in res
+            else "."
+        ),
         "",
         "Stages: " + ", ".join(f"{k} {v}" for k, v in res["stages"].items()),
         "",

@@ -95,3 +95,15 @@ def test_schema_version_mismatch(written):
     (out / "card.json").write_text(json.dumps(card))
     with pytest.raises(DatasetError, match="schema_version 99"):
         SceneDataset(out)
+
+
+def test_card_counts_come_from_the_data_not_from_a_copied_meta(tmp_path, highway_scenes):
+    """A meta copied from another card (e.g. half of D_p written with its parent's card) must not
+    relabel the new dataset's size and splits."""
+    td = stack_scenes(highway_scenes[0], SceneSchema())[:8]
+    card = write_dataset(
+        tmp_path / "half", td, schema=SceneSchema(), meta={"num_scenes": 999, "splits": {"train": 999}, "kind": "x"}
+    )
+    ds = SceneDataset(tmp_path / "half")
+    assert card["num_scenes"] == 8 and ds.card["num_scenes"] == 8 and ds.card["kind"] == "x"
+    assert sum(ds.card["splits"].values()) == 8

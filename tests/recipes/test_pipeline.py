@@ -133,3 +133,23 @@ def test_commonroad_pipeline_pretrains_on_normal_driving(tmp_path, ngsim_dir):
     assert dp["kind"] == "preference_scenes" and "[all]" in dp["mined_from"]  # the style: from every recording
     rm = json.loads((out / "reward_model" / "results.json").read_text())
     assert rm["pairs"]["test"] == 5 * dp["splits"]["test"]  # reward_model.q.commonroad = 5 samples per scene
+
+
+def test_finetune_section_is_forwarded_whole():
+    """Bare grpo keys, sectioned and top-level recipe keys pass through; the normal dataset fills the
+    regulariser's data; an unknown key is refused by name."""
+    pipe = _recipe()
+    out = pipe.finetune_overrides(
+        {"lr": 3e-4, "refresh_steps": 5, "ppo": {"kl_coef": 0.2}, "objective": "ppo", "regularizer_scenes": 4},
+        normal_data=Path("N"),
+    )
+    assert out == [
+        "grpo.lr=0.0003",
+        "refresh.steps=5",
+        "ppo.kl_coef=0.2",
+        "objective=ppo",
+        "grpo.regularizer_scenes=4",
+        "grpo.regularizer_data=N",
+    ]
+    with pytest.raises(ValueError, match="finetune.bogus: not a key"):
+        pipe.finetune_overrides({"bogus": 1})

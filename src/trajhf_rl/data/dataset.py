@@ -122,6 +122,7 @@ def write_dataset(
             part = scenes[splits[name]]
             part.memmap_(tmp / name)
         card = {
+            **meta,  # the computed fields below win: a meta copied from another card must not relabel this one
             "schema_version": SCHEMA_VERSION,
             "schema": schema.to_dict(),
             "num_scenes": int(scenes.batch_size[0]),
@@ -130,7 +131,6 @@ def write_dataset(
             "split_seed": split_seed,
             "split_fractions": list(fractions),
             "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            **meta,
             "statistics": _float_stats(scenes),
         }
         (tmp / CARD).write_text(json.dumps(card, indent=2))

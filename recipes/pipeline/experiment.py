@@ -394,7 +394,7 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     for name in cfg["styles"]:
         base, style = style_entry(cfg, name)
-        for need in ("pretrain/model", "dp", "reward_model/model", "judge_model/model", f"data/{style}", "data/normal"):
+        for need in ("pretrain/model", "dp", "reward_model/model", f"data/{style}", "data/normal"):
             if not (Path(base) / need).exists():
                 raise FileNotFoundError(
                     f"styles.{name}: {base}/{need} is missing; "
@@ -451,6 +451,7 @@ def main(argv: list[str] | None = None) -> dict:
             st[split] = {names[t]: aggregate(group(style, t), split) for t in tags}
         results["styles"][style] = st
         md += [f"## {style}", "", f"Pipeline folder: `{folder}`; target style `{target}`.", ""]
+        md += reward_model_lines(folder) + [""]
         for split, label in splits:
             md += [f"### {label} test split", "", *table(st[split], "model"), ""]
         base = st["style"][WO_FT]
@@ -521,6 +522,32 @@ def main(argv: list[str] | None = None) -> dict:
         Path(cfg["docs"]).write_text(text)
     print(text)
     return results
+
+
+def reward_model_lines(folder: Path) -> list[str]:
+    """The RL reward model's and the judge's held-out accuracy beside their tell-classifier accuracy."""
+    lines = [
+        "| reward model | test pairs | accuracy | vs raw samples | tell (velocity) raw -> AE | "
+        "tell (motion) raw -> AE | hard: over-styled / off-lane / overlap |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name in ("reward_model", "judge_model"):
+        f = Path(folder) / name / "results.json"
+        if not f.is_file():
+            continue
+        r = json.loads(f.read_text())
+
+        def g(k, r=r):
+            v = r.get(k)
+            return "-" if v is None else f"{v:.3f}"
+
+        lines.append(
+            f"| {name.replace('_', ' ')} | {r['pairs']['test']} | {g('test_accuracy')} | {g('test_accuracy_raw')} | "
+            f"{g('tell_velocity_raw')} -> {g('tell_velocity_autoencoded')} | {g('tell_motion_raw')} -> "
+            f"{g('tell_motion_autoencoded')} | {g('test_accuracy_hard_overstyled')} / {g('test_accuracy_hard_offlane')}"
+            f" / {g('test_accuracy_hard_overlap')} |"
+        )
+    return lines
 
 
 def ratio(a: dict, b: dict, key: str) -> str:

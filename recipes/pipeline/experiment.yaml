@@ -40,29 +40,29 @@ ablations:                          # each point: the base row with these overri
   reward_form:
     title: reward form
     base: rl_alone
-    styles: all
+    styles: [aggressive]
     points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
   reward_on:
     title: reward on
     base: rl_alone
-    styles: all
+    styles: [aggressive]
     points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
   std_floor:
     title: group std floor
     base: rl_alone
-    styles: all
+    styles: [aggressive]
     points: {"0.05": {grpo.adv_std_floor: 0.05}, "0": {grpo.adv_std_floor: 0.0}}
   regularizer:
     title: regulariser
     base: rl_alone
-    styles: all
+    styles: [aggressive]
     points:
       kl: {grpo.regularizer: kl}
       bc: {grpo.regularizer: bc}
   mixed_batch:
     title: regulariser batch
     base: rl_alone
-    styles: all
+    styles: [aggressive]
     points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
   alpha:
     title: regulariser weight (KL)

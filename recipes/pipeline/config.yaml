@@ -36,6 +36,8 @@ reward_model:
   q:                                # planner samples x_raw per preference scene, by source
     highway: 3                      # the paper's q
     commonroad: 5                   # ~100 NGSIM preference scenes: 5 lifts the CV accuracy (docs/reward_model.md)
+judge_model:
+  epochs: 15                        # the judge only scores BOE; its validation accuracy plateaus within ~10 epochs
 finetune:                           # any key of recipes/finetune/config.yaml: bare for its grpo section (lr ->
                                     # grpo.lr), with its section otherwise (ppo.kl_coef, refresh.lr), or top-level
                                     # (objective, device, amp, logger); docs/dpgrpo.md has the measurements behind

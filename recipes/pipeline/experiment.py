@@ -127,7 +127,7 @@ def build_jobs(cfg: dict) -> list[dict]:
         for style in ablation_styles(cfg, ab):
             for label, ov in ab["points"].items():
                 tag = point_tag(cfg, ab_name, ab, label)
-                for s in seeds:
+                for s in range(int(ab.get("seeds", cfg["seeds"]))):
                     add(style, tag, base["objective"], {**base["set"], **(ov or {})}, s)
     bs = cfg.get("dpo_beta_sweep")
     if bs and bs["style"] in cfg["styles"]:
@@ -426,8 +426,8 @@ def main(argv: list[str] | None = None) -> dict:
             evals[futs[f]] = f.result()
     print(f"[experiment] evaluated {len(evals)} models", flush=True)
 
-    def group(style, tag):
-        return [evals[(style, tag, sd)] for sd in seeds if (style, tag, sd) in evals]
+    def group(style, tag, n=None):
+        return [evals[(style, tag, sd)] for sd in seeds if (style, tag, sd) in evals and (n is None or sd < n)]
 
     results: dict = {"config": cfg, "code_version": code_version(), "styles": {}, "ablations": {}}
     md = [
@@ -482,14 +482,16 @@ def main(argv: list[str] | None = None) -> dict:
             for label in ab["points"]:
                 tag = point_tag(cfg, ab_name, ab, label)
                 shown = f"{label} ({base_name})" if tag == ab["base"] else label
-                rows[shown] = {sp: aggregate(group(style, tag), sp) for sp in ("style", "normal")}
+                n = int(ab.get("seeds", cfg["seeds"]))  # every point on the same seeds, the base row's too
+                rows[shown] = {sp: aggregate(group(style, tag, n), sp) for sp in ("style", "normal")}
             results["ablations"][ab_name][style] = rows
             md += [
                 f"### Ablation: {ab.get('title', ab_name)} ({style})",
                 "",
                 f"Each point is the `{base_name}` row with: "
                 + "; ".join(f"{lb}: `{ov}`" for lb, ov in ab["points"].items())
-                + ". Style split, then the normal split's minADE and meanADE.",
+                + f". Seeds: {int(ab.get('seeds', cfg['seeds']))}. Style split, then the normal split's minADE "
+                "and meanADE.",
                 "",
                 *table({k: v["style"] for k, v in rows.items()}, ab.get("title", ab_name)),
                 "",

@@ -36,26 +36,31 @@ rows:                               # the comparison rows besides w/o FT: name, 
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
   ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
-ablations:                          # each point: the base row with these overrides (a point equal to the base is its job)
+ablations:                          # each point: the base row with these overrides (a point equal to the base is its job);
+                                    # `seeds: N` runs an ablation on the first N seeds only
   reward_form:
     title: reward form
     base: rl_alone
     styles: [aggressive]
+    seeds: 1
     points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
   reward_on:
     title: reward on
     base: rl_alone
     styles: [aggressive]
+    seeds: 1
     points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
   std_floor:
     title: group std floor
     base: rl_alone
     styles: [aggressive]
+    seeds: 1
     points: {"0.05": {grpo.adv_std_floor: 0.05}, "0": {grpo.adv_std_floor: 0.0}}
   regularizer:
     title: regulariser
     base: rl_alone
     styles: [aggressive]
+    seeds: 1
     points:
       kl: {grpo.regularizer: kl}
       bc: {grpo.regularizer: bc}
@@ -63,11 +68,13 @@ ablations:                          # each point: the base row with these overri
     title: regulariser batch
     base: rl_alone
     styles: [aggressive]
+    seeds: 1
     points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
   alpha:
     title: regulariser weight (KL)
     base: rl_alone
     styles: [aggressive]
+    seeds: 1
     points: {"0.1": {grpo.alpha: 0.1}, "0.3": {grpo.alpha: 0.3}, "1.0": {grpo.alpha: 1.0}, "3.0": {grpo.alpha: 3.0}}
   paper:
     title: the paper's DPGRPO

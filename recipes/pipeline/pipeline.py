@@ -290,7 +290,7 @@ def _run(cfg: dict) -> dict:
                 f"planner={pre / 'model'}",
                 f"dp={dpj}",
                 f"out={rmj}",
-                f"reward_model.epochs={cfg['reward_model']['epochs']}",
+                f"reward_model.epochs={(cfg.get('judge_model') or {}).get('epochs', cfg['reward_model']['epochs'])}",
                 f"q={rm_q}",
                 f"threads={th}",
                 f"seed={seed + 100}",

@@ -33,6 +33,16 @@ log = logging.getLogger(__name__)
 TOKEN_RE = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
 PAIR_RE = re.compile(r"^[0-9a-f]{24}$")
 MAX_BODY = 2048
+SOCKET_TIMEOUT_S = 10.0  # a client that sends nothing for this long is dropped
+MAX_CONNECTIONS = 64  # concurrent connections; further ones get 503 and are closed
+SECURITY_HEADERS = {
+    "Cache-Control": "no-store",
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Referrer-Policy": "no-referrer",
+    "Content-Security-Policy": "default-src 'none'; style-src 'unsafe-inline'; script-src 'unsafe-inline'; "
+    "img-src 'self' data:; form-action 'self'; frame-ancestors 'none'; base-uri 'none'",
+}
 
 STYLE = """
 body{font-family:system-ui,sans-serif;margin:1.5rem auto;max-width:1000px;color:#222}
@@ -66,13 +76,50 @@ def _page(title: str, body: str) -> bytes:
 
 
 class StudyServer(ThreadingHTTPServer):
+    """The study's HTTP server: one thread per connection, at most ``max_connections`` at once, each
+    socket timing out after ``timeout_s`` of silence; ``allowed_hosts`` (default: the bound address,
+    ``localhost`` and ``127.0.0.1``, with the port) are the ``Host`` headers it answers."""
+
     daemon_threads = True
 
-    def __init__(self, addr, study: Study, quiet: bool = True):
+    def __init__(
+        self,
+        addr,
+        study: Study,
+        quiet: bool = True,
+        *,
+        timeout_s: float = SOCKET_TIMEOUT_S,
+        max_connections: int = MAX_CONNECTIONS,
+        allowed_hosts: list[str] | None = None,
+    ):
         super().__init__(addr, StudyHandler)
-        self.study, self.quiet = study, quiet
+        self.study, self.quiet, self.timeout_s = study, quiet, timeout_s
         _ = study.scenes, study.plans  # load once, before any request thread reads them
         self.render_lock = threading.Lock()
+        self.slots = threading.BoundedSemaphore(max_connections)
+        h, p = self.server_address[:2]
+        names = {str(h), "localhost", "127.0.0.1", "[::1]"} if allowed_hosts is None else set(allowed_hosts)
+        self.allowed_hosts = {n.lower() for n in names} | {f"{n}:{p}".lower() for n in names}
+
+    def process_request(self, request, client_address):
+        if not self.slots.acquire(blocking=False):  # too many open connections: refuse this one at once
+            try:
+                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self.slots.release()
+            raise
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.slots.release()
 
 
 class StudyHandler(BaseHTTPRequestHandler):
@@ -80,20 +127,41 @@ class StudyHandler(BaseHTTPRequestHandler):
     server_version = "trajhf-label/1"
     protocol_version = "HTTP/1.1"  # keep-alive; every response carries a Content-Length
 
+    def setup(self) -> None:
+        self.timeout = self.server.timeout_s  # StreamRequestHandler sets it on the socket
+        super().setup()
+
+    def handle_one_request(self) -> None:
+        try:
+            super().handle_one_request()
+        except TimeoutError:  # a silent or slow client: drop the connection
+            self.close_connection = True
+
+    def send_error(self, code, message=None, explain=None) -> None:
+        """The base class's errors (bad request line, headers too long): our page, never an echo."""
+        self.close_connection = True
+        try:
+            self._error(int(code), HTTPStatus(int(code)).phrase)
+        except Exception:  # the request could not even be parsed far enough to answer
+            pass
+
     def log_message(self, fmt: str, *args) -> None:
         if not self.server.quiet:
             sys.stderr.write(f"{self.address_string()} - {fmt % args}\n")
 
     # -- responses
     def _wants_json(self) -> bool:
-        return "application/json" in (self.headers.get("Accept") or "")
+        headers = getattr(self, "headers", None)  # absent when the request line itself was bad
+        return headers is not None and "application/json" in (headers.get("Accept") or "")
 
     def _send(self, status: int, body: bytes, ctype: str = "text/html; charset=utf-8", headers: dict | None = None):
         self.send_response(status)
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        self.send_header("X-Content-Type-Options", "nosniff")
+        for k, v in SECURITY_HEADERS.items():
+            self.send_header(k, v)
+        if self.close_connection:
+            self.send_header("Connection", "close")
         for k, v in (headers or {}).items():
             self.send_header(k, v)
         self.end_headers()
@@ -116,7 +184,13 @@ class StudyHandler(BaseHTTPRequestHandler):
         self._send(303, b"", headers={"Location": location})
 
     # -- routing
+    def _check_host(self) -> None:
+        host = (self.headers.get("Host") or "").strip().lower()
+        if host not in self.server.allowed_hosts:
+            raise AnswerError(421, "this server does not answer for that Host")
+
     def _route(self) -> tuple[str, str | None, str]:
+        self._check_host()
         parts = urlsplit(self.path)
         segs = [s for s in parts.path.split("/") if s]
         if len(segs) >= 2 and segs[0] == "a":
@@ -141,6 +215,8 @@ class StudyHandler(BaseHTTPRequestHandler):
                 if not TOKEN_RE.match(tok) or self.server.study.annotator(tok) is None:
                     raise AnswerError(401, "unknown access token")
                 return self._redirect(f"/a/{tok}")
+            if route == "a" and token is None:
+                raise AnswerError(401, "unknown access token")
             if route == "a":
                 return self._queue(token)
             if route == "a/progress":
@@ -183,25 +259,40 @@ class StudyHandler(BaseHTTPRequestHandler):
         )
         self._send(200, _page(f"Pair {done + 1} of {total}", body))
 
+    def _read_body(self) -> bytes:
+        """The request body, at most MAX_BODY bytes. A missing, negative or non-decimal Content-Length,
+        chunked transfer encoding or an oversized body closes the connection after the error, so no
+        header can make the server read past the limit or parse the rest as another request."""
+        if self.headers.get("Transfer-Encoding"):
+            self.close_connection = True
+            raise AnswerError(411, "chunked bodies are not accepted; send a Content-Length")
+        raw_len = (self.headers.get("Content-Length") or "").strip()
+        if not raw_len.isdigit() or len(raw_len) > 9:
+            self.close_connection = True
+            raise AnswerError(400, "missing or invalid Content-Length (expected a decimal byte count)")
+        length = int(raw_len)
+        if length > MAX_BODY:
+            self.close_connection = True
+            raise AnswerError(413, f"form body of {length} bytes exceeds {MAX_BODY}")
+        body = self.rfile.read(length)
+        if len(body) != length:
+            self.close_connection = True
+            raise AnswerError(400, "the body ended before its Content-Length")
+        return body
+
     def do_POST(self) -> None:  # noqa: N802
         try:
             route, token, _ = self._route()
-            if route != "a/answer":
+            raw = self._read_body()  # first: whatever the route, an unread body must not become the next request
+            if route != "a/answer" or token is None:
                 raise AnswerError(404, f"no form at {urlsplit(self.path).path}")
             ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
             if ctype != "application/x-www-form-urlencoded":
                 raise AnswerError(400, f"expected a form (application/x-www-form-urlencoded), got {ctype or 'none'!r}")
             try:
-                length = int(self.headers.get("Content-Length") or "")
-            except ValueError:
-                raise AnswerError(400, "missing or invalid Content-Length") from None
-            if length > MAX_BODY:
-                raise AnswerError(413, f"form body of {length} bytes exceeds {MAX_BODY}")
-            raw = self.rfile.read(length)
-            try:
                 form = parse_qs(raw.decode("utf-8"), strict_parsing=True, max_num_fields=8, errors="strict")
-            except (UnicodeDecodeError, ValueError) as e:
-                raise AnswerError(400, f"malformed form data: {e}") from None
+            except (UnicodeDecodeError, ValueError):
+                raise AnswerError(400, "malformed form data (expected pair_id=...&choice=... in UTF-8)") from None
             unknown = set(form) - {"pair_id", "choice"}
             if unknown:
                 raise AnswerError(400, f"unknown form fields {sorted(unknown)}; expected pair_id and choice")
@@ -230,6 +321,8 @@ def serve(
     """Serve a study until interrupted; ``announce`` (default: the logger) gets the address and
     each annotator's URL, one line each (the CLI prints them)."""
     say = announce or log.info
+    if not 0 <= int(port) <= 65535:
+        raise ValueError(f"--port must be in 0..65535, got {port}")
     study = Study(study_dir)
     httpd = StudyServer((host, port), study, quiet=quiet)
     h, p = httpd.server_address[:2]

@@ -132,6 +132,8 @@ def create_study(
     torch.save({"plans_1": plans_1.float().cpu(), "plans_2": plans_2.float().cpu()}, out / "plans.pt")
     rng = random.Random(seed)
     tokens = {a: secrets.token_urlsafe(16) for a in names}
+    # the database (token hashes, answers) and the tokens are the owner's alone: created 0600, never widened
+    os.close(os.open(out / "study.sqlite", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
     con = sqlite3.connect(out / "study.sqlite")
     con.execute("PRAGMA journal_mode=WAL")
     con.executescript(SCHEMA_SQL)
@@ -160,9 +162,9 @@ def create_study(
         **(meta or {}),
     }
     (out / "study.json").write_text(json.dumps(info, indent=2))
-    tok = out / "tokens.json"
-    tok.write_text(json.dumps(tokens, indent=2))
-    os.chmod(tok, 0o600)
+    fd = os.open(out / "tokens.json", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(json.dumps(tokens, indent=2))
     return tokens
 
 
@@ -179,7 +181,10 @@ class Study:
 
     # -- storage
     def connect(self) -> sqlite3.Connection:
-        con = sqlite3.connect(self.path / "study.sqlite", timeout=30.0, isolation_level=None)
+        db = self.path / "study.sqlite"
+        if not db.is_file():  # never create an empty database in place of a lost one
+            raise StudyError(f"{self.path}: study.sqlite is missing (the study's answers); nothing was created")
+        con = sqlite3.connect(f"{db.resolve().as_uri()}?mode=rw", uri=True, timeout=30.0, isolation_level=None)
         con.execute("PRAGMA journal_mode=WAL")
         con.execute("PRAGMA synchronous=FULL")
         con.execute("PRAGMA busy_timeout=30000")

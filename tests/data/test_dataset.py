@@ -107,3 +107,38 @@ def test_card_counts_come_from_the_data_not_from_a_copied_meta(tmp_path, highway
     ds = SceneDataset(tmp_path / "half")
     assert card["num_scenes"] == 8 and ds.card["num_scenes"] == 8 and ds.card["kind"] == "x"
     assert sum(ds.card["splits"].values()) == 8
+
+
+@pytest.fixture()
+def small_ds(tmp_path, highway_scenes):
+    td = stack_scenes(highway_scenes[0], SceneSchema())[:8]
+    write_dataset(tmp_path / "ds", td, schema=SceneSchema(), meta={})
+    return tmp_path / "ds"
+
+
+def test_truncated_memmap_is_refused_and_left_untouched(small_ds):
+    f = small_ds / "train" / "future.memmap"
+    data = f.read_bytes()
+    f.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match=r"future.memmap: \d+ bytes, expected \d+ .*truncated"):
+        SceneDataset(small_ds).split("train")
+    assert f.read_bytes() == data[: len(data) // 2]  # not re-extended, not zeroed
+
+
+def test_missing_memmap_and_corrupt_split_meta_are_named(small_ds):
+    (small_ds / "train" / "ego" / "state.memmap").unlink()
+    with pytest.raises(DatasetError, match=r"state.memmap: missing \(field 'state'"):
+        SceneDataset(small_ds).split("train")
+    (small_ds / "val" / "meta.json").write_text("{not json")
+    with pytest.raises(DatasetError, match=r"val/meta.json: not valid JSON"):
+        SceneDataset(small_ds).split("val")
+
+
+@pytest.mark.parametrize(
+    "card, message",
+    [("[]", "expected a JSON object"), ('{"schema_version": 1}', "field 'schema' missing"), ("", "not valid JSON")],
+)
+def test_bad_cards_are_named(small_ds, card, message):
+    (small_ds / "card.json").write_text(card)
+    with pytest.raises(DatasetError, match=message):
+        SceneDataset(small_ds)

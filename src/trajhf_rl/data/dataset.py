@@ -13,6 +13,7 @@ like a dataset. Splits are by recording (a simulated episode or a recorded car).
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import time
@@ -156,6 +157,71 @@ def check_output_dir(out: Path, *, overwrite: bool = False) -> None:
         raise DatasetError(f"{out}: folder is not empty")
 
 
+_DTYPE_BYTES = {
+    "torch.float32": 4,
+    "torch.float64": 8,
+    "torch.float16": 2,
+    "torch.bfloat16": 2,
+    "torch.int64": 8,
+    "torch.int32": 4,
+    "torch.int16": 2,
+    "torch.int8": 1,
+    "torch.uint8": 1,
+    "torch.bool": 1,
+}
+
+
+def check_memmaps(folder: Path) -> int:
+    """Check a memory-mapped split before anything opens it: every ``meta.json`` parses, every leaf's
+    ``.memmap`` file exists and has exactly the bytes its shape and dtype need, and every leaf has the
+    same number of rows. Returns the rows. Nothing is written (a short file is never re-extended).
+
+    Raises :class:`DatasetError` naming the file, what was expected and what was found."""
+    rows: set[int] = set()
+
+    def walk(d: Path) -> None:
+        meta_file = d / "meta.json"
+        try:
+            meta = json.loads(meta_file.read_text())
+        except FileNotFoundError:
+            raise DatasetError(f"{meta_file}: missing (the split is incomplete)") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"{meta_file}: not valid JSON ({e})") from None
+        if not isinstance(meta, dict):
+            raise DatasetError(f"{meta_file}: expected a JSON object, got {type(meta).__name__}")
+        for key, entry in meta.items():
+            if not isinstance(entry, dict):
+                continue
+            if entry.get("type") == "TensorDict":
+                walk(d / key)
+                continue
+            if "shape" not in entry or "dtype" not in entry:
+                continue
+            shape, dtype = entry["shape"], entry["dtype"]
+            if (
+                not isinstance(shape, list)
+                or not all(isinstance(x, int) and 0 <= x < 2**40 for x in shape)
+                or dtype not in _DTYPE_BYTES
+            ):
+                raise DatasetError(f"{meta_file}: field '{key}' has shape {shape!r} / dtype {dtype!r}")
+            f = d / f"{key}.memmap"
+            need = _DTYPE_BYTES[dtype] * math.prod(shape)
+            if not f.is_file():
+                raise DatasetError(f"{f}: missing (field '{key}', expected {need} bytes)")
+            have = f.stat().st_size
+            if have != need:
+                raise DatasetError(
+                    f"{f}: {have} bytes, expected {need} for shape {tuple(shape)} {dtype} (truncated or damaged)"
+                )
+            if shape:
+                rows.add(shape[0])
+
+    walk(Path(folder))
+    if len(rows) > 1:
+        raise DatasetError(f"{folder}: fields disagree on the number of scenes ({sorted(rows)})")
+    return rows.pop() if rows else 0
+
+
 class SceneDataset:
     """A dataset folder: its card and lazily memory-mapped splits.
 
@@ -175,12 +241,20 @@ class SceneDataset:
             self.card = json.loads(card.read_text())
         except json.JSONDecodeError as e:
             raise DatasetError(f"{card}: not valid JSON ({e})") from e
+        if not isinstance(self.card, dict):
+            raise DatasetError(f"{card}: expected a JSON object, got {type(self.card).__name__}")
+        for field in ("schema_version", "schema", "num_scenes"):
+            if field not in self.card:
+                raise DatasetError(f"{card}: field '{field}' missing (not a trajhf-rl dataset card)")
         if self.card.get("schema_version") != SCHEMA_VERSION:
             raise DatasetError(
                 f"{card}: schema_version {self.card.get('schema_version')}, this trajhf-rl reads "
                 f"{SCHEMA_VERSION}; regenerate the dataset"
             )
-        self.schema = SceneSchema.from_dict(self.card["schema"])
+        try:
+            self.schema = SceneSchema.from_dict(self.card["schema"])
+        except (TypeError, ValueError, KeyError, AttributeError) as e:
+            raise DatasetError(f"{card}: field 'schema' is not a scene schema ({e})") from None
         self._splits: dict[str, TensorDict] = {}
 
     @property
@@ -195,7 +269,14 @@ class SceneDataset:
             d = self.path / name
             if not d.is_dir():
                 raise DatasetError(f"{d}: split folder missing")
-            self._splits[name] = TensorDict.load_memmap(d)
+            rows = check_memmaps(d)
+            want = (self.card.get("splits") or {}).get(name)
+            if want is not None and rows != want:
+                raise DatasetError(f"{d}: {rows} scenes on disk, the card ({self.path / CARD}) says {want}")
+            try:
+                self._splits[name] = TensorDict.load_memmap(d)
+            except Exception as e:  # anything check_memmaps did not foresee: name the split, never a traceback
+                raise DatasetError(f"{d}: cannot be read ({type(e).__name__}: {e})") from e
         return self._splits[name]
 
     def __len__(self) -> int:

@@ -33,6 +33,21 @@ log = logging.getLogger(__name__)
 VEHICLE_TYPES = {"car", "truck", "bus", "motorcycle", "taxi", "priorityVehicle", "parkedVehicle", "train"}
 EGO_TYPES = {"car", "truck", "bus", "taxi"}
 SUPPORTED_VERSIONS = {"2018b", "2020a"}
+# plausibility bounds: a value outside them is a damaged or hostile file, not driving
+MAX_COORD_M = 1e7  # |x|, |y| of any point
+MAX_SPEED = 100.0  # m/s
+MAX_ACC = 100.0  # m/s^2
+MAX_DT = 10.0  # s per time step
+MAX_TIME_STEP = 10_000_000  # the largest time step index accepted at all
+MAX_CELLS = 50_000_000  # obstacles x frames of the dense track arrays (about 2 GB of float64)
+
+
+def _finite(values, where: str, what: str, bound: float) -> None:
+    arr = np.asarray(values, dtype=float)
+    if not np.isfinite(arr).all():
+        raise CommonRoadError(f"{where}: {what} is not a finite number")
+    if (np.abs(arr) > bound).any():
+        raise CommonRoadError(f"{where}: {what} exceeds {bound:g} in magnitude ({float(np.abs(arr).max()):.3g})")
 
 
 class CommonRoadError(ValueError):
@@ -108,13 +123,16 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
         dt = float(root.get("timeStepSize", "0.1"))
     except ValueError as e:
         raise CommonRoadError(f"{path}: attribute timeStepSize is not a number") from e
+    if not (np.isfinite(dt) and 0.0 < dt <= MAX_DT):
+        raise CommonRoadError(f"{path}: attribute timeStepSize must be in (0, {MAX_DT:g}] s, got {dt!r}")
     lanes: list[Lane] = []
     for ll in root.findall("lanelet"):
         where = f"{path}: <lanelet id={ll.get('id')}>"
-        left, right = _resample_pair(
-            _points(ll.find("leftBound"), where + " <leftBound>"),
-            _points(ll.find("rightBound"), where + " <rightBound>"),
-        )
+        left_pts = _points(ll.find("leftBound"), where + " <leftBound>")
+        right_pts = _points(ll.find("rightBound"), where + " <rightBound>")
+        _finite(left_pts, where + " <leftBound>", "a point coordinate", MAX_COORD_M)
+        _finite(right_pts, where + " <rightBound>", "a point coordinate", MAX_COORD_M)
+        left, right = _resample_pair(left_pts, right_pts)
         centre = 0.5 * (left + right)
         width = float(np.mean(np.linalg.norm(left - right, axis=1)))
         lanes.append(Lane(centre=centre, width=width, left=left, right=right))
@@ -122,38 +140,26 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
         raise CommonRoadError(f"{path}: no <lanelet> elements")
     obstacles = list(root.findall("dynamicObstacle"))
     obstacles += [o for o in root.findall("obstacle") if (o.findtext("role") or "").strip() == "dynamic"]
-    tracks = []
+    tracks, skipped = [], []
     for ob in obstacles:
-        oid = ob.get("id")
-        where = f"{path}: <{ob.tag} id={oid}>"
-        otype = (ob.findtext("type") or "").strip()
-        if otype not in VEHICLE_TYPES:
-            continue
-        rect = ob.find("shape/rectangle")
-        if rect is None:
-            raise CommonRoadError(f"{where}: missing <shape><rectangle>")
         try:
-            length, width = float(rect.findtext("length")), float(rect.findtext("width"))
-        except (TypeError, ValueError) as e:
-            raise CommonRoadError(f"{where} <rectangle>: missing or non-numeric <length>/<width>") from e
-        states = [ob.find("initialState")] + list(ob.findall("trajectory/state"))
-        if states[0] is None:
-            raise CommonRoadError(f"{where}: missing <initialState>")
-        rows = []
-        for i, st in enumerate(states):
-            sw = f"{where} state {i}"
-            t = int(round(_value(st.find("time"), "time", sw)))
-            x, y = _position(st.find("position"), sw)
-            h = _value(st.find("orientation"), "orientation", sw)
-            v = _value(st.find("velocity"), "velocity", sw)
-            acc_el = st.find("acceleration")
-            a = _value(acc_el, "acceleration", sw) if acc_el is not None else np.nan
-            rows.append((t, x, y, h, v, a))
-        tracks.append((int(oid), otype, (length, width), np.asarray(rows)))
+            tr = _obstacle(ob, f"{path}: <{ob.tag} id={ob.get('id')}>")
+        except CommonRoadError as e:  # one bad car does not cost the whole recording
+            skipped.append(str(e))
+            log.warning("skipping an obstacle: %s", e)
+            continue
+        if tr is not None:
+            tracks.append(tr)
     if not tracks:
-        raise CommonRoadError(f"{path}: no dynamic vehicle obstacles")
-    n_frames = int(max(tr[3][:, 0].max() for tr in tracks)) + 1
+        extra = f" ({len(skipped)} skipped; the first: {skipped[0]})" if skipped else ""
+        raise CommonRoadError(f"{path}: no usable dynamic vehicle obstacles{extra}")
+    t0 = int(min(tr[3][:, 0].min() for tr in tracks))
+    n_frames = int(max(tr[3][:, 0].max() for tr in tracks)) - t0 + 1
     a_n = len(tracks)
+    if a_n * n_frames > MAX_CELLS:  # frames are bounded by the recording itself: its first and last time step
+        raise CommonRoadError(
+            f"{path}: {a_n} obstacles over {n_frames} time steps exceed the {MAX_CELLS:g}-cell limit of one recording"
+        )
     xy = np.zeros((a_n, n_frames, 2))
     heading = np.zeros((a_n, n_frames))
     speed = np.zeros((a_n, n_frames))
@@ -161,9 +167,7 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
     valid = np.zeros((a_n, n_frames), bool)
     size = np.zeros((a_n, 2))
     for i, (_, _, sz, rows) in enumerate(tracks):
-        f = rows[:, 0].astype(int)
-        if (f < 0).any():
-            raise CommonRoadError(f"{path}: obstacle {tracks[i][0]} has a negative time step")
+        f = rows[:, 0].astype(int) - t0
         xy[i, f] = rows[:, 1:3]
         heading[i, f] = np.unwrap(rows[:, 3])
         speed[i, f] = rows[:, 4]
@@ -192,7 +196,57 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
     )
     rec.ego_candidates = np.array([t[1] in EGO_TYPES for t in tracks])  # type: ignore[attr-defined]
     rec.version = version  # type: ignore[attr-defined]
+    rec.skipped = skipped  # type: ignore[attr-defined]
+    rec.first_time_step = t0  # type: ignore[attr-defined]
     return rec
+
+
+def _obstacle(ob: ET.Element, where: str):
+    """(id, type, (length, width), rows [S, 6] of (t, x, y, heading, speed, acc)) of a vehicle obstacle,
+    None for another obstacle type; CommonRoadError (naming the obstacle) when it is malformed or
+    holds a non-finite or implausible number."""
+    otype = (ob.findtext("type") or "").strip()
+    if otype not in VEHICLE_TYPES:
+        return None
+    try:
+        oid = int(ob.get("id"))
+    except (TypeError, ValueError):
+        raise CommonRoadError(f"{where}: the id is not an integer") from None
+    rect = ob.find("shape/rectangle")
+    if rect is None:
+        raise CommonRoadError(f"{where}: missing <shape><rectangle>")
+    try:
+        length, width = float(rect.findtext("length")), float(rect.findtext("width"))
+    except (TypeError, ValueError) as e:
+        raise CommonRoadError(f"{where} <rectangle>: missing or non-numeric <length>/<width>") from e
+    _finite([length, width], f"{where} <rectangle>", "<length>/<width>", 100.0)
+    states = [ob.find("initialState")] + list(ob.findall("trajectory/state"))
+    if states[0] is None:
+        raise CommonRoadError(f"{where}: missing <initialState>")
+    rows = []
+    for i, st in enumerate(states):
+        sw = f"{where} state {i}"
+        t_raw = _value(st.find("time"), "time", sw)
+        if not (np.isfinite(t_raw) and 0 <= t_raw <= MAX_TIME_STEP):
+            raise CommonRoadError(f"{sw}: <time> must be a step index in 0..{MAX_TIME_STEP}, got {t_raw!r}")
+        x, y = _position(st.find("position"), sw)
+        _finite([x, y], sw, "<position>", MAX_COORD_M)
+        h = _value(st.find("orientation"), "orientation", sw)
+        _finite(h, sw, "<orientation>", 1e3)
+        v = _value(st.find("velocity"), "velocity", sw)
+        _finite(v, sw, "<velocity>", MAX_SPEED)
+        acc_el = st.find("acceleration")
+        a = _value(acc_el, "acceleration", sw) if acc_el is not None else np.nan
+        if acc_el is not None:
+            _finite(a, sw, "<acceleration>", MAX_ACC)
+        rows.append((int(round(t_raw)), x, y, h, v, a))
+    arr = np.asarray(rows)
+    t = arr[:, 0]
+    if len(t) > 1 and not (np.diff(t) > 0).all():
+        raise CommonRoadError(f"{where}: state times are not strictly increasing")
+    if t[-1] - t[0] + 1 > 4 * len(t) + 10:  # a track spans about as many steps as it has states
+        raise CommonRoadError(f"{where}: {len(t)} states spread over {int(t[-1] - t[0] + 1)} time steps")
+    return oid, otype, (length, width), arr
 
 
 def collect_xml(paths: list[str | Path]) -> list[Path]:
@@ -238,7 +292,7 @@ def commonroad_scenes(
                 s[SCENE.style] = np.int64(0)
                 s[SCENE.source] = np.int64(1)
                 s[SCENE.recording_id] = np.int64(fi * 1_000_000 + int(rec.agent_ids[ego]))
-                s[SCENE.time] = np.float32(f0 * rec.dt)
+                s[SCENE.time] = np.float32((f0 + rec.first_time_step) * rec.dt)
                 scenes.append(s)
                 n += 1
         per_file.append(
@@ -247,8 +301,14 @@ def commonroad_scenes(
                 "version": rec.version,
                 "vehicles": rec.num_agents,
                 "scenes": n,
+                "skipped_obstacles": len(rec.skipped),
                 "seconds": round(time.perf_counter() - t, 3),
             }
         )
-    meta = {"files": per_file, "styles": ["human"], "stride_s": stride_s}
+    meta = {
+        "files": per_file,
+        "styles": ["human"],
+        "stride_s": stride_s,
+        "skipped_obstacles": sum(f["skipped_obstacles"] for f in per_file),
+    }
     return scenes, meta

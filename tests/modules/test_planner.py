@@ -130,3 +130,47 @@ def test_bad_scene_batch_is_named(scenes):
     small["bev"] = small["bev"][..., :40, :]
     with pytest.raises(SchemaError, match="key 'bev': shape"):
         p.plan(small)
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda d: (d / "model.safetensors").write_bytes(b""), "model.safetensors: not a readable safetensors file"),
+        (lambda d: (d / "model.safetensors").write_bytes(b"\x13" * 999), "not a readable safetensors file"),
+        (
+            lambda d: (d / "model.safetensors").write_bytes((d / "model.safetensors").read_bytes()[:500]),
+            "not a readable safetensors file",
+        ),
+        (lambda d: (d / "config.json").write_text("{\n"), r"config.json: not valid JSON"),
+        (lambda d: (d / "config.json").write_text("[]"), r"config.json: expected a JSON object"),
+        (
+            lambda d: (d / "config.json").write_text(
+                json.dumps({k: v for k, v in json.loads((d / "config.json").read_text()).items() if k != "planner"})
+            ),
+            "field 'planner' missing",
+        ),
+    ],
+)
+def test_damaged_checkpoints_are_named(scenes, tmp_path, damage, message):
+    make(scenes).save_pretrained(tmp_path / "m")
+    damage(tmp_path / "m")
+    with pytest.raises(CheckpointError, match=message):
+        load_planner(tmp_path / "m")
+
+
+def test_weights_of_another_size_and_a_reward_model_are_refused(scenes, tmp_path):
+    make(scenes).save_pretrained(tmp_path / "m")
+    torch.manual_seed(0)
+    big = DiffusionPlanner(
+        PlannerConfig(encoder=EncoderConfig(dim=48), denoiser=DenoiserConfig(dim=48, depth=2, heads=2)),
+        SceneSchema(),
+        ActionNormalizer.fit(trajectory_to_actions(scenes["future"])),
+    )
+    big.save_pretrained(tmp_path / "big")
+    (tmp_path / "m" / "model.safetensors").write_bytes((tmp_path / "big" / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match=r"model.safetensors: weights do not fit .*wrong shape"):
+        load_planner(tmp_path / "m")
+    cfg = json.loads((tmp_path / "big" / "config.json").read_text())
+    (tmp_path / "big" / "config.json").write_text(json.dumps({**cfg, "trajhf_rl_model": "RewardModel"}))
+    with pytest.raises(CheckpointError, match="this is a reward-model checkpoint, not a planner checkpoint"):
+        load_planner(tmp_path / "big")

@@ -21,7 +21,7 @@ from trajhf_rl.data.schema import SceneSchema, validate
 from trajhf_rl.diffusion.actions import ActionNormalizer, actions_to_trajectory, trajectory_to_actions, with_heading
 from trajhf_rl.diffusion.schedule import DDPMSchedule, gaussian_log_prob
 from trajhf_rl.keys import SCENE
-from trajhf_rl.modules.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from trajhf_rl.modules.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
 from trajhf_rl.modules.denoiser import DenoiserConfig, MultiConditionalDenoiser
 from trajhf_rl.modules.em import EMConfig, em_aggregate
 from trajhf_rl.modules.encoders import EncoderConfig, SceneEncoder
@@ -295,17 +295,19 @@ def load_planner(path: str | Path, map_location: str = "cpu") -> _PlannerBase:
         normalizer = ActionNormalizer.from_dict(cfg["normalizer"])
     except (KeyError, ValueError) as e:
         raise CheckpointError(f"{cfg_file}: field 'normalizer' missing or malformed ({e})") from e
+    for section in ("planner", "schema"):
+        if not isinstance(cfg.get(section), dict):
+            raise CheckpointError(f"{cfg_file}: field '{section}' missing or not an object")
     try:
         model = make_planner(PlannerConfig.from_dict(cfg["planner"]), SceneSchema.from_dict(cfg["schema"]), normalizer)
-    except ValueError as e:
-        raise CheckpointError(f"{cfg_file}: {e}") from e
+    except (ValueError, TypeError, KeyError, AttributeError) as e:
+        raise CheckpointError(f"{cfg_file}: {type(e).__name__}: {e}") from e
     state = {k: v.to(map_location) for k, v in state.items()}
     for key in ("normalizer.mean", "normalizer.std"):
+        own = getattr(model.normalizer, key.split(".")[1])
+        if key in state and state[key].shape != own.shape:
+            raise CheckpointError(f"{weights}: {key} has shape {tuple(state[key].shape)}, expected {tuple(own.shape)}")
         if key in state and not torch.allclose(state[key], getattr(model.normalizer, key.split(".")[1]), atol=1e-6):
             raise CheckpointError(f"{path}: the normaliser in config.json does not match the one in model.safetensors")
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{weights}: weights do not fit the config (missing {missing[:3]}, unexpected {unexpected[:3]})"
-        )
+    load_weights(model, state, weights)
     return model

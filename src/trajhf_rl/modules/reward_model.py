@@ -22,7 +22,7 @@ from torch import nn
 
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.data.style_stats import plan_feature_names, plan_features
-from trajhf_rl.modules.checkpoint import read_checkpoint, save_checkpoint
+from trajhf_rl.modules.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
 from trajhf_rl.modules.encoders import POS_SCALE, EncoderConfig, SceneEncoder
 
 
@@ -107,10 +107,14 @@ class RewardModel(nn.Module):
 def load_reward_model(path: str | Path) -> RewardModel:
     """Load a reward model written by ``save_pretrained``."""
     cfg, state = read_checkpoint(path, "reward-model", expected_model="RewardModel")
-    model = RewardModel(
-        SceneSchema.from_dict(cfg["schema"]),
-        RewardModelConfig(**{"style_features": False, **cfg["reward_model"]}),
-        EncoderConfig.from_dict(cfg["encoder"]),
-    )
-    model.load_state_dict(state)
+    cfg_file = Path(path) / "config.json"
+    try:
+        model = RewardModel(
+            SceneSchema.from_dict(cfg["schema"]),
+            RewardModelConfig(**{"style_features": False, **cfg["reward_model"]}),
+            EncoderConfig.from_dict(cfg["encoder"]),
+        )
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise CheckpointError(f"{cfg_file}: not a reward-model config ({type(e).__name__}: {e})") from None
+    load_weights(model, state, Path(path) / "model.safetensors")
     return model

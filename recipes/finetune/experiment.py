@@ -91,4 +91,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from trajhf_rl.training.recipes import run_script
+
+    run_script(main)

@@ -441,4 +441,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(main(), indent=2))
+    from trajhf_rl.training.recipes import run_script
+
+    run_script(main, lambda r: print(json.dumps(r, indent=2)))

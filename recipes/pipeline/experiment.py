@@ -584,4 +584,6 @@ def _rel(path: Path, cfg: dict) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    from trajhf_rl.training.recipes import run_script
+
+    run_script(main)

@@ -21,6 +21,7 @@ import torch
 from trajhf_rl.cli import MIXTURE
 from trajhf_rl.cli import main as cli
 from trajhf_rl.data.dataset import SceneDataset, write_dataset
+from trajhf_rl.data.profiles import StyleProfile
 from trajhf_rl.evaluation.comparison import compare_planners
 from trajhf_rl.evaluation.plots import save_scene_grid
 from trajhf_rl.keys import SCENE
@@ -140,6 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _run(cfg: dict) -> dict:
+    StyleProfile.load(str(cfg["style"]))  # an unknown style is refused before any stage runs
     torch.set_num_threads(int(cfg["threads"]))
     out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"])
     out.mkdir(parents=True, exist_ok=True)
@@ -405,4 +407,6 @@ def report_markdown(res: dict) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    from trajhf_rl.training.recipes import run_script
+
+    run_script(main)

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from trajhf_rl.data.dataset import SceneDataset
+from trajhf_rl.data.dataset import DatasetError, SceneDataset
 from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.keys import SCENE
@@ -99,6 +99,12 @@ def main(argv: list[str] | None = None) -> dict:
     ds = SceneDataset(cfg["data"])
     train = ds.split("train")
     val = ds.split("val")
+    for name, part in (("train", train), ("val", val)):
+        if part.batch_size[0] == 0:
+            raise DatasetError(
+                f"{cfg['data']}: split '{name}' is empty ({ds.card.get('splits')}); pretraining needs scenes in both "
+                "train and val (generate more scenes: splits are by recording)"
+            )
     normalizer = ActionNormalizer.fit(trajectory_to_actions(train.get(SCENE.future).clone()))
 
     # model, optimiser, schedule
@@ -220,4 +226,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(main(), indent=2))
+    from trajhf_rl.training.recipes import run_script
+
+    run_script(main, lambda r: print(json.dumps(r, indent=2)))

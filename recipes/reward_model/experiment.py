@@ -157,4 +157,6 @@ def print_tables(res: dict) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from trajhf_rl.training.recipes import run_script
+
+    run_script(main)

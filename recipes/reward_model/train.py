@@ -13,6 +13,8 @@ classifier before/after the autoencoder, calibration) and ``out/calibration.png`
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -271,14 +273,20 @@ def main(argv: list[str] | None = None) -> dict:
             "test_accuracy": res["test_accuracy"],
         },
     )
-    for s, p in pairs.items():
-        if not (out / "pairs" / s).exists():
-            p.memmap_(out / "pairs" / s)
+    for s, p in pairs.items():  # always this run's pairs: a stale or half-written folder is replaced atomically
+        dst = out / "pairs" / s
+        tmp = out / "pairs" / f".{s}.tmp-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        p.memmap_(tmp)
+        if dst.exists():
+            shutil.rmtree(dst)
+        os.replace(tmp, dst)
     (out / "results.json").write_text(json.dumps(res, indent=2))
     cleanup(info)
     return res
 
 
 if __name__ == "__main__":
-    r = main()
-    print(json.dumps({k: v for k, v in r.items() if k != "calibration"}, indent=2))
+    from trajhf_rl.training.recipes import run_script
+
+    run_script(main, lambda r: print(json.dumps({k: v for k, v in r.items() if k != "calibration"}, indent=2)))

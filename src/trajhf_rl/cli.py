@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,11 +28,39 @@ def _schema(args: argparse.Namespace) -> SceneSchema:
     return SceneSchema(max_agents=args.max_agents, raster=r)
 
 
+def _bounded(kind, lo=None, hi=None, *, strict_lo=False):
+    """An argparse type: ``kind`` with bounds, and a message naming them."""
+
+    def parse(raw: str):
+        try:
+            v = kind(raw)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {'an integer' if kind is int else 'a number'}, got {raw!r}"
+            ) from None
+        if isinstance(v, float) and not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {raw!r}")
+        if lo is not None and (v <= lo if strict_lo else v < lo):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict_lo else '>='} {lo}, got {raw}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"must be <= {hi}, got {raw}")
+        return v
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+POS_INT = _bounded(int, 1)
+NONNEG_INT = _bounded(int, 0)
+POS_FLOAT = _bounded(float, 0.0, strict_lo=True)
+PORT = _bounded(int, 0, 65535)
+
+
 def _add_schema_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--max-agents", type=int, default=16, help="neighbour agents kept per scene (nearest first)")
-    p.add_argument("--raster-rows", type=int, default=80, help="BEV raster cells along x")
-    p.add_argument("--raster-cols", type=int, default=32, help="BEV raster cells along y")
-    p.add_argument("--raster-resolution", type=float, default=1.25, help="BEV raster metres per cell")
+    p.add_argument("--max-agents", type=POS_INT, default=16, help="neighbour agents kept per scene (nearest first)")
+    p.add_argument("--raster-rows", type=POS_INT, default=80, help="BEV raster cells along x")
+    p.add_argument("--raster-cols", type=POS_INT, default=32, help="BEV raster cells along y")
+    p.add_argument("--raster-resolution", type=POS_FLOAT, default=1.25, help="BEV raster metres per cell")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -460,10 +490,10 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="style name in envs/styles, a YAML path, or a mixture 'normal:0.7,aggressive:0.3'",
     )
-    h.add_argument("--scenes", type=int, required=True)
+    h.add_argument("--scenes", type=POS_INT, required=True)
     h.add_argument("--out", required=True)
     h.add_argument("--suite", default="highway", help="scenario suite in envs/suites (or a YAML path)")
-    h.add_argument("--workers", type=int, default=1)
+    h.add_argument("--workers", type=POS_INT, default=1)
     h.add_argument("--seed", type=int, default=0)
     h.add_argument("--no-prune", action="store_true", help="keep far vehicles (slower)")
     h.add_argument(
@@ -477,7 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     c = data.add_parser("commonroad", help="scenes from CommonRoad XML recordings (NGSIM)")
     c.add_argument("paths", nargs="+", help="XML files or folders of them")
     c.add_argument("--out", required=True)
-    c.add_argument("--stride", type=float, default=0.5, help="seconds between scenes of one ego")
+    c.add_argument("--stride", type=POS_FLOAT, default=0.5, help="seconds between scenes of one ego")
     c.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split")
     _add_schema_args(c)
     c.set_defaults(func=cmd_data_commonroad)
@@ -489,11 +519,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = data.add_parser("defaults", help="the default datasets: highway normal/aggressive/defensive (+ NGSIM)")
     d.add_argument("--out", default="data")
-    d.add_argument("--scenes", type=int, default=1000, help="scenes per style")
+    d.add_argument("--scenes", type=POS_INT, default=1000, help="scenes per style")
     d.add_argument(
         "--mixture-scenes", type=int, default=4000, help="scenes of the 70/15/15 pretraining mixture (0: none)"
     )
-    d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--workers", type=POS_INT, default=2)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--ngsim", default=None, help="folder of CommonRoad XML files to add as an 'ngsim' dataset")
     _add_schema_args(d)
@@ -513,10 +543,10 @@ def build_parser() -> argparse.ArgumentParser:
     pm.add_argument(
         "--reject-below", type=float, default=0.3, help="drop scenes the planner covers (minADE@K below, m)"
     )
-    pm.add_argument("--k", type=int, default=8)
+    pm.add_argument("--k", type=POS_INT, default=8)
     pm.add_argument("--out", required=True)
     pm.add_argument("--seed", type=int, default=0)
-    pm.add_argument("--threads", type=int, default=2)
+    pm.add_argument("--threads", type=POS_INT, default=2)
     pm.add_argument("--overwrite", action="store_true")
     pm.set_defaults(func=cmd_prefs_mine)
     pn = pr.add_parser(
@@ -542,12 +572,12 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--data", required=True)
     ep.add_argument("--split", default="test", choices=("train", "val", "test"))
     ep.add_argument("--regression", default=None, help="a regression-head checkpoint to evaluate beside it")
-    ep.add_argument("--k", type=int, default=8)
+    ep.add_argument("--k", type=POS_INT, default=8)
     ep.add_argument("--seed", type=int, default=0)
-    ep.add_argument("--batch-size", type=int, default=64)
-    ep.add_argument("--max-scenes", type=int, default=None)
+    ep.add_argument("--batch-size", type=POS_INT, default=64)
+    ep.add_argument("--max-scenes", type=POS_INT, default=None)
     ep.add_argument("--plots", default=None, help="folder for a PNG of scenes with samples and the EM plan")
-    ep.add_argument("--threads", type=int, default=2)
+    ep.add_argument("--threads", type=POS_INT, default=2)
     ep.add_argument("--json", action="store_true")
     ep.add_argument("--quiet", action="store_true")
     ep.set_defaults(func=cmd_eval_planner)
@@ -558,14 +588,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         help="planner checkpoint folder, or NAME=FOLDER; repeat to compare planners on the same seeds",
     )
-    cl.add_argument("--episodes", type=int, default=50)
+    cl.add_argument("--episodes", type=POS_INT, default=50)
     cl.add_argument("--suite", default="highway", help="scenario suite in envs/suites")
-    cl.add_argument("--replan-hz", type=float, default=2.0, help="replanning frequency (1-2 Hz)")
-    cl.add_argument("--duration", type=float, default=20.0, help="planner-driven seconds per episode")
+    cl.add_argument("--replan-hz", type=POS_FLOAT, default=2.0, help="replanning frequency (1-2 Hz)")
+    cl.add_argument("--duration", type=POS_FLOAT, default=20.0, help="planner-driven seconds per episode")
     cl.add_argument("--seed", type=int, default=0, help="first episode seed (episodes use seed .. seed+N-1)")
-    cl.add_argument("--k", type=int, default=8, help="samples per plan (EM-aggregated)")
-    cl.add_argument("--workers", type=int, default=1, help="episode worker processes")
-    cl.add_argument("--threads", type=int, default=1)
+    cl.add_argument("--k", type=POS_INT, default=8, help="samples per plan (EM-aggregated)")
+    cl.add_argument("--workers", type=POS_INT, default=1, help="episode worker processes")
+    cl.add_argument("--threads", type=POS_INT, default=1)
     cl.add_argument("--out", default=None, help="folder for closed_loop.json/.md and the distributions plot")
     cl.add_argument("--json", action="store_true")
     cl.add_argument("--quiet", action="store_true")
@@ -578,20 +608,20 @@ def build_parser() -> argparse.ArgumentParser:
     lc.add_argument("--study", required=True, help="new study folder")
     lc.add_argument("--data", required=True, help="dataset folder the scenes come from")
     lc.add_argument("--split", default="test", choices=("train", "val", "test"))
-    lc.add_argument("--scenes", type=int, default=50, help="pairs per annotator")
+    lc.add_argument("--scenes", type=POS_INT, default=50, help="pairs per annotator")
     lc.add_argument("--model-1", required=True, help="NAME=CHECKPOINT (BOE is reported for model 1)")
     lc.add_argument("--model-2", required=True, help="NAME=CHECKPOINT")
     lc.add_argument("--style", required=True, help="target style (envs/styles)")
     lc.add_argument("--annotators", required=True, help="comma-separated annotator names")
     lc.add_argument("--instruction", default=None, help="instruction shown on every page (default: from the style)")
-    lc.add_argument("--k", type=int, default=8)
+    lc.add_argument("--k", type=POS_INT, default=8)
     lc.add_argument("--seed", type=int, default=0)
     lc.add_argument("--threads", type=int, default=2)
     lc.set_defaults(func=cmd_label_create)
     ls = lb.add_parser("serve", help="serve a study on a local web server")
     ls.add_argument("--study", required=True)
     ls.add_argument("--host", default="127.0.0.1")
-    ls.add_argument("--port", type=int, default=8765, help="0 picks a free port")
+    ls.add_argument("--port", type=PORT, default=8765, help="0 picks a free port")
     ls.add_argument("--access-log", action="store_true", help="log every request to stderr")
     ls.set_defaults(func=cmd_label_serve)
     lbo = lb.add_parser("boe", help="BOE per annotator and averaged, from the stored answers")
@@ -606,6 +636,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:  # e.g. `trajhf-rl data info --json | head`: the reader left; exit quietly
+        try:
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115  (no flush error at interpreter exit)
+        except OSError:
+            pass
+        return 0
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
@@ -621,11 +662,20 @@ def main(argv: list[str] | None = None) -> int:
         ValueError,
         FileNotFoundError,
     ) as e:
+        if args.verbose:
+            raise
         print(f"trajhf-rl: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("trajhf-rl: interrupted; nothing partial was left behind", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        raise
+    except Exception as e:  # anything unforeseen: one line, the traceback only with -v
+        if args.verbose:
+            raise
+        print(f"trajhf-rl: error: {type(e).__name__}: {e} (run with -v for the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -144,9 +144,30 @@ def write_dataset(
     return card
 
 
+def _remove_stale_tmp(out: Path) -> None:
+    """Remove ``.NAME.tmp-PID`` folders left beside ``out`` by a write whose process is gone."""
+    parent = out.parent
+    if not parent.is_dir():
+        return
+    for tmp in parent.glob(f".{out.name}.tmp-*"):
+        pid = tmp.name.rsplit("-", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)  # still running: leave it
+        except ProcessLookupError:
+            shutil.rmtree(tmp, ignore_errors=True)
+        except PermissionError:
+            pass
+
+
 def check_output_dir(out: Path, *, overwrite: bool = False) -> None:
-    """Refuse an output folder that holds another dataset or other files (unless ``overwrite``)."""
+    """Refuse an output folder that holds another dataset or other files (unless ``overwrite``), and an
+    output path that is a file. Stale ``.NAME.tmp-PID`` siblings of interrupted writes are removed."""
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out}: is a file, not a folder; choose a folder for the dataset")
+    _remove_stale_tmp(out)
     if not out.exists() or overwrite:
         if overwrite and out.exists() and not (out / CARD).exists() and any(out.iterdir()):
             raise DatasetError(f"{out}: holds files that are not a dataset; refusing to overwrite")
@@ -207,6 +228,9 @@ def check_memmaps(folder: Path) -> int:
             f = d / f"{key}.memmap"
             need = _DTYPE_BYTES[dtype] * math.prod(shape)
             if not f.is_file():
+                if need == 0:  # an empty split writes no data files
+                    rows.add(shape[0] if shape else 0)
+                    continue
                 raise DatasetError(f"{f}: missing (field '{key}', expected {need} bytes)")
             have = f.stat().st_size
             if have != need:

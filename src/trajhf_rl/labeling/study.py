@@ -118,6 +118,8 @@ def create_study(
     out = Path(out)
     if (out / "study.json").exists():
         raise StudyError(f"{out}: already holds a study (study.json); choose a new folder")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise StudyError(f"{out}: exists and is not an empty folder; choose a new folder for the study")
     n = scenes.batch_size[0]
     if n == 0:
         raise StudyError("a study needs at least one scene")
@@ -127,7 +129,7 @@ def create_study(
     names = [a.strip() for a in annotators if a.strip()]
     if not names or len(set(names)) != len(names):
         raise StudyError(f"annotators must be distinct, non-empty names, got {annotators!r}")
-    out.mkdir(parents=True)
+    out.mkdir(parents=True, exist_ok=True)
     scenes.clone().memmap_(out / "scenes")
     torch.save({"plans_1": plans_1.float().cpu(), "plans_2": plans_2.float().cpu()}, out / "plans.pt")
     rng = random.Random(seed)
@@ -347,6 +349,9 @@ class Study:
     def export_pairs(self, out: str | os.PathLike) -> int:
         """Non-tie answers as preference pairs (scene keys + ``pref.chosen`` / ``pref.rejected``),
         one row per answer, written as a tensordict memmap; returns the number of pairs."""
+        out = Path(out)
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise StudyError(f"{out}: exists and is not an empty folder; export into a new folder")
         rows, chosen, rejected = [], [], []
         p1, p2 = self.plans["plans_1"], self.plans["plans_2"]
         for items in self.judgements().values():

@@ -49,8 +49,41 @@ def apply_overrides(cfg: dict, overrides: list[str], *, strict: bool = False) ->
             node = node[p]
         if strict and parts[-1] not in node:
             raise ConfigError(f"override {ov!r}: unknown key '{key}'")
-        node[parts[-1]] = parse_value(raw, ov)
+        value = parse_value(raw, ov)
+        if strict:
+            value = _check_type(key.strip(), node[parts[-1]], value)
+        node[parts[-1]] = value
     return cfg
+
+
+def _check_type(key: str, default: object, value: object) -> object:
+    """The override's value against the type of the default it replaces: ints for ints, numbers for
+    floats, booleans for booleans, strings (or anything as text) for strings; null defaults take anything."""
+    if default is None or value is None:
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"override {key}={value!r}: expected true or false (the default is {default})")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"override {key}={value!r}: expected an integer (the default is {default})")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"override {key}={value!r}: expected a number (the default is {default})")
+        return float(value)
+    if isinstance(default, str):
+        if isinstance(value, dict | list):
+            raise ConfigError(f"override {key}={value!r}: expected a single value (the default is {default!r})")
+        return value if isinstance(value, str) else str(value)
+    if isinstance(default, dict) and not isinstance(value, dict):
+        raise ConfigError(f"override {key}={value!r}: '{key}' is a section; set its keys ({key}.KEY=...)")
+    if isinstance(default, list) and not isinstance(value, list):
+        raise ConfigError(f"override {key}={value!r}: expected a list, e.g. {key}=[1, 2]")
+    return value
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> dict:

@@ -22,3 +22,34 @@ def load_recipe(name: str) -> ModuleType:
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def run_script(main, show=None) -> None:
+    """Run a recipe's ``main()`` as a script: errors print one line naming what was wrong and exit 2
+    (1 for an unforeseen error); ``-v`` anywhere on the command line (or ``TRAJHF_DEBUG=1``) shows the
+    traceback instead. ``show`` prints the result (default: nothing)."""
+    import os
+    import sys
+
+    verbose = "-v" in sys.argv[1:] or os.environ.get("TRAJHF_DEBUG") == "1"
+    if "-v" in sys.argv[1:]:
+        sys.argv = [a for a in sys.argv if a != "-v"]
+    try:
+        out = main()
+    except KeyboardInterrupt:
+        print("interrupted; the run resumes with the same command", file=sys.stderr)
+        raise SystemExit(130) from None
+    except (ValueError, FileNotFoundError, KeyError) as e:  # config, data and checkpoint errors
+        if verbose:
+            raise
+        print(f"{Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except Exception as e:
+        if verbose:
+            raise
+        print(
+            f"{Path(sys.argv[0]).name}: error: {type(e).__name__}: {e} (run with -v for the traceback)", file=sys.stderr
+        )
+        raise SystemExit(1) from None
+    if show is not None:
+        show(out)

@@ -115,7 +115,10 @@ def test_absurd_obstacle_values_skip_that_obstacle(tmp_path, ngsim_dir, tag, val
     [
         (lambda t: t.replace('timeStepSize="0.1"', 'timeStepSize="0"'), "timeStepSize must be in"),
         (lambda t: t.replace('timeStepSize="0.1"', 'timeStepSize="nan"'), "timeStepSize must be in"),
-        (lambda t: re.sub(r"<x>[^<]*</x>", "<x>1e300</x>", t, count=1), "lanelet id=2> <leftBound>: a point coordinate exceeds"),
+        (
+            lambda t: re.sub(r"<x>[^<]*</x>", "<x>1e300</x>", t, count=1),
+            "lanelet id=2> <leftBound>: a point coordinate exceeds",
+        ),
         (lambda t: re.sub(r"<x>[^<]*</x>", "<x>nan</x>", t, count=1), "a point coordinate is not a finite number"),
     ],
 )

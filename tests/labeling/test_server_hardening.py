@@ -69,10 +69,11 @@ def test_negative_content_length_is_refused_without_reading(live):
     out = raw(srv, req)
     assert out.startswith(b"HTTP/1.1 400") and b"invalid Content-Length" in out
     assert time.time() - t0 < 3  # answered at once, not after reading to EOF
+    line = f"POST /a/{fake}/answer HTTP/1.1\r\n".encode() + host(srv)
     for bad in (b"+12", b"1e3", b"0x10", b"99999999999"):
-        r = raw(srv, f"POST /a/{fake}/answer HTTP/1.1\r\n".encode() + host(srv) + b"Content-Length: " + bad + b"\r\n\r\n")
+        r = raw(srv, line + b"Content-Length: " + bad + b"\r\n\r\n")
         assert r.startswith(b"HTTP/1.1 4"), (bad, r[:60])
-    chunked = raw(srv, f"POST /a/{fake}/answer HTTP/1.1\r\n".encode() + host(srv) + b"Transfer-Encoding: chunked\r\n\r\n")
+    chunked = raw(srv, line + b"Transfer-Encoding: chunked\r\n\r\n")
     assert chunked.startswith(b"HTTP/1.1 411")
 
 

@@ -1,6 +1,7 @@
 """Careless and hostile input to the CLI, configs, datasets and studies: every case ends in a clear
 one-line error naming what was wrong and a non-zero exit, with nothing written or changed."""
 
+import json
 import os
 import subprocess
 import sys
@@ -173,3 +174,28 @@ def test_label_commands_on_careless_folders(tmp_path, highway_scenes, capsys):
         assert cli.main(cmd) == 2
         assert "study.sqlite is missing" in capsys.readouterr().err
     assert not (study / "study.sqlite").exists()
+
+
+def test_resume_with_another_config_is_refused_unless_forced(tmp_path, highway_scenes):
+    from trajhf_rl.training.recipes import load_recipe
+    from trajhf_rl.training.state import ResumeError
+
+    td = stack_scenes(highway_scenes[0], SceneSchema())
+    write_dataset(tmp_path / "ds", td, schema=SceneSchema(), meta={})
+    pre = load_recipe("pretrain/pretrain")
+    base = [
+        f"data={tmp_path / 'ds'}",
+        f"out={tmp_path / 'run'}",
+        "train.steps=4",
+        "train.batch_size=4",
+        "checkpoint.every=2",
+        "eval.every=100",
+        "progress=false",
+    ]
+    pre.main(base)
+    with pytest.raises(ResumeError, match=r"train.lr: 0.001 -> 0.003"):
+        pre.main([*base, "train.lr=3e-3"])
+    pre.main([*base, "train.lr=3e-3", "force_resume=true"])
+    rec = json.loads((tmp_path / "run" / "config.resolved.json").read_text())
+    assert rec["train"]["lr"] == 3e-3 and rec["resumed_from"][0]["train"]["lr"] == 1e-3
+    pre.main([*base, "train.lr=3e-3", "train.num_threads=1"])  # threads cannot change the result: no refusal

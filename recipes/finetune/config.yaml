@@ -63,3 +63,4 @@ amp: none                           # none | bf16: autocast of the denoiser forw
 logger: csv
 threads: 2
 progress: true
+force_resume: false                 # resume a run folder whose checkpoint came from another config (both are recorded)

@@ -42,6 +42,7 @@ from trajhf_rl.training.state import (
     load_state,
     make_logger,
     make_optimizer,
+    record_config,
     save_state,
     seed_everything,
     truncate_csv_logs,
@@ -274,7 +275,8 @@ def main(argv: list[str] | None = None) -> dict:
         params = params + list(critic.parameters())
     opt = make_optimizer(params, lr=float(gc["lr"]))
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
-    (out / "config.resolved.json").write_text(json.dumps(cfg, indent=2))
+    if info.is_main:
+        record_config(out, cfg, force=bool(cfg.get("force_resume", False)))
 
     # resume
     it, stage, refresh_step = 0, "rl", 0

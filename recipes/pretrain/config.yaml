@@ -37,3 +37,4 @@ progress: true
 distributed:                      # used when started by torchrun (WORLD_SIZE > 1)
   backend: null                   # null: nccl with CUDA, else gloo
   timeout_s: 60                   # every collective and the rendezvous time out
+force_resume: false                 # resume a run folder whose checkpoint came from another config (both are recorded)

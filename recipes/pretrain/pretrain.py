@@ -33,6 +33,7 @@ from trajhf_rl.training.state import (
     epoch_batches,
     load_state,
     make_logger,
+    record_config,
     save_state,
     seed_everything,
     truncate_csv_logs,
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc["lr"], total_steps=steps, pct_start=0.1)
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else None
     if info.is_main:
-        (out / "config.resolved.json").write_text(json.dumps(cfg, indent=2))
+        record_config(out, cfg, force=bool(cfg.get("force_resume", False)))
     loss_module = _EpsLoss(planner, gen)
     if info.enabled:
         loss_module = torch.nn.parallel.DistributedDataParallel(loss_module)

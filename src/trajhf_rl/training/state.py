@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import random
 from pathlib import Path
@@ -93,3 +94,67 @@ def truncate_csv_logs(log_dir: str | Path, after_step: int) -> None:
         lines = f.read_text().splitlines()
         keep = [ln for ln in lines if ln and int(float(ln.split(",")[0])) <= after_step]
         f.write_text("".join(k + "\n" for k in keep))
+
+
+RESUME_IGNORED = ("threads", "progress", "force_resume", "train.num_threads", "logger", "eval.every")
+
+
+class ResumeError(ValueError):
+    """A run folder holds a checkpoint of another configuration."""
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out: dict = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def record_config(out: str | Path, cfg: dict, *, force: bool = False) -> None:
+    """Write ``out/config.resolved.json``. When ``out`` already holds a resume checkpoint
+    (``ckpt/last.pt``) of a run with another configuration, refuse with the differing keys, unless
+    ``force``: then the run resumes and the file records both, the earlier configurations under
+    ``"resumed_from"``. Keys that cannot change the result (threads, progress, logger) are ignored.
+
+    Example:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp()); record_config(d, {"lr": 1.0}); (d / "ckpt").mkdir()
+        >>> (d / "ckpt" / "last.pt").write_bytes(b"")
+        0
+        >>> record_config(d, {"lr": 2.0})
+        Traceback (most recent call last):
+        ...
+        trajhf_rl.training.state.ResumeError: ... lr: 1.0 -> 2.0 ...
+    """
+    out = Path(out)
+    f = out / "config.resolved.json"
+    history: list = []
+    if (out / "ckpt" / "last.pt").is_file() and f.is_file():
+        try:
+            old = json.loads(f.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            old = None
+        if isinstance(old, dict):
+            history = list(old.pop("resumed_from", []))
+            a, b = _flat(old), _flat({k: v for k, v in cfg.items() if k != "resumed_from"})
+            diff = [
+                f"{k}: {a.get(k)!r} -> {b.get(k)!r}"
+                for k in sorted(set(a) | set(b))
+                if a.get(k) != b.get(k) and k not in RESUME_IGNORED
+            ]
+            if diff and not force:
+                raise ResumeError(
+                    f"{out}: holds a checkpoint of a run with another configuration ({'; '.join(diff[:6])}"
+                    f"{'; ...' if len(diff) > 6 else ''}); use another out=, delete {out / 'ckpt'}, or pass "
+                    "force_resume=true to continue it with the new settings"
+                )
+            if diff:
+                history.append(old)
+    text = json.dumps({**cfg, **({"resumed_from": history} if history else {})}, indent=2)
+    tmp = f.with_name(f".{f.name}.tmp")
+    out.mkdir(parents=True, exist_ok=True)
+    tmp.write_text(text)
+    tmp.replace(f)

@@ -124,10 +124,11 @@ def record_config(out: str | Path, cfg: dict, *, force: bool = False) -> None:
         >>> d = Path(tempfile.mkdtemp()); record_config(d, {"lr": 1.0}); (d / "ckpt").mkdir()
         >>> (d / "ckpt" / "last.pt").write_bytes(b"")
         0
-        >>> record_config(d, {"lr": 2.0})
-        Traceback (most recent call last):
-        ...
-        trajhf_rl.training.state.ResumeError: ... lr: 1.0 -> 2.0 ...
+        >>> try:
+        ...     record_config(d, {"lr": 2.0})
+        ... except ResumeError as e:
+        ...     print("lr: 1.0 -> 2.0" in str(e))
+        True
     """
     out = Path(out)
     f = out / "config.resolved.json"

@@ -178,7 +178,8 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
     win += 1 - win % 2  # odd, centred
     speed = np.maximum(moving_average(speed, valid, win), 0.0)
     have_acc = np.isfinite(acc) & valid
-    derived = np.where(valid, np.gradient(speed, dt, axis=1), 0.0)
+    grad = np.gradient(speed, dt, axis=1) if n_frames >= 2 else np.zeros_like(speed)  # one frame: no derivative
+    derived = np.where(valid, grad, 0.0)
     acc = np.where(have_acc, acc, derived)
     acc = moving_average(acc, valid, win)
     heading = (heading + np.pi) % (2 * np.pi) - np.pi

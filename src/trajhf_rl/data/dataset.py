@@ -275,6 +275,9 @@ class SceneDataset:
                 f"{card}: schema_version {self.card.get('schema_version')}, this trajhf-rl reads "
                 f"{SCHEMA_VERSION}; regenerate the dataset"
             )
+        for field, kind in (("schema", dict), ("splits", dict), ("num_scenes", int)):
+            if field in self.card and (not isinstance(self.card[field], kind) or isinstance(self.card[field], bool)):
+                raise DatasetError(f"{card}: field '{field}' must be a JSON {'object' if kind is dict else 'integer'}")
         try:
             self.schema = SceneSchema.from_dict(self.card["schema"])
         except (TypeError, ValueError, KeyError, AttributeError) as e:

@@ -323,7 +323,11 @@ def extract_scene(
 
 
 def moving_average(x: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
-    """Centred moving average along the last axis over valid entries only (window in frames)."""
+    """Centred moving average along the last axis over valid entries only (window in frames; a window
+    longer than the signal shrinks to the longest odd one that fits)."""
+    n = x.shape[-1]
+    if window > n:
+        window = n if n % 2 else n - 1
     if window <= 1:
         return x.copy()
     k = np.ones(window)

@@ -191,7 +191,7 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     base, target = style_entry(cfg, style)
     cache = Path(cfg["out"]) / "eval" / style / tag / f"seed{seed}.json"
     jd = job_dir(cfg, {"style": style, "tag": tag, "seed": seed})
-    key = (jd / "args.json").read_text() if tag != "wo_ft" else str(base)
+    key = ((jd / "args.json").read_text() if tag != "wo_ft" else str(base)) + json.dumps(cfg["evaluate"])
     ref_files = [
         Path(cfg["out"]) / "eval" / style / "wo_ft" / f"plans_seed{seed}_{sp}.pt" for sp in ("style", "normal")
     ]

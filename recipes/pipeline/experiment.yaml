@@ -36,6 +36,7 @@ rows:                               # the comparison rows besides w/o FT: name, 
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
   ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
+  alpha-0.1: {name: RL alone (alpha 0.1), objective: grpo, set: {grpo.alpha: 0.1}}   # the paper's weight, on the KL
 ablations:                          # each point: the base row with these overrides (a point equal to the base is its job);
                                     # `seeds: N` runs an ablation on the first N seeds only
   reward_form:
@@ -74,12 +75,12 @@ ablations:                          # each point: the base row with these overri
     title: regulariser weight (KL)
     base: rl_alone
     styles: [aggressive]
-    seeds: 1
-    points: {"0.1": {grpo.alpha: 0.1}, "0.3": {grpo.alpha: 0.3}, "1.0": {grpo.alpha: 1.0}, "3.0": {grpo.alpha: 3.0}}
+    points: {"1.0": {grpo.alpha: 1.0}, "0.1": {grpo.alpha: 0.1}}   # 0.1 is also a row (3 seeds)
   paper:
     title: the paper's DPGRPO
     base: rl_alone
     styles: all
+    seeds: 1
     points:
       ours: {}
       paper: {grpo.regularizer: bc, grpo.alpha: 0.1, grpo.regularizer_scenes: 0, grpo.reward_on: sample,
@@ -87,4 +88,4 @@ ablations:                          # each point: the base row with these overri
 dpo_beta_sweep: null                # e.g. {style: aggressive, values: [5.0, 50.0, 500.0]}: Diffusion-DPO beta, one seed
 evaluate:
   k: 8
-  max_scenes: 200                   # test scenes per split
+  max_scenes: 150                   # test scenes per split

@@ -46,7 +46,7 @@ finetune:                           # any key of recipes/finetune/config.yaml: b
   num_scenes: 16
   group_size: 8
   lr: 1.0e-4
-  alpha: 1.0                        # regulariser weight
+  alpha: 0.1                        # regulariser weight (the paper's; on the KL it holds, 1.0 over-regularises: docs/results.md)
   regularizer: kl                   # analytic per-step KL to the reference (bc: the paper's sampled BC)
   regularizer_scenes: 16            # normal-driving scenes (OUT/data/normal, train split) in the regulariser's batch
   reward_on: mean                   # reward of the noise-free last-step mean (sample: the paper's)

@@ -92,9 +92,15 @@ def flatten(d: dict, prefix: str = "") -> dict:
 
 
 def row_spec(cfg: dict, tag: str) -> dict:
-    """A ``rows`` entry: {name, objective, set}."""
+    """A ``rows`` entry: {name, objective, set, seeds, styles} (``seeds``/``styles``: a row run on fewer)."""
     r = cfg["rows"][tag]
-    return {"name": r.get("name", tag), "objective": r.get("objective", "grpo"), "set": dict(r.get("set") or {})}
+    return {
+        "name": r.get("name", tag),
+        "objective": r.get("objective", "grpo"),
+        "set": dict(r.get("set") or {}),
+        "seeds": int(r.get("seeds", cfg["seeds"])),
+        "styles": ablation_styles(cfg, r),
+    }
 
 
 def ablation_styles(cfg: dict, ab: dict) -> list[str]:
@@ -120,7 +126,9 @@ def build_jobs(cfg: dict) -> list[dict]:
     for style in cfg["styles"]:
         for tag in cfg["rows"]:
             r = row_spec(cfg, tag)
-            for s in seeds:
+            if style not in r["styles"]:
+                continue
+            for s in range(r["seeds"]):
                 add(style, tag, r["objective"], r["set"], s)
     for ab_name, ab in (cfg.get("ablations") or {}).items():
         base = row_spec(cfg, ab["base"])
@@ -443,7 +451,7 @@ def main(argv: list[str] | None = None) -> dict:
     ]
     for style in cfg["styles"]:
         folder, target = style_entry(cfg, style)
-        tags = ["wo_ft", *cfg["rows"]]
+        tags = ["wo_ft", *[t for t in cfg["rows"] if style in row_spec(cfg, t)["styles"]]]
         names = {"wo_ft": WO_FT, **{t: row_spec(cfg, t)["name"] for t in cfg["rows"]}}
         splits = (("style", f"{target} (style)"), ("normal", "normal"))
         st: dict = {}

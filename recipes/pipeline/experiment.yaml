@@ -16,7 +16,7 @@ workers: 2                          # finetune/evaluation processes (one torch t
 rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults
   grpo:
     lr: 1.0e-4
-    alpha: 1.0
+    alpha: 0.1                      # the paper's weight, here on the analytic KL (1.0 over-regularises: the rows)
     iterations: 80
     num_scenes: 16
     group_size: 8
@@ -30,36 +30,38 @@ rl:                                 # every finetune run (any recipes/finetune k
   ppo: {kl_coef: 0.1}
   dpo: {beta: 50.0}
 rows:                               # the comparison rows besides w/o FT: name, objective, overrides of `rl`
+                                    # (optional `seeds: N` / `styles: [...]`: a row run on fewer)
   rl_alone: {name: RL alone, objective: grpo}
   rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}}
   refresh_only: {name: refresh only, objective: grpo, set: {grpo.iterations: 0, refresh.steps: 50}}
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
   ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
-  alpha-0.1: {name: RL alone (alpha 0.1), objective: grpo, set: {grpo.alpha: 0.1}}   # the paper's weight, on the KL
+  rl_alone_a1: {name: RL alone (alpha 1.0), objective: grpo, set: {grpo.alpha: 1.0}, seeds: 1, styles: [aggressive]}
 ablations:                          # each point: the base row with these overrides (a point equal to the base is its job);
-                                    # `seeds: N` runs an ablation on the first N seeds only
+                                    # `seeds: N` runs an ablation on the first N seeds only. They were run around
+                                    # alpha 1.0 (the earlier default), on seed 0
   reward_form:
     title: reward form
-    base: rl_alone
+    base: rl_alone_a1
     styles: [aggressive]
     seeds: 1
     points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
   reward_on:
     title: reward on
-    base: rl_alone
+    base: rl_alone_a1
     styles: [aggressive]
     seeds: 1
     points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
   std_floor:
     title: group std floor
-    base: rl_alone
+    base: rl_alone_a1
     styles: [aggressive]
     seeds: 1
     points: {"0.05": {grpo.adv_std_floor: 0.05}, "0": {grpo.adv_std_floor: 0.0}}
   regularizer:
     title: regulariser
-    base: rl_alone
+    base: rl_alone_a1
     styles: [aggressive]
     seeds: 1
     points:
@@ -67,15 +69,10 @@ ablations:                          # each point: the base row with these overri
       bc: {grpo.regularizer: bc}
   mixed_batch:
     title: regulariser batch
-    base: rl_alone
+    base: rl_alone_a1
     styles: [aggressive]
     seeds: 1
     points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
-  alpha:
-    title: regulariser weight (KL)
-    base: rl_alone
-    styles: [aggressive]
-    points: {"1.0": {grpo.alpha: 1.0}, "0.1": {grpo.alpha: 0.1}}   # 0.1 is also a row (3 seeds)
   paper:
     title: the paper's DPGRPO
     base: rl_alone

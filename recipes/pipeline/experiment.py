@@ -170,6 +170,13 @@ def run_finetune(cfg: dict, job: dict) -> dict:
     if (out / "summary.json").is_file():
         return {**job, "seconds": 0.0, "skipped": True}
     out.mkdir(parents=True, exist_ok=True)
+    if not _take_lock(out / "run.lock"):  # another experiment process runs this job: wait for its result
+        while not (out / "summary.json").is_file():
+            if _take_lock(out / "run.lock"):
+                break  # it died: run the job here (it resumes from its checkpoint)
+            time.sleep(5)
+        else:
+            return {**job, "seconds": 0.0, "skipped": True}
     recorded.write_text(json.dumps(args))
     t0 = time.perf_counter()
     with open(out / "stdout.log", "w") as log:
@@ -179,9 +186,33 @@ def run_finetune(cfg: dict, job: dict) -> dict:
             stderr=subprocess.STDOUT,
             cwd=REPO,
         )
+    (out / "run.lock").unlink(missing_ok=True)
     if r.returncode != 0:
         raise RuntimeError(f"finetune {job['style']}/{job['tag']}/seed{job['seed']} failed: see {out / 'stdout.log'}")
     return {**job, "seconds": time.perf_counter() - t0, "skipped": False}
+
+
+def _take_lock(path: Path) -> bool:
+    """Create ``path`` holding this process's pid; False while another live process holds it."""
+    import os
+
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(path.read_text().strip() or "0")
+                os.kill(pid, 0)
+                return pid == os.getpid()
+            except (ValueError, ProcessLookupError, FileNotFoundError):
+                path.unlink(missing_ok=True)  # a stale lock: its process is gone
+                continue
+            except PermissionError:
+                return False
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return True
+    return False
 
 
 # ----------------------------------------------------------------------------- evaluation

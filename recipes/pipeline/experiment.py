@@ -115,7 +115,6 @@ def build_jobs(cfg: dict) -> list[dict]:
     An ablation point is its base row with the point's overrides; a point that changes nothing of
     the base row is that row's job (not run twice)."""
     jobs, seen = [], set()
-    seeds = range(int(cfg["seeds"]))
 
     def add(style, tag, objective, extra, s):
         key = (style, tag, s)

@@ -603,9 +603,12 @@ def row_doc(cfg: dict, tag: str) -> str:
 
 
 def code_version() -> str:
-    """The git commit of the code (with ``+dirty`` when the working tree has changes)."""
+    """The last git commit that changed the code (src, recipes, envs), with ``+dirty`` when the working
+    tree has uncommitted changes there; commits of docs alone do not change it."""
     try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
+        sha = subprocess.run(
+            ["git", "log", "-1", "--format=%h", "--", "src", "recipes", "envs"], cwd=REPO, capture_output=True, text=True
+        )
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "src", "recipes", "envs"], cwd=REPO, capture_output=True, text=True
         )

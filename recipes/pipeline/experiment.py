@@ -607,7 +607,10 @@ def code_version() -> str:
     tree has uncommitted changes there; commits of docs alone do not change it."""
     try:
         sha = subprocess.run(
-            ["git", "log", "-1", "--format=%h", "--", "src", "recipes", "envs"], cwd=REPO, capture_output=True, text=True
+            ["git", "log", "-1", "--format=%h", "--", "src", "recipes", "envs"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
         )
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "src", "recipes", "envs"], cwd=REPO, capture_output=True, text=True

@@ -11,7 +11,7 @@ styles:
 out: runs/experiments
 docs: null                          # e.g. docs/results.md: where the Markdown report is copied
 figures: null                       # e.g. docs/figures/experiments (default: OUT/figures)
-seeds: 3
+seeds: 3                            # rows and ablations may use fewer (their `seeds`): the 2-core CPU's budget
 workers: 2                          # finetune/evaluation processes (one torch thread each)
 rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults
   grpo:
@@ -32,10 +32,10 @@ rl:                                 # every finetune run (any recipes/finetune k
 rows:                               # the comparison rows besides w/o FT: name, objective, overrides of `rl`
                                     # (optional `seeds: N` / `styles: [...]`: a row run on fewer)
   rl_alone: {name: RL alone, objective: grpo}
-  rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}}
+  rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}, seeds: 1}
   refresh_only: {name: refresh only, objective: grpo, set: {grpo.iterations: 0, refresh.steps: 50}}
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
-  ppo: {name: PPO, objective: ppo}
+  ppo: {name: PPO, objective: ppo, seeds: 1}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
   rl_alone_a1: {name: RL alone (alpha 1.0), objective: grpo, set: {grpo.alpha: 1.0}, seeds: 1, styles: [aggressive]}
 ablations:                          # each point: the base row with these overrides (a point equal to the base is its job);
@@ -76,7 +76,7 @@ ablations:                          # each point: the base row with these overri
   paper:
     title: the paper's DPGRPO
     base: rl_alone
-    styles: all
+    styles: [aggressive]
     seeds: 1
     points:
       ours: {}

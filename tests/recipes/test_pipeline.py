@@ -132,7 +132,10 @@ def test_commonroad_pipeline_pretrains_on_normal_driving(tmp_path, ngsim_dir):
     dp = json.loads((out / "dp" / "card.json").read_text())
     assert dp["kind"] == "preference_scenes" and "[all]" in dp["mined_from"]  # the style: from every recording
     rm = json.loads((out / "reward_model" / "results.json").read_text())
-    assert rm["pairs"]["test"] == 5 * dp["splits"]["test"]  # reward_model.q.commonroad = 5 samples per scene
+    half = json.loads((out / "dp_rm" / "card.json").read_text())  # the reward model's half of D_p
+    rl = json.loads((out / "dp_rl" / "card.json").read_text())
+    assert half["num_scenes"] + rl["num_scenes"] == dp["num_scenes"]
+    assert rm["pairs"]["test"] == 5 * half["splits"]["test"]  # reward_model.q.commonroad = 5 samples per scene
 
 
 def test_finetune_section_is_forwarded_whole():

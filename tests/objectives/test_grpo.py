@@ -243,3 +243,16 @@ def test_kl_regulariser_on_mixed_scenes_holds_the_extra_scenes(scenes, highway_s
         DPGRPOLoss(policy, regularizer="kl", regularizer_scenes=2)
     with pytest.raises(ValueError, match="regularizer must be"):
         DPGRPOLoss(policy, regularizer="l2")
+
+
+def test_bc_regulariser_on_mixed_scenes_with_other_keys(scenes, highway_scenes):
+    """BC chains for the batch's scenes and for extra scenes whose TensorDicts carry other keys (D_p
+    scenes have preference keys, normal driving has none): drawn per source, the loss is finite."""
+    extra = stack_scenes(highway_scenes[0], SceneSchema())[4:12]
+    dp = scenes.clone()
+    dp["pref", "counterfactual_future"] = dp["future"].clone()  # D_p-like scenes: one key more than normal driving
+    planner, env, policy, loss = setup(dp, alpha=1.0, regularizer="bc", regularizer_source=extra, regularizer_scenes=3)
+    batch = next(collect(env, policy, 1))
+    GroupRelativeAdvantage()(batch)
+    out = loss(batch)
+    assert torch.isfinite(out["loss_bc"]) and out["loss_bc"].requires_grad

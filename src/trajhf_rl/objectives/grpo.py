@@ -237,10 +237,9 @@ class DPGRPOLoss(LossModule):
         k = self.tensor_keys
         extra = self.regularizer_uids()
         if self.regularizer == "bc":
-            uids = torch.unique(td.get(k.scene_uid))
-            if extra is not None:
-                uids = torch.cat([uids.cpu(), extra])
-            bc = self.reference_chains(uids)
+            bc = self.reference_chains(torch.unique(td.get(k.scene_uid)))
+            if extra is not None:  # chains per source: the two sources' scenes may carry different keys
+                bc = torch.cat([bc, self.reference_chains(extra).to(bc.device)])
             bc_lp = self._dist(bc.select(k.x_t, k.t, k.scene_uid)).log_prob(bc.get(k.action))
             return -self._scale(bc_lp).mean()
         kl = self._kl(dist, ref_loc)

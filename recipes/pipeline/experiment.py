@@ -482,7 +482,7 @@ def main(argv: list[str] | None = None) -> dict:
     for style in cfg["styles"]:
         folder, target = style_entry(cfg, style)
         tags = ["wo_ft", *[t for t in cfg["rows"] if style in row_spec(cfg, t)["styles"]]]
-        names = {"wo_ft": WO_FT, **{t: row_spec(cfg, t)["name"] for t in cfg["rows"]}}
+        names = {"wo_ft": WO_FT, **{t: row_spec(cfg, t)["name"] for t in tags if t != "wo_ft"}}
         splits = (("style", f"{target} (style)"), ("normal", "normal"))
         st: dict = {}
         for split, _ in splits:

@@ -37,19 +37,18 @@ def run_script(main, show=None) -> None:
     try:
         out = main()
     except KeyboardInterrupt:
-        print("interrupted; the run resumes with the same command", file=sys.stderr)
+        sys.stderr.write("interrupted; the run resumes with the same command\n")
         raise SystemExit(130) from None
     except (ValueError, FileNotFoundError, KeyError) as e:  # config, data and checkpoint errors
         if verbose:
             raise
-        print(f"{Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
+        sys.stderr.write(f"{Path(sys.argv[0]).name}: error: {e}\n")
         raise SystemExit(2) from None
     except Exception as e:
         if verbose:
             raise
-        print(
-            f"{Path(sys.argv[0]).name}: error: {type(e).__name__}: {e} (run with -v for the traceback)", file=sys.stderr
-        )
+        name = Path(sys.argv[0]).name
+        sys.stderr.write(f"{name}: error: {type(e).__name__}: {e} (run with -v for the traceback)\n")
         raise SystemExit(1) from None
     if show is not None:
         show(out)

@@ -127,7 +127,8 @@ def record_config(out: str | Path, cfg: dict, *, force: bool = False) -> None:
         >>> try:
         ...     record_config(d, {"lr": 2.0})
         ... except ResumeError as e:
-        ...     print("lr: 1.0 -> 2.0" in str(e))
+        ...     err = str(e)
+        >>> "lr: 1.0 -> 2.0" in err
         True
     """
     out = Path(out)

@@ -80,15 +80,11 @@ def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, e
     return [f"{k}={'null' if v is None else v}" for k, v in args.items()]
 
 
-def flatten(d: dict, prefix: str = "") -> dict:
-    """Nested sections to dotted keys: {grpo: {lr: 1}} -> {"grpo.lr": 1} (dotted keys pass through)."""
-    out: dict = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
+def flatten(d: dict) -> dict:
+    """Nested sections to dotted keys (see ``trajhf_rl.training.state.flatten_config``)."""
+    from trajhf_rl.training.state import flatten_config
+
+    return flatten_config(d)
 
 
 def row_spec(cfg: dict, tag: str) -> dict:

@@ -103,11 +103,17 @@ class ResumeError(ValueError):
     """A run folder holds a checkpoint of another configuration."""
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
+def flatten_config(d: dict, prefix: str = "") -> dict:
+    """Nested sections to dotted keys: ``{"grpo": {"lr": 1}}`` -> ``{"grpo.lr": 1}`` (dotted keys pass through).
+
+    Example:
+        >>> flatten_config({"grpo": {"lr": 1, "ppo.kl": 2}, "seed": 0})
+        {'grpo.lr': 1, 'grpo.ppo.kl': 2, 'seed': 0}
+    """
     out: dict = {}
     for k, v in d.items():
         if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
+            out.update(flatten_config(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -141,7 +147,7 @@ def record_config(out: str | Path, cfg: dict, *, force: bool = False) -> None:
             old = None
         if isinstance(old, dict):
             history = list(old.pop("resumed_from", []))
-            a, b = _flat(old), _flat({k: v for k, v in cfg.items() if k != "resumed_from"})
+            a, b = flatten_config(old), flatten_config({k: v for k, v in cfg.items() if k != "resumed_from"})
             diff = [
                 f"{k}: {a.get(k)!r} -> {b.get(k)!r}"
                 for k in sorted(set(a) | set(b))

@@ -29,6 +29,7 @@ from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.training.config import load_config
 from trajhf_rl.training.recipes import load_recipe
+from trajhf_rl.training.state import flatten_config
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 # data.setting -> the pretraining mixture (docs/pipeline.md). switch: the paper's setting, a normal
@@ -64,16 +65,6 @@ def _stage(name: str, done: Path, fn, log: dict) -> None:
 FINETUNE_ALIASES = {"refresh_steps": "refresh.steps"}
 
 
-def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
-    out = []
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out += _flatten(v, f"{prefix}{k}.")
-        else:
-            out.append((f"{prefix}{k}", v))
-    return out
-
-
 def finetune_overrides(fc: dict, normal_data: Path | None = None) -> list[str]:
     """The pipeline's ``finetune`` section as overrides of recipes/finetune/config.yaml: a key of the
     recipe's ``grpo`` section may be given bare (``lr`` -> ``grpo.lr``), any other recipe key with its
@@ -83,7 +74,7 @@ def finetune_overrides(fc: dict, normal_data: Path | None = None) -> list[str]:
 
     recipe = yaml.safe_load((Path(__file__).parents[1] / "finetune" / "config.yaml").read_text())
     out, given = [], set()
-    for k, v in _flatten(fc):
+    for k, v in flatten_config(fc).items():
         head = k.split(".")[0]
         if k in FINETUNE_ALIASES:
             key = FINETUNE_ALIASES[k]

@@ -129,7 +129,7 @@ def build_jobs(cfg: dict) -> list[dict]:
         base = row_spec(cfg, ab["base"])
         for style in ablation_styles(cfg, ab):
             for label, ov in ab["points"].items():
-                tag = point_tag(cfg, ab_name, ab, label)
+                tag = point_tag(cfg, ab_name, ab, label, style)
                 for s in range(int(ab.get("seeds", cfg["seeds"]))):
                     add(style, tag, base["objective"], {**base["set"], **(ov or {})}, s)
     bs = cfg.get("dpo_beta_sweep")
@@ -140,13 +140,24 @@ def build_jobs(cfg: dict) -> list[dict]:
     return jobs
 
 
-def point_tag(cfg: dict, ab_name: str, ab: dict, label: str) -> str:
-    """The job tag of an ablation point: the base row's tag when the point is the shared default."""
+def point_tag(cfg: dict, ab_name: str, ab: dict, label: str, style: str | None = None) -> str:
+    """The job tag of an ablation point: the base row's tag when the point is the shared default, or
+    another row's tag when the point's settings are that row's (same objective, run on the
+    style, or all the ablation's styles, and at least its seeds); a new tag otherwise."""
     ov = ab["points"][label] or {}
     base = row_spec(cfg, ab["base"])
-    merged = {**flatten(cfg.get("rl") or {}), **flatten(base["set"])}
+    rl = flatten(cfg.get("rl") or {})
+    merged = {**rl, **flatten(base["set"])}
     if all(str(merged.get(k)) == str(v) for k, v in flatten(ov).items()):
         return ab["base"]
+    point = {k: str(v) for k, v in {**merged, **flatten(ov)}.items()}
+    n = int(ab.get("seeds", cfg["seeds"]))
+    styles = {style} if style else set(ablation_styles(cfg, ab))
+    for tag in cfg["rows"]:
+        r = row_spec(cfg, tag)
+        same = {k: str(v) for k, v in {**rl, **flatten(r["set"])}.items()} == point
+        if same and r["objective"] == base["objective"] and r["seeds"] >= n and styles <= set(r["styles"]):
+            return tag
     return f"{ab_name}-{label}"
 
 
@@ -398,19 +409,27 @@ def velocity_plot(evals_by_row: dict[str, list[dict]], style: str, path: Path) -
 
 
 def ablation_plot(points: list[tuple[float, dict]], xlabel: str, path: Path, logx: bool = False) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
+    """A numeric ablation: the style split's EM-plan ADE and meanADE, oracle BOE, and the normal
+    split's minADE against the swept value (means with their 95 % intervals)."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
     xs = [p[0] for p in points]
-    for ax, key, label in ((axes[0], "min_ade", "minADE (m)"), (axes[1], "boe_oracle", "BOE vs w/o FT (oracle)")):
-        m = [p[1][key]["mean"] for p in points]
-        e = [0 if math.isnan(p[1][key]["ci95"]) else p[1][key]["ci95"] for p in points]
-        ax.errorbar(xs, m, yerr=e, marker="o", capsize=3)
+    panels = (
+        (axes[0], (("style", "em_ade", "EM ADE"), ("style", "mean_ade", "meanADE")), "style split (m)"),
+        (axes[1], (("style", "boe_oracle", "BOE"), ("style", "boe_oracle_wins", "wins")), "oracle BOE vs w/o FT"),
+        (axes[2], (("normal", "min_ade", "minADE"),), "normal split minADE (m)"),
+    )
+    for ax, series, ylabel in panels:
+        for split, key, label in series:
+            cells = [p[1][split].get(key) or {"mean": float("nan"), "ci95": float("nan")} for p in points]
+            m = [c["mean"] for c in cells]
+            e = [0 if math.isnan(c["ci95"]) else c["ci95"] for c in cells]
+            ax.errorbar(xs, m, yerr=e, marker="o", capsize=3, label=label)
         ax.set_xlabel(xlabel)
-        ax.set_ylabel(label)
+        ax.set_ylabel(ylabel)
+        if len(series) > 1:
+            ax.legend(fontsize=8)
         if logx:
             ax.set_xscale("log")
     fig.tight_layout()
@@ -512,12 +531,14 @@ def main(argv: list[str] | None = None) -> dict:
         results["ablations"][ab_name] = {}
         base_name = row_spec(cfg, ab["base"])["name"]
         for style in ablation_styles(cfg, ab):
-            rows = {}
+            rows, numeric = {}, []
             for label in ab["points"]:
-                tag = point_tag(cfg, ab_name, ab, label)
-                shown = f"{label} ({base_name})" if tag == ab["base"] else label
+                tag = point_tag(cfg, ab_name, ab, label, style)
+                shown = f"{label} ({row_spec(cfg, tag)['name']})" if tag in cfg["rows"] else label
                 n = int(ab.get("seeds", cfg["seeds"]))  # every point on the same seeds, the base row's too
                 rows[shown] = {sp: aggregate(group(style, tag, n), sp) for sp in ("style", "normal")}
+                if ab.get("plot"):
+                    numeric.append((float(label), rows[shown]))
             results["ablations"][ab_name][style] = rows
             md += [
                 f"### Ablation: {ab.get('title', ab_name)} ({style})",
@@ -537,6 +558,10 @@ def main(argv: list[str] | None = None) -> dict:
                 ],
                 "",
             ]
+            if numeric:
+                fig = figs / f"ablation_{ab_name}_{style.replace('@', '_')}.png"
+                ablation_plot(sorted(numeric, key=lambda p: p[0]), ab["plot"], fig, logx=bool(ab.get("logx")))
+                md += [f"![{ab.get('title', ab_name)}]({_rel(fig, cfg)})", ""]
     bs = cfg.get("dpo_beta_sweep")
     if bs and bs["style"] in cfg["styles"]:
         s = bs["style"]

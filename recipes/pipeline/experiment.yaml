@@ -73,6 +73,14 @@ ablations:                          # each point: the base row with these overri
     styles: [aggressive]
     seeds: 1
     points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
+  alpha:
+    title: regulariser weight alpha
+    base: rl_alone
+    plot: alpha (KL weight)          # numeric points: a plot of the style split and the normal split against alpha
+    logx: true
+    seeds: 1
+    points: {"0.1": {grpo.alpha: 0.1}, "0.2": {grpo.alpha: 0.2}, "0.3": {grpo.alpha: 0.3}, "0.5": {grpo.alpha: 0.5},
+             "1.0": {grpo.alpha: 1.0}}
   paper:
     title: the paper's DPGRPO
     base: rl_alone

@@ -60,7 +60,7 @@ checkpoint:
   every: 10
 device: cpu                         # cpu | cuda | cuda:N | auto: planner, env, reward model and losses
 amp: none                           # none | bf16: autocast of the denoiser forwards; log-probs, advantages and losses stay float32
-logger: csv
+logger: csv                       # csv | tensorboard | wandb | mlflow | trackio (TorchRL loggers)
 threads: 2
 progress: true
 force_resume: false                 # resume a run folder whose checkpoint came from another config (both are recorded)

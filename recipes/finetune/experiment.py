@@ -86,7 +86,9 @@ def main(argv: list[str] | None = None) -> dict:
         }
         change = f"{dm:+.3f} ± {dc:.3f}" if m == "test/reward_mean" else f"{100 * dm:+.1f} % ± {100 * dc:.1f}"
         print(f"| {m} | {bm:.3f} ± {bc:.3f} | {am:.3f} ± {ac:.3f} | {change} |")
-    (out / "results.json").write_text(json.dumps(res, indent=2))
+    from trajhf_rl import jsonio
+
+    (out / "results.json").write_text(jsonio.dumps(res, indent=2))
     return res
 
 

@@ -21,6 +21,7 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
+from trajhf_rl import jsonio
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.envs.denoising import DenoisingEnv, SceneSource, make_policy
 from trajhf_rl.envs.rewards import AnchoredReward, NegativeADEReward, RewardModelReward, StyleRuleReward
@@ -437,12 +438,12 @@ def main(argv: list[str] | None = None) -> dict:
         "refresh_steps": n_refresh,
         "train_final": train_tail(out / "train_tail.jsonl", iterations),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "summary.json").write_text(jsonio.dumps(summary, indent=2))
     cleanup(info)
     return summary
 
 
 if __name__ == "__main__":
-    from trajhf_rl.training.recipes import run_script
+    from trajhf_rl.training.recipes import run_script, show_result
 
-    run_script(main, lambda r: print(json.dumps(r, indent=2)))
+    run_script(main, show_result)

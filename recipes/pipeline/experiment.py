@@ -23,7 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[2]
+from trajhf_rl import jsonio
+
+RECIPES = Path(__file__).resolve().parents[1]  # recipes/ (a checkout) or trajhf_rl/_recipes (installed)
+REPO = RECIPES.parent
 DEFAULT_CONFIG = Path(__file__).with_name("experiment.yaml")
 METRICS = ("min_ade", "mean_ade", "min_fde", "mean_fde", "diversity")
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
@@ -187,10 +190,9 @@ def run_finetune(cfg: dict, job: dict) -> dict:
     t0 = time.perf_counter()
     with open(out / "stdout.log", "w") as log:
         r = subprocess.run(
-            [sys.executable, str(REPO / "recipes" / "finetune" / "finetune.py"), *args],
+            [sys.executable, str(RECIPES / "finetune" / "finetune.py"), *args],
             stdout=log,
             stderr=subprocess.STDOUT,
-            cwd=REPO,
         )
     (out / "run.lock").unlink(missing_ok=True)
     if r.returncode != 0:
@@ -383,9 +385,6 @@ def wasserstein_table(evals_by_row: dict[str, list[dict]]) -> list[str]:
 
 
 def velocity_plot(evals_by_row: dict[str, list[dict]], style: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 3.6))
@@ -439,7 +438,6 @@ def ablation_plot(points: list[tuple[float, dict]], xlabel: str, path: Path, log
 
 
 def main(argv: list[str] | None = None) -> dict:
-    sys.path.insert(0, str(REPO / "src"))
     from trajhf_rl.training.config import load_config
 
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
@@ -576,7 +574,7 @@ def main(argv: list[str] | None = None) -> dict:
     results["seconds"] = wall
     results["finetune_seconds"] = {f"{r['style']}/{r['tag']}/seed{r['seed']}": r["seconds"] for r in timings}
     md += [f"Wall time of this run: {wall / 60:.1f} min ({workers} workers); skipped finished runs count 0 s.", ""]
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.json").write_text(jsonio.dumps(results, indent=2))
     text = "\n".join(md)
     (out / "results.md").write_text(text)
     if cfg.get("docs"):
@@ -625,7 +623,12 @@ def row_doc(cfg: dict, tag: str) -> str:
 
 def code_version() -> str:
     """The last git commit that changed the code (src, recipes, envs), with ``+dirty`` when the working
-    tree has uncommitted changes there; commits of docs alone do not change it."""
+    tree has uncommitted changes there; commits of docs alone do not change it. Outside a git checkout
+    (an installed package): the package version."""
+    if not (REPO / ".git").exists():
+        from trajhf_rl import __version__
+
+        return f"trajhf-rl {__version__} (installed)"
     try:
         sha = subprocess.run(
             ["git", "log", "-1", "--format=%h", "--", "src", "recipes", "envs"],

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from trajhf_rl import jsonio
 from trajhf_rl.cli import MIXTURE
 from trajhf_rl.cli import main as cli
 from trajhf_rl.data.dataset import SceneDataset, write_dataset
@@ -347,7 +348,7 @@ def _run(cfg: dict) -> dict:
             "rl": SceneDataset(dp_rl).card["num_scenes"],
         }
     (out / "report").mkdir(exist_ok=True)
-    (out / "report" / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "report" / "results.json").write_text(jsonio.dumps(results, indent=2))
     md = report_markdown(results)
     (out / "report" / "results.md").write_text(md)
     print(md)

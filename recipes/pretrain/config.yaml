@@ -32,7 +32,7 @@ eval:
   max_scenes: 100                 # validation scenes per evaluation
 checkpoint:
   every: 250                      # steps between resume checkpoints
-logger: csv                       # csv | tensorboard
+logger: csv                       # csv | tensorboard | wandb | mlflow | trackio (TorchRL loggers)
 progress: true
 distributed:                      # used when started by torchrun (WORLD_SIZE > 1)
   backend: null                   # null: nccl with CUDA, else gloo

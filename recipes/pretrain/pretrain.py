@@ -10,7 +10,6 @@ command and finishes with the same result as an uninterrupted run.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from trajhf_rl import jsonio
 from trajhf_rl.data.dataset import DatasetError, SceneDataset
 from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
@@ -221,12 +221,12 @@ def main(argv: list[str] | None = None) -> dict:
         **last_eval,
         "train_samples_per_s": seen / max(time.perf_counter() - t_start, 1e-9),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "summary.json").write_text(jsonio.dumps(summary, indent=2))
     cleanup(info)
     return summary
 
 
 if __name__ == "__main__":
-    from trajhf_rl.training.recipes import run_script
+    from trajhf_rl.training.recipes import run_script, show_result
 
-    run_script(main, lambda r: print(json.dumps(r, indent=2)))
+    run_script(main, show_result)

@@ -30,6 +30,6 @@ reward_model:
 device: cpu                         # cpu | cuda | cuda:N | auto (planner sampling and reward-model training)
 amp: none                           # none | bf16 (autocast of the forwards; the Bradley-Terry loss in float32)
 cv_folds: 0                         # > 1: also a k-fold cross-validated accuracy by recording (for small D_p)
-logger: csv
+logger: csv                       # csv | tensorboard | wandb | mlflow | trackio (TorchRL loggers)
 threads: 2
 progress: true

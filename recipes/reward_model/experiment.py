@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from trajhf_rl import jsonio
 from trajhf_rl.cli import main as cli
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.evaluation.reward_eval import pairwise_accuracy
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
             prof: mean_reward(model, SceneDataset(profiles / f"highway-{prof}").split("test")[:])
             for prof in ("aggressive", "normal", "defensive")
         }
-    (out / "results.json").write_text(json.dumps(res, indent=2))
+    (out / "results.json").write_text(jsonio.dumps(res, indent=2))
     print_tables(res)
     return res
 

@@ -12,7 +12,6 @@ classifier before/after the autoencoder, calibration) and ``out/calibration.png`
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
@@ -22,6 +21,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from trajhf_rl import jsonio
 from trajhf_rl.data.augment import mirror_scenes
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.evaluation.reward_eval import (
@@ -281,12 +281,12 @@ def main(argv: list[str] | None = None) -> dict:
         if dst.exists():
             shutil.rmtree(dst)
         os.replace(tmp, dst)
-    (out / "results.json").write_text(json.dumps(res, indent=2))
+    (out / "results.json").write_text(jsonio.dumps(res, indent=2))
     cleanup(info)
     return res
 
 
 if __name__ == "__main__":
-    from trajhf_rl.training.recipes import run_script
+    from trajhf_rl.training.recipes import run_script, show_result
 
-    run_script(main, lambda r: print(json.dumps({k: v for k, v in r.items() if k != "calibration"}, indent=2)))
+    run_script(main, lambda r: show_result({k: v for k, v in r.items() if k != "calibration"}))

@@ -1,4 +1,7 @@
-"""The ``trajhf-rl`` command line: data generation and inspection (more tools join in later stages)."""
+"""The ``trajhf-rl`` command line: data generation and inspection, preference mining, the training
+recipes (``train pretrain|finetune|reward-model|experiment``), the one-command pipeline, evaluation
+and human labeling. Heavy imports (torch, highway-env) happen only once a command runs, so ``--help``
+answers at once."""
 
 from __future__ import annotations
 
@@ -11,13 +14,28 @@ import sys
 import time
 from pathlib import Path
 
-from trajhf_rl.data.commonroad import CommonRoadError
-from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, stack_scenes, write_dataset
-from trajhf_rl.data.profiles import ProfileError, ScenarioSuite, StyleProfile
-from trajhf_rl.data.schema import RasterConfig, SceneSchema, SchemaError
-from trajhf_rl.modules.planner import CheckpointError
+from trajhf_rl import __version__, jsonio
 
 log = logging.getLogger("trajhf_rl")
+
+# the recipes that `trajhf-rl train NAME` runs (recipes/<path>.py)
+TRAIN_RECIPES = {
+    "pretrain": "pretrain/pretrain",
+    "finetune": "finetune/finetune",
+    "reward-model": "reward_model/train",
+    "experiment": "pipeline/experiment",
+}
+
+
+def _import_data_api() -> None:
+    """Import the dataset layer (torch, tensordict) into this module's namespace: called once a
+    command runs, so that parsing and ``--help`` stay light."""
+    global DatasetError, SceneDataset, check_output_dir, stack_scenes, write_dataset
+    global ScenarioSuite, StyleProfile, RasterConfig, SceneSchema
+    from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, stack_scenes, write_dataset
+    from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+    from trajhf_rl.data.schema import RasterConfig, SceneSchema
+
 
 DEFAULT_STYLES = ("normal", "aggressive", "defensive")
 MIXTURE = "normal:0.7,aggressive:0.15,defensive:0.15"  # the pretraining mixture (METHOD.md section 10)
@@ -234,7 +252,7 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
         )
         res["plot"] = str(p)
     if args.json:
-        print(json.dumps(res))
+        print(jsonio.dumps(res))
         return 0
     d, cv = res["diffusion"], res["constant_velocity"]
     print(f"{args.data} [{args.split}], {d['scenes']} scenes, K={args.k}")
@@ -280,11 +298,11 @@ def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
     if args.out:
         od = Path(args.out)
         od.mkdir(parents=True, exist_ok=True)
-        (od / "closed_loop.json").write_text(json.dumps(out, indent=2))
+        (od / "closed_loop.json").write_text(jsonio.dumps(out, indent=2))
         (od / "closed_loop.md").write_text(closed_loop_table({n: r["summary"] for n, r in results.items()}) + "\n")
         out["plot"] = str(save_closed_loop_plot(runs, od / "closed_loop_distributions.png"))
     if args.json:
-        print(json.dumps(out))
+        print(jsonio.dumps(out))
         return 0
     print(
         f"closed loop on {args.suite}: {args.episodes} episodes, replanning at {args.replan_hz} Hz, "
@@ -374,7 +392,7 @@ def cmd_label_boe(args: argparse.Namespace) -> int:
 
     res = Study(args.study).boe()
     if args.json:
-        print(json.dumps(res))
+        print(jsonio.dumps(res))
         return 0
     print(f"BOE of {res['model_1']} vs {res['model_2']} (style {res['style']}), human judges")
     print("| annotator | answers | BOE |")
@@ -467,18 +485,42 @@ def cmd_prefs_normal(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_pipeline(args: argparse.Namespace) -> int:
-    from trajhf_rl.training.recipes import load_recipe
+def cmd_train(args: argparse.Namespace) -> int:
+    """Run a training recipe: ``trajhf-rl train finetune [key=value ...]`` (``--help``, ``--print-config``)."""
+    from trajhf_rl.training.recipes import load_recipe, recipe_flags, show_result
 
-    mod = load_recipe("pipeline/pipeline")
-    out = args.out or f"runs/pipeline-{args.style}"
-    mod.main([f"style={args.style}", f"out={out}", *args.overrides])
+    mod = load_recipe(TRAIN_RECIPES[args.recipe])
+    if recipe_flags(mod, args.overrides, prog=f"trajhf-rl train {args.recipe}"):
+        return 0
+    show_result(mod.main(list(args.overrides)))
     return 0
 
 
+def cmd_pipeline(args: argparse.Namespace) -> int:
+    from trajhf_rl.training.recipes import load_recipe, recipe_flags
+
+    mod = load_recipe("pipeline/pipeline")
+    out = args.out or f"runs/pipeline-{args.style}"
+    argv = [f"style={args.style}", f"out={out}", *args.overrides]
+    if args.print_config:
+        recipe_flags(mod, ["--print-config", *argv])
+        return 0
+    mod.main(argv)
+    return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """Argument parser whose help texts show each option's default (the sub-commands inherit it)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="trajhf-rl", description=__doc__)
-    p.add_argument("-v", "--verbose", action="store_true")
+    p = _Parser(prog="trajhf-rl", description=__doc__)
+    p.add_argument("-v", "--verbose", action="store_true", help="tracebacks and INFO logging")
+    p.add_argument("--version", action="version", version=f"trajhf-rl {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     data = sub.add_parser("data", help="generate and inspect scene datasets").add_subparsers(
         dest="data_cmd", required=True
@@ -563,8 +605,20 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("pipeline", help="the whole pipeline for one style (data .. finetuning .. report)")
     pl.add_argument("--style", required=True)
     pl.add_argument("--out", default=None, help="run folder (default runs/pipeline-STYLE)")
+    pl.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     pl.add_argument("overrides", nargs="*", help="config overrides key=value (recipes/pipeline/config.yaml)")
     pl.set_defaults(func=cmd_pipeline)
+
+    tr = sub.add_parser(
+        "train",
+        help="run a training recipe: pretrain | finetune | reward-model | experiment",
+        description="Run a training recipe with key=value overrides of its config. "
+        "`trajhf-rl train NAME --help` lists the recipe's keys and defaults; --print-config prints the "
+        "resolved config.",
+    )
+    tr.add_argument("recipe", choices=tuple(TRAIN_RECIPES), help="which recipe")
+    tr.add_argument("overrides", nargs=argparse.REMAINDER, help="key=value overrides, --help, --print-config")
+    tr.set_defaults(func=cmd_train)
 
     ev = sub.add_parser("eval", help="evaluate models").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("planner", help="open-loop metrics of a planner beside the baselines")
@@ -648,20 +702,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _import_data_api()
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
     try:
         return int(args.func(args) or 0)
-    except (
-        ProfileError,
-        DatasetError,
-        CommonRoadError,
-        SchemaError,
-        CheckpointError,
-        ValueError,
-        FileNotFoundError,
-    ) as e:
+    except (ValueError, FileNotFoundError) as e:  # data, schema, profile, config and checkpoint errors
         if args.verbose:
             raise
         print(f"trajhf-rl: error: {e}", file=sys.stderr)

@@ -1,7 +1,8 @@
 """Driving-style profiles and scenario suites, read from YAML files in ``envs/``.
 
 A name is resolved as a path to a YAML file if one exists, else as ``<envs>/styles/<name>.yaml``
-(or ``suites/``), where ``<envs>`` is ``$TRAJHF_ENVS_DIR`` or the repository's ``envs/``.
+(or ``suites/``), where ``<envs>`` is ``$TRAJHF_ENVS_DIR``, else the checkout's top-level ``envs/``,
+else the copy installed with the package (``trajhf_rl/_envs``, shipped in the wheel).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import yaml
 
 _REPO_ENVS = Path(__file__).resolve().parents[3] / "envs"
+_INSTALLED_ENVS = Path(__file__).resolve().parents[1] / "_envs"
 
 
 class ProfileError(ValueError):
@@ -21,7 +23,9 @@ class ProfileError(ValueError):
 
 def envs_dir() -> Path:
     """The folder holding ``styles/`` and ``suites/``."""
-    return Path(os.environ.get("TRAJHF_ENVS_DIR", _REPO_ENVS))
+    if "TRAJHF_ENVS_DIR" in os.environ:
+        return Path(os.environ["TRAJHF_ENVS_DIR"])
+    return _REPO_ENVS if (_REPO_ENVS / "styles").is_dir() else _INSTALLED_ENVS
 
 
 def available(kind: str) -> list[str]:

@@ -118,9 +118,6 @@ def closed_loop_table(results: dict[str, dict]) -> str:
 
 def save_closed_loop_plot(runs: dict[str, list], path: str | os.PathLike) -> Path:
     """Speed and time-headway distributions of the planner-driven frames, one line per planner."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))

@@ -4,15 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import matplotlib.pyplot as plt  # the backend is the user's (matplotlib picks Agg where there is no display)
+import numpy as np
+import torch
+from tensordict import TensorDict
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
-
-from trajhf_rl.data.schema import SceneSchema  # noqa: E402
+from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.keys import SCENE  # noqa: E402
 
 

@@ -68,9 +68,6 @@ def calibration(model, pairs: TensorDict, bins: int = 10) -> dict:
 
 
 def save_calibration_plot(cal: dict, path: str | Path, title: str = "") -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(3.6, 3.4))

@@ -1,27 +1,96 @@
-"""Locate and import the repository's recipe scripts (``recipes/<name>.py``) as modules.
+"""Locate and import the recipe scripts (``recipes/<name>.py``) as modules, and run them.
 
-The recipes are thin scripts, not part of the installed package; the CLI, the pipeline recipe
-and the tests call their ``main(argv)`` through :func:`load_recipe`.
+The recipes live at the repository's top level (``recipes/``) and ship in the wheel as the package
+data ``trajhf_rl._recipes``: a clone and a regular ``pip install .`` find the same files. The CLI
+(``trajhf-rl train ...``), the pipeline recipe and the tests call their ``main(argv)`` through
+:func:`load_recipe`; every recipe answers ``--help`` and ``--print-config`` (:func:`recipe_flags`).
+
+Example:
+    >>> mod = load_recipe("finetune/finetune")
+    >>> mod.DEFAULT_CONFIG.name
+    'config.yaml'
 """
 
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 from types import ModuleType
 
-RECIPES_DIR = Path(__file__).resolve().parents[3] / "recipes"
+_CHECKOUT_RECIPES = Path(__file__).resolve().parents[3] / "recipes"
+
+
+def recipes_dir() -> Path:
+    """The folder of the recipe scripts: the checkout's ``recipes/`` (a clone or ``pip install -e .``),
+    else the copy installed with the package (``trajhf_rl/_recipes``)."""
+    if (_CHECKOUT_RECIPES / "finetune" / "finetune.py").is_file():
+        return _CHECKOUT_RECIPES
+    installed = Path(__file__).resolve().parents[1] / "_recipes"
+    if installed.is_dir():
+        return installed
+    raise FileNotFoundError(
+        f"the recipes are neither in a checkout ({_CHECKOUT_RECIPES}) nor installed with the package ({installed})"
+    )
+
+
+RECIPES_DIR = recipes_dir()
 
 
 def load_recipe(name: str) -> ModuleType:
     """``load_recipe("pretrain/pretrain")`` imports ``recipes/pretrain/pretrain.py`` (a fresh module each call)."""
     path = RECIPES_DIR / (name if name.endswith(".py") else f"{name}.py")
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such recipe (the recipes ship with the repository: pip install -e .)")
+        known = sorted(str(q.relative_to(RECIPES_DIR).with_suffix("")) for q in RECIPES_DIR.glob("*/*.py"))
+        raise FileNotFoundError(f"{path}: no such recipe (recipes: {', '.join(known)})")
     spec = importlib.util.spec_from_file_location(f"trajhf_recipe_{path.parent.name}_{path.stem}", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def recipe_help(mod: ModuleType, prog: str | None = None) -> str:
+    """A recipe's help text: its docstring, how overrides work, and its config file (keys, defaults and
+    the comments that explain them)."""
+    cfg = getattr(mod, "DEFAULT_CONFIG", None)
+    prog = prog or f"python {Path(mod.__file__).relative_to(RECIPES_DIR.parent)}"
+    lines = [
+        f"usage: {prog} [key=value ...] [--print-config] [-v]",
+        "",
+        (mod.__doc__ or "").strip(),
+        "",
+        "Overrides are dotted keys of the config below (section.key=value, values as YAML); an unknown key",
+        "or a value of the wrong type is an error. --print-config prints the resolved config and exits;",
+        "-v shows tracebacks.",
+    ]
+    if cfg is not None and Path(cfg).is_file():
+        lines += ["", f"config ({Path(cfg).name}, the defaults):", "", Path(cfg).read_text().rstrip()]
+    return "\n".join(lines) + "\n"
+
+
+def recipe_flags(mod: ModuleType, argv: list[str], prog: str | None = None) -> bool:
+    """Answer ``-h``/``--help`` (the recipe's help) and ``--print-config`` (the config after the other
+    arguments' overrides, as YAML) on stdout; True when one was answered (the recipe is not run)."""
+    if "-h" in argv or "--help" in argv:
+        sys.stdout.write(recipe_help(mod, prog))
+        return True
+    if "--print-config" in argv:
+        import yaml
+
+        from trajhf_rl.training.config import load_config
+
+        rest = [a for a in argv if a != "--print-config"]
+        sys.stdout.write(yaml.safe_dump(load_config(mod.DEFAULT_CONFIG, rest), sort_keys=False))
+        return True
+    return False
+
+
+def show_result(result) -> None:
+    """Print a recipe's result dict as JSON (NaN and infinities as null)."""
+    from trajhf_rl.jsonio import dumps
+
+    if result is not None:
+        print(dumps(result, indent=2))
 
 
 def run_script(main, show=None) -> None:
@@ -29,12 +98,14 @@ def run_script(main, show=None) -> None:
     (1 for an unforeseen error); ``-v`` anywhere on the command line (or ``TRAJHF_DEBUG=1``) shows the
     traceback instead. ``show`` prints the result (default: nothing)."""
     import os
-    import sys
 
+    mod = sys.modules.get(getattr(main, "__module__", ""))
     verbose = "-v" in sys.argv[1:] or os.environ.get("TRAJHF_DEBUG") == "1"
     if "-v" in sys.argv[1:]:
         sys.argv = [a for a in sys.argv if a != "-v"]
     try:
+        if mod is not None and recipe_flags(mod, sys.argv[1:]):
+            return
         out = main()
     except KeyboardInterrupt:
         sys.stderr.write("interrupted; the run resumes with the same command\n")

@@ -79,12 +79,33 @@ def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, drop_last: boo
     return [perm[i : i + batch_size] for i in range(0, stop, batch_size)]
 
 
+LOGGERS = {  # TorchRL's loggers: name -> (module it needs, pip install hint)
+    "csv": (None, None),
+    "tensorboard": ("tensorboard", "pip install 'trajhf-rl[tensorboard]'"),
+    "wandb": ("wandb", "pip install wandb (and `wandb login`, or WANDB_MODE=offline)"),
+    "mlflow": ("mlflow", "pip install mlflow (runs are stored under the run folder's logs/)"),
+    "trackio": ("trackio", "pip install trackio"),
+}
+
+
 def make_logger(kind: str, log_dir: str | Path, name: str = "logs"):
-    """A TorchRL logger: ``csv`` (default) or ``tensorboard``."""
+    """A TorchRL logger (``torchrl.record.loggers.get_logger``): ``csv`` (default), ``tensorboard``,
+    ``wandb``, ``mlflow`` or ``trackio``; a missing backend is a one-line error with its install command.
+
+    Example:
+        >>> import tempfile
+        >>> make_logger("csv", tempfile.mkdtemp()).__class__.__name__
+        'CSVLogger'
+    """
+    import importlib.util
+
     from torchrl.record.loggers import get_logger
 
-    if kind not in ("csv", "tensorboard"):
-        raise ValueError(f"logger must be 'csv' or 'tensorboard', got {kind!r}")
+    if kind not in LOGGERS:
+        raise ValueError(f"logger must be one of {', '.join(LOGGERS)}, got {kind!r}")
+    module, hint = LOGGERS[kind]
+    if module is not None and importlib.util.find_spec(module) is None:
+        raise ValueError(f"logger={kind} needs the {module} package, which is not installed: {hint}")
     return get_logger(kind, logger_name=str(log_dir), experiment_name=name)
 
 

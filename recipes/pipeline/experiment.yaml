@@ -79,7 +79,7 @@ ablations:                          # each point: the base row with these overri
     plot: alpha (KL weight)          # numeric points: a plot of the style split and the normal split against alpha
     logx: true
     seeds: 1
-    points: {"0.1": {grpo.alpha: 0.1}, "0.2": {grpo.alpha: 0.2}, "0.3": {grpo.alpha: 0.3}, "0.5": {grpo.alpha: 0.5},
+    points: {"0.1": {grpo.alpha: 0.1}, "0.15": {grpo.alpha: 0.15}, "0.2": {grpo.alpha: 0.2}, "0.3": {grpo.alpha: 0.3}, "0.5": {grpo.alpha: 0.5},
              "1.0": {grpo.alpha: 1.0}}
   paper:
     title: the paper's DPGRPO

@@ -25,6 +25,7 @@ from trajhf_rl.envs.denoising import DenoisingEnv, SceneSource, make_policy
 from trajhf_rl.envs.rewards import NegativeADEReward
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.modules.policy import planner_step
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 
 
@@ -108,7 +109,7 @@ def main() -> None:
         parts["loss"].append(time.perf_counter() - t)
         t = time.perf_counter()
         opt.zero_grad()
-        (out["loss_rl"] + out["loss_bc"]).backward()
+        (out["loss_objective"] + out["loss_bc"]).backward()
         opt.step()
         parts["backward"].append(time.perf_counter() - t)
     collector.shutdown()
@@ -122,7 +123,7 @@ def main() -> None:
 
     @torch.no_grad()
     def grouped():
-        return policy.module[0].module(x, t, uid)
+        return planner_step(policy)(x, t, uid)
 
     @torch.no_grad()
     def per_row():

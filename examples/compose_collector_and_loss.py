@@ -39,9 +39,9 @@ optim = torch.optim.Adam([p for p in planner.parameters() if p.requires_grad], l
 
 for i, batch in enumerate(collector):  # batch: [B*K, T] transitions
     advantage(batch)  # writes "advantage" [B*K, T, 1]
-    losses = loss_fn(batch)  # loss_rl, loss_bc + detached diagnostics
+    losses = loss_fn(batch)  # loss_objective, loss_bc + detached diagnostics
     optim.zero_grad()
-    (losses["loss_rl"] + losses["loss_bc"]).backward()
+    (losses["loss_objective"] + losses["loss_bc"]).backward()
     optim.step()
     print(f"iter {i}: reward {losses['reward_mean'].item():.3f}  kl_ref {losses['kl_ref'].item():.4f}")
 collector.shutdown()

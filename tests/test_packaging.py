@@ -7,11 +7,11 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import tomllib
 import zipfile
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from trajhf_rl import jsonio
 
@@ -28,7 +28,9 @@ def test_pyproject_lists_every_package_and_recipe_folder():
         f"trajhf_rl._recipes.{d.name}" for d in (REPO / "recipes").iterdir() if d.is_dir() and d.name != "__pycache__"
     }
     envs = {"trajhf_rl._envs"} | {f"trajhf_rl._envs.{d.name}" for d in (REPO / "envs").iterdir() if d.is_dir()}
-    assert listed == src | recipes | envs, f"pyproject [tool.setuptools] packages is out of date: {listed ^ (src | recipes | envs)}"
+    assert listed == src | recipes | envs, (
+        f"pyproject [tool.setuptools] packages is out of date: {listed ^ (src | recipes | envs)}"
+    )
 
 
 @pytest.fixture(scope="module")

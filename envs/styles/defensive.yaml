@@ -15,3 +15,7 @@ mobil:
   lane_change_min_acc_gain: 0.5
   lane_change_max_braking_imposed: 1.0
   lane_change_delay: 2.0
+finetune:                         # the DPGRPO settings measured for this style (docs/results.md, the alpha sweep):
+                                  # 0.1 moves the style most; no alpha holds the normal split within 1.5x while
+                                  # moving the EM plan by 20 % (the defensive reward model is the weaker one)
+  alpha: 0.1

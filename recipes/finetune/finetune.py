@@ -1,11 +1,15 @@
-"""Finetune a pretrained diffusion planner with DPGRPO (TorchRL collector + group-relative loss).
+"""Finetune a pretrained diffusion planner toward a style: DPGRPO, PPO, Diffusion-DPO or SL.
 
-    python recipes/finetune/finetune.py pretrained=DIR data=DIR [key=value ...]   (see config.yaml)
+    python recipes/finetune/finetune.py pretrained=DIR data=DIR [objective=grpo|ppo|dpo|sl] [key=value ...]
+    trajhf-rl train finetune [key=value ...]                              (--help: the keys and defaults)
 
-Top to bottom: config -> pretrained planner -> reward -> scene cache, DenoisingEnv, policy ->
-Collector -> advantage + loss (the reference is copied from the pretrained weights) ->
-optimiser -> logger -> resume -> RL loop -> supervised refresh -> export ``out/model``.
-Logs: train/reward_mean, train/kl_ref, train/loss_*, eval/min_ade..., time/collect, time/advantage,
+Top to bottom: config -> pretrained planner -> reward -> (online objectives: DenoisingEnv + policy,
+trajhf_rl.training.builders) -> the objective (trajhf_rl.objectives.factory.make_objective: its loss,
+estimator, parameters and data; the reference is copied from the pretrained weights) -> optimiser ->
+logger -> resume -> the objective's loop (a TorchRL collector for grpo/ppo, the dataset for sl/dpo)
+-> supervised refresh (online objectives) -> export ``out/model``. Every step is
+trajhf_rl.training.loop.optimizer_step. Logs: train/reward_mean, train/kl_ref, train/loss_objective
+(the policy term, every objective), train/loss_*, eval/min_ade..., time/collect, time/advantage,
 time/loss, time/backward. Killed runs resume from ``out/ckpt/last.pt``.
 """
 
@@ -17,27 +21,21 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
-from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from trajhf_rl import jsonio
 from trajhf_rl.data.dataset import SceneDataset
-from trajhf_rl.envs.denoising import DenoisingEnv, SceneSource, make_policy
 from trajhf_rl.envs.rewards import AnchoredReward, NegativeADEReward, RewardModelReward, StyleRuleReward
-from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.evaluation.rewards_eval import mean_reward_of_samples
 from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
-from trajhf_rl.objectives.ddpm import DDPMLoss
-from trajhf_rl.objectives.dpo import DiffusionDPOLoss
-from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
-from trajhf_rl.objectives.ppo import PPOWithReferenceKL, make_critic
-from trajhf_rl.preferences.pairs import build_pairs, planner_samples
+from trajhf_rl.objectives.factory import ObjectiveContext, make_objective, objective_spec
+from trajhf_rl.training.builders import make_collector, make_env_and_policy, make_regularizer_source
 from trajhf_rl.training.config import load_config
 from trajhf_rl.training.device import autocast, check_amp, resolve_device
-from trajhf_rl.training.distributed import average_gradients, cleanup, init_distributed, shard_batch
+from trajhf_rl.training.distributed import cleanup, init_distributed, shard_batch
+from trajhf_rl.training.loop import optimizer_step
 from trajhf_rl.training.state import (
     epoch_batches,
     load_state,
@@ -52,35 +50,18 @@ from trajhf_rl.training.state import (
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
 
-OBJECTIVES = ("grpo", "ppo", "dpo", "sl")
-
-
-def offline_stage(cfg, objective, planner, train, params, opt, info, logger, it, steps, seed, checkpoint, evaluate_fn):
-    """SL (eps-MSE on the style scenes D_p) or Diffusion-DPO (on preference pairs) for ``steps`` steps."""
-    oc = cfg["offline"]
-    device = next(planner.parameters()).device
-    g = torch.Generator(device=device).manual_seed(seed + 13)
-    if objective == "sl":
-        loss_fn, data = DDPMLoss(planner, generator=g), train
-    else:
-        if cfg["dpo"].get("pairs"):
-            data = TensorDict.load_memmap(cfg["dpo"]["pairs"])
-        else:  # pairs from D_p: the style trajectory beats a pretrained-planner sample
-            data = build_pairs(train, planner_samples(planner, train, int(cfg["dpo"]["q"]), seed=seed), None)
-        loss_fn = DiffusionDPOLoss(planner, beta=float(cfg["dpo"]["beta"]), generator=g)
+def offline_stage(cfg, obj, opt, planner, info, logger, it, steps, seed, checkpoint, evaluate_fn) -> int:
+    """An offline objective (SL: eps-MSE on D_p; DPO: pairs) for ``steps`` steps over ``obj.data``."""
+    data, device = obj.data, next(planner.parameters()).device
     n = data.batch_size[0]
-    bs = min(int(oc["batch_size"]), n)
+    bs = min(int(cfg["offline"]["batch_size"]), n)
     bs -= bs % info.world_size
     order = [b for e in range(steps) for b in epoch_batches(n, bs, seed, e)]
-    for step in tqdm(range(it, steps), desc=objective, disable=not cfg["progress"] or not info.is_main):
+    for step in tqdm(range(it, steps), desc=obj.name, disable=not cfg["progress"] or not info.is_main):
         planner.train()
         with autocast(device, cfg["amp"]):
-            out = loss_fn(data[shard_batch(order[step], info)].to(device))
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        average_gradients(params, info)
-        opt.step()
+            out = obj.loss(data[shard_batch(order[step], info)].to(device))
+        optimizer_step(obj.total(out, step), opt, obj.params, info=info)
         it = step + 1
         m = {f"train/{k}": v.item() for k, v in out.items()}
         if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == steps):
@@ -185,9 +166,7 @@ def resolve_inputs(cfg: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = resolve_inputs(load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv))
-    objective = cfg["objective"]
-    if objective not in OBJECTIVES:
-        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    spec = objective_spec(cfg["objective"])
     torch.set_num_threads(int(cfg["threads"]))
     info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 600)))
     out = Path(cfg["out"])
@@ -201,7 +180,7 @@ def main(argv: list[str] | None = None) -> dict:
     amp = check_amp(cfg.get("amp", "none"))
     planner = load_planner(cfg["pretrained"]).to(device)
     if not isinstance(planner, DiffusionPlanner):
-        raise ValueError(f"{cfg['pretrained']}: DPGRPO needs a diffusion planner, got {type(planner).__name__}")
+        raise ValueError(f"{cfg['pretrained']}: finetuning needs a diffusion planner, got {type(planner).__name__}")
     ds = SceneDataset(cfg["data"])
     if ds.schema != planner.schema:
         raise ValueError(f"{cfg['data']}: scene schema differs from the planner's")
@@ -222,59 +201,17 @@ def main(argv: list[str] | None = None) -> dict:
     for p in planner.encoder.parameters():
         p.requires_grad_(bool(gc["train_encoder"]))
 
-    # environment, policy, collector, loss (the reference is taken now, from the pretrained weights)
-    cache = SceneCache(capacity=4)
-    env = DenoisingEnv(
-        planner,
-        train,
-        reward,
-        num_scenes=int(gc["num_scenes"]),
-        group_size=int(gc["group_size"]),
-        shared_noise=bool(gc["shared_noise"]),
-        cache=cache,
-        seed=seed + 1000 * info.rank,  # every rank collects its own scenes and noise
-        device=device,
-        reward_on=str(gc.get("reward_on", "mean")),
-    )
-    policy = make_policy(
-        planner,
-        cache,
-        std_floor=float(gc["std_floor"]),
-        train_encoder=bool(gc["train_encoder"]),
-        spec=env.action_spec,
-        amp=amp,
-    )
-    advantage = GroupRelativeAdvantage(gamma=float(gc["gamma"]), std_floor=float(gc.get("adv_std_floor", 0.0)))
-    reg_source = None
-    if gc.get("regularizer_data") and int(gc.get("regularizer_scenes", 0)) > 0:
-        rds = SceneDataset(gc["regularizer_data"])
-        if rds.schema != planner.schema:
-            raise ValueError(f"grpo.regularizer_data={gc['regularizer_data']}: scene schema differs from the planner's")
-        reg_source = SceneSource(rds.split("train"), torch.Generator().manual_seed(seed + 17 + info.rank))
-    loss_fn = DPGRPOLoss(
-        policy,
-        alpha=float(gc["alpha"]),
-        clip_epsilon=gc["clip_epsilon"],
-        bc_chains=int(gc["bc_chains"]),
-        generator=torch.Generator(device=device).manual_seed(seed + 7 + info.rank),
-        regularizer=str(gc.get("regularizer", "bc")),
-        regularizer_source=reg_source,
-        regularizer_scenes=int(gc.get("regularizer_scenes", 0)) if reg_source is not None else 0,
-    )
-    params = [p for p in planner.parameters() if p.requires_grad]
-    if objective == "ppo":
-        pc = cfg["ppo"]
-        critic = make_critic(policy).to(device)
-        ppo_loss = PPOWithReferenceKL(
-            policy,
-            critic,
-            clip_epsilon=float(pc["clip_epsilon"]),
-            kl_coef=float(pc["kl_coef"]),
-            gamma=float(gc["gamma"]),
-            lmbda=float(pc["lmbda"]),
+    # environment and policy (online objectives), the objective (its reference is the pretrained weights)
+    env = policy = reg_source = None
+    if spec.online:
+        # every rank collects its own scenes and noise
+        env, policy = make_env_and_policy(
+            cfg, planner, train, reward, device=device, seed=seed + 1000 * info.rank, amp=amp
         )
-        params = params + list(critic.parameters())
-    opt = make_optimizer(params, lr=float(gc["lr"]))
+        reg_source = make_regularizer_source(cfg, planner.schema, seed=seed, rank=info.rank)
+    ctx = ObjectiveContext(cfg, planner, train, policy, device, seed, info.rank, reg_source)
+    obj = make_objective(cfg["objective"], ctx)
+    opt = make_optimizer(obj.params, lr=float(gc["lr"]))
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
     if info.is_main:
         record_config(out, cfg, force=bool(cfg.get("force_resume", False)))
@@ -286,13 +223,12 @@ def main(argv: list[str] | None = None) -> dict:
     if state is not None:
         planner.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
-        env.rng.set_state(state["env_rng"])
-        env.source.generator.set_state(state["source_rng"])
-        loss_fn.generator.set_state(state["loss_rng"])
+        if env is not None:
+            env.rng.set_state(state["env_rng"])
+            env.source.generator.set_state(state["source_rng"])
+        obj.load_state_dict(state.get("objective") or {})
         if reg_source is not None and state.get("reg_rng") is not None:
             reg_source.generator.set_state(state["reg_rng"])
-        if objective == "ppo" and state.get("critic") is not None:
-            critic.load_state_dict(state["critic"])
         it, stage, refresh_step, before = state["iteration"], state["stage"], state["refresh_step"], state["before"]
         if info.is_main:
             truncate_csv_logs(out / "logs", it + refresh_step)
@@ -309,11 +245,10 @@ def main(argv: list[str] | None = None) -> dict:
             {
                 "model": planner.state_dict(),
                 "optimizer": opt.state_dict(),
-                "env_rng": env.rng.get_state(),
-                "source_rng": env.source.generator.get_state(),
-                "loss_rng": loss_fn.generator.get_state(),
+                "env_rng": env.rng.get_state() if env is not None else None,
+                "source_rng": env.source.generator.get_state() if env is not None else None,
+                "objective": obj.state_dict(),
                 "reg_rng": reg_source.generator.get_state() if reg_source is not None else None,
-                "critic": critic.state_dict() if objective == "ppo" else None,
                 "iteration": it,
                 "stage": stage,
                 "refresh_step": refresh_step,
@@ -321,56 +256,38 @@ def main(argv: list[str] | None = None) -> dict:
             },
         )
 
-    iterations = int(gc["iterations"]) if objective in ("grpo", "ppo") else int(cfg["offline"]["steps"])
-    frames = env.batch_size[0] * env.T
-    if stage == "rl" and it < iterations and objective in ("dpo", "sl"):
+    iterations = int(gc["iterations"]) if spec.online else int(cfg["offline"]["steps"])
+    if stage == "rl" and it < iterations and not spec.online:
         it = offline_stage(
             cfg,
-            objective,
-            planner,
-            train,
-            params,
+            obj,
             opt,
+            planner,
             info,
             logger,
             it,
             iterations,
             seed,
-            lambda: (checkpoint(), None)[1],
+            checkpoint,
             lambda: evaluate(planner, val, reward, cfg),
         )
-    if stage == "rl" and it < iterations and objective in ("grpo", "ppo"):
-        collector = Collector(
-            env,
-            policy,
-            frames_per_batch=frames,
-            total_frames=frames * (iterations - it),
-            auto_register_policy_transforms=False,
-        )
-        bar = tqdm(total=iterations, initial=it, desc=objective, disable=not cfg["progress"] or not info.is_main)
+    if stage == "rl" and it < iterations and spec.online:
+        collector = make_collector(env, policy, iterations - it)
+        bar = tqdm(total=iterations, initial=it, desc=obj.name, disable=not cfg["progress"] or not info.is_main)
         tail_file = out / "train_tail.jsonl"  # the last iterations' diagnostics, for summary.json
         t_collect = time.perf_counter()
         for batch in collector:
             m: dict = {"time/collect": time.perf_counter() - t_collect}
             t0 = time.perf_counter()
-            if objective == "grpo":
-                advantage(batch)
-            else:
-                ppo_loss.compute_advantage(batch)
+            obj.estimator(batch)
             m["time/advantage"] = time.perf_counter() - t0
             for _ in range(int(gc["epochs"])):
                 t0 = time.perf_counter()
-                losses = loss_fn(batch) if objective == "grpo" else ppo_loss(batch)
-                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-                if objective == "ppo" and it < int(cfg["ppo"].get("critic_warmup", 0)):
-                    total = losses["loss_critic"]  # critic warm-up: fit V before the policy follows its advantages
+                losses = obj.loss(batch)
+                total = obj.total(losses, it)
                 m["time/loss"] = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                average_gradients(params, info)
-                torch.nn.utils.clip_grad_norm_(params, float(gc["grad_clip"]))
-                opt.step()
+                optimizer_step(total, opt, obj.params, info=info, grad_clip=float(gc["grad_clip"]))
                 m["time/backward"] = time.perf_counter() - t0
             it += 1
             m.update({f"train/{k}": v.item() for k, v in losses.items()})
@@ -394,11 +311,11 @@ def main(argv: list[str] | None = None) -> dict:
         stage = "refresh"
         checkpoint()
 
-    # supervised refresh: eps-MSE on the preference scenes (the style train split)
+    # supervised refresh: eps-MSE on the preference scenes (the style train split), after RL only
     rc = cfg["refresh"]
-    n_refresh = int(rc["steps"]) if objective in ("grpo", "ppo") else 0  # the refresh follows RL only
+    n_refresh = int(rc["steps"]) if spec.online else 0
     if stage == "refresh" and refresh_step < n_refresh:
-        ropt = make_optimizer(params, lr=float(rc["lr"]))
+        ropt = make_optimizer(obj.params, lr=float(rc["lr"]))
         g = torch.Generator(device=device).manual_seed(seed + 11 + refresh_step)
         bs = min(int(rc["batch_size"]), train.batch_size[0])
         bs -= bs % info.world_size
@@ -407,10 +324,7 @@ def main(argv: list[str] | None = None) -> dict:
             planner.train()
             with autocast(device, amp):
                 loss = planner.eps_loss(train[shard_batch(order[step], info)].to(device), generator=g).mean()
-            ropt.zero_grad(set_to_none=True)
-            loss.backward()
-            average_gradients(params, info)
-            ropt.step()
+            optimizer_step(loss, ropt, obj.params, info=info)
             logger.log_metrics({"refresh/loss": loss.item()}, step=iterations + step + 1)
         refresh_step = n_refresh
     stage = "done"
@@ -425,13 +339,13 @@ def main(argv: list[str] | None = None) -> dict:
         out / "model",
         extra={
             "finetuned_from": str(cfg["pretrained"]),
-            "objective": objective,
+            "objective": obj.name,
             "reward": cfg["reward"],
             "data": str(cfg["data"]),
         },
     )
     summary = {
-        "objective": objective,
+        "objective": obj.name,
         "before": before,
         "after": after,
         "iterations": iterations,

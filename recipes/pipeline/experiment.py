@@ -75,12 +75,22 @@ def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, e
         "checkpoint.every": 20,
         "threads": 1,
         "progress": "false",
-        **flatten(cfg.get("rl") or {}),
+        **rl_settings(cfg, style, objective),
         **flatten(extra),
     }
     if int(args.get("grpo.regularizer_scenes", 0) or 0) > 0 and not args.get("grpo.regularizer_data"):
         args["grpo.regularizer_data"] = base / "data" / "normal"  # the style's normal-driving train scenes
     return [f"{k}={'null' if v is None else v}" for k, v in args.items()]
+
+
+def rl_settings(cfg: dict, style: str, objective: str = "grpo") -> dict:
+    """The finetune settings every run of a style shares: ``rl``, then, for DPGRPO rows, the target
+    style file's ``finetune`` section (the DPGRPO settings measured for that style), as recipe keys."""
+    from trajhf_rl.data.profiles import style_finetune
+    from trajhf_rl.training.recipes import finetune_keys
+
+    own = finetune_keys(style_finetune(style_entry(cfg, style)[1])) if objective == "grpo" else {}
+    return {**flatten(cfg.get("rl") or {}), **own}
 
 
 def flatten(d: dict) -> dict:
@@ -149,16 +159,19 @@ def point_tag(cfg: dict, ab_name: str, ab: dict, label: str, style: str | None =
     style, or all the ablation's styles, and at least its seeds); a new tag otherwise."""
     ov = ab["points"][label] or {}
     base = row_spec(cfg, ab["base"])
-    rl = flatten(cfg.get("rl") or {})
+    styles = {style} if style else set(ablation_styles(cfg, ab))
+    obj = base["objective"]
+    rl = {k: v for s in sorted(styles) for k, v in rl_settings(cfg, s, obj).items()}
+    if style is None:  # one tag for every style: only settings the styles share
+        rl = {k: v for k, v in rl.items() if all(str(rl_settings(cfg, s, obj).get(k)) == str(v) for s in styles)}
     merged = {**rl, **flatten(base["set"])}
     if all(str(merged.get(k)) == str(v) for k, v in flatten(ov).items()):
         return ab["base"]
     point = {k: str(v) for k, v in {**merged, **flatten(ov)}.items()}
     n = int(ab.get("seeds", cfg["seeds"]))
-    styles = {style} if style else set(ablation_styles(cfg, ab))
     for tag in cfg["rows"]:
         r = row_spec(cfg, tag)
-        same = {k: str(v) for k, v in {**rl, **flatten(r["set"])}.items()} == point
+        same = {k: str(v) for k, v in {**rl, **flatten(r["set"])}.items()} == point  # rl: this objective's
         if same and r["objective"] == base["objective"] and r["seeds"] >= n and styles <= set(r["styles"]):
             return tag
     return f"{ab_name}-{label}"

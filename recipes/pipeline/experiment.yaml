@@ -13,10 +13,12 @@ docs: null                          # e.g. docs/results.md: where the Markdown r
 figures: null                       # e.g. docs/figures/experiments (default: OUT/figures)
 seeds: 3                            # rows and ablations may use fewer (their `seeds`): the 2-core CPU's budget
 workers: 2                          # finetune/evaluation processes (one torch thread each)
-rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults
+rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults;
+                                    # a style file's `finetune` section (envs/styles) then sets what was measured for
+                                    # that style (aggressive: alpha 0.5), and a row's or point's `set` comes last
   grpo:
     lr: 1.0e-4
-    alpha: 0.1                      # the paper's weight, here on the analytic KL (1.0 over-regularises: the rows)
+    alpha: 0.1                      # the KL weight of a style without its own (the sweep below: style vs normal split)
     iterations: 80
     num_scenes: 16
     group_size: 8
@@ -32,60 +34,52 @@ rl:                                 # every finetune run (any recipes/finetune k
 rows:                               # the comparison rows besides w/o FT: name, objective, overrides of `rl`
                                     # (optional `seeds: N` / `styles: [...]`: a row run on fewer)
   rl_alone: {name: RL alone, objective: grpo}
-  rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}, seeds: 1}
+  rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}}
   refresh_only: {name: refresh only, objective: grpo, set: {grpo.iterations: 0, refresh.steps: 50}}
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
-  ppo: {name: PPO, objective: ppo, seeds: 1}
+  ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
-  rl_alone_a1: {name: RL alone (alpha 1.0), objective: grpo, set: {grpo.alpha: 1.0}, seeds: 1, styles: [aggressive]}
-ablations:                          # each point: the base row with these overrides (a point equal to the base is its job);
-                                    # `seeds: N` runs an ablation on the first N seeds only. They were run around
-                                    # alpha 1.0 (the earlier default), on seed 0
-  reward_form:
-    title: reward form
-    base: rl_alone_a1
-    styles: [aggressive]
-    seeds: 1
-    points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
-  reward_on:
-    title: reward on
-    base: rl_alone_a1
-    styles: [aggressive]
-    seeds: 1
-    points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
-  std_floor:
-    title: group std floor
-    base: rl_alone_a1
-    styles: [aggressive]
-    seeds: 1
-    points: {"0.05": {grpo.adv_std_floor: 0.05}, "0": {grpo.adv_std_floor: 0.0}}
-  regularizer:
-    title: regulariser
-    base: rl_alone_a1
-    styles: [aggressive]
-    seeds: 1
-    points:
-      kl: {grpo.regularizer: kl}
-      bc: {grpo.regularizer: bc}
-  mixed_batch:
-    title: regulariser batch
-    base: rl_alone_a1
-    styles: [aggressive]
-    seeds: 1
-    points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
+ablations:                          # each point: the base row with these overrides (a point equal to the base, or to
+                                    # another row, is that row's job); `seeds: N` runs it on the first N seeds only
   alpha:
     title: regulariser weight alpha
     base: rl_alone
     plot: alpha (KL weight)          # numeric points: a plot of the style split and the normal split against alpha
     logx: true
     seeds: 1
-    points: {"0.1": {grpo.alpha: 0.1}, "0.15": {grpo.alpha: 0.15}, "0.2": {grpo.alpha: 0.2}, "0.3": {grpo.alpha: 0.3}, "0.5": {grpo.alpha: 0.5},
-             "1.0": {grpo.alpha: 1.0}}
+    points: {"0.1": {grpo.alpha: 0.1}, "0.15": {grpo.alpha: 0.15}, "0.2": {grpo.alpha: 0.2}, "0.3": {grpo.alpha: 0.3},
+             "0.5": {grpo.alpha: 0.5}, "1.0": {grpo.alpha: 1.0}}
+  reward_form:
+    title: reward form
+    base: rl_alone
+    styles: [aggressive]
+    points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
+  reward_on:
+    title: reward on
+    base: rl_alone
+    styles: [aggressive]
+    points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
+  std_floor:
+    title: group std floor
+    base: rl_alone
+    styles: [aggressive]
+    points: {"0.05": {grpo.adv_std_floor: 0.05}, "0": {grpo.adv_std_floor: 0.0}}
+  regularizer:
+    title: regulariser
+    base: rl_alone
+    styles: [aggressive]
+    points:
+      kl: {grpo.regularizer: kl}
+      bc: {grpo.regularizer: bc}
+  mixed_batch:
+    title: regulariser batch
+    base: rl_alone
+    styles: [aggressive]
+    points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
   paper:
     title: the paper's DPGRPO
     base: rl_alone
     styles: [aggressive]
-    seeds: 1
     points:
       ours: {}
       paper: {grpo.regularizer: bc, grpo.alpha: 0.1, grpo.regularizer_scenes: 0, grpo.reward_on: sample,

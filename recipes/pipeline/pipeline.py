@@ -22,15 +22,14 @@ from trajhf_rl import jsonio
 from trajhf_rl.cli import MIXTURE
 from trajhf_rl.cli import main as cli
 from trajhf_rl.data.dataset import SceneDataset, write_dataset
-from trajhf_rl.data.profiles import StyleProfile
+from trajhf_rl.data.profiles import StyleProfile, style_finetune
 from trajhf_rl.evaluation.comparison import compare_planners
 from trajhf_rl.evaluation.plots import save_scene_grid
 from trajhf_rl.keys import SCENE
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.training.config import load_config
-from trajhf_rl.training.recipes import load_recipe
-from trajhf_rl.training.state import flatten_config
+from trajhf_rl.training.recipes import finetune_keys, load_recipe
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 # data.setting -> the pretraining mixture (docs/pipeline.md). switch: the paper's setting, a normal
@@ -63,35 +62,28 @@ def _stage(name: str, done: Path, fn, log: dict) -> None:
         raise _StopAfter(name)
 
 
-FINETUNE_ALIASES = {"refresh_steps": "refresh.steps"}
-
-
 def finetune_overrides(fc: dict, normal_data: Path | None = None) -> list[str]:
-    """The pipeline's ``finetune`` section as overrides of recipes/finetune/config.yaml: a key of the
-    recipe's ``grpo`` section may be given bare (``lr`` -> ``grpo.lr``), any other recipe key with its
-    section (``ppo.kl_coef``) or at the top level (``objective``, ``device``). ``grpo.regularizer_data``
-    left null, with ``regularizer_scenes`` > 0, is the pipeline's normal-driving dataset."""
-    import yaml
-
-    recipe = yaml.safe_load((Path(__file__).parents[1] / "finetune" / "config.yaml").read_text())
-    out, given = [], set()
-    for k, v in flatten_config(fc).items():
-        head = k.split(".")[0]
-        if k in FINETUNE_ALIASES:
-            key = FINETUNE_ALIASES[k]
-        elif "." in k or (head in recipe and not isinstance(recipe[head], dict)):
-            key = k
-        elif k in recipe["grpo"]:
-            key = f"grpo.{k}"
-        else:
-            raise ValueError(f"finetune.{k}: not a key of recipes/finetune/config.yaml (nor of its grpo section)")
-        if key == "grpo.regularizer_data" and v is None:
-            continue
-        given.add(key)
-        out.append(f"{key}={'null' if v is None else v}")
-    if normal_data is not None and "grpo.regularizer_data" not in given and int(fc.get("regularizer_scenes", 0)) > 0:
+    """The pipeline's ``finetune`` section as overrides of recipes/finetune/config.yaml
+    (:func:`~trajhf_rl.training.recipes.finetune_keys`). ``grpo.regularizer_data`` left null, with
+    ``regularizer_scenes`` > 0, is the pipeline's normal-driving dataset."""
+    keys = finetune_keys(fc)
+    if keys.get("grpo.regularizer_data", "") is None:
+        del keys["grpo.regularizer_data"]
+    out = [f"{k}={'null' if v is None else v}" for k, v in keys.items()]
+    if normal_data is not None and "grpo.regularizer_data" not in keys and int(fc.get("regularizer_scenes", 0)) > 0:
         out.append(f"grpo.regularizer_data={normal_data}")
     return out
+
+
+def with_style_finetune(cfg: dict, argv: list[str]) -> dict:
+    """``cfg`` with the target style file's ``finetune`` section (the settings measured for that style)
+    applied to the pipeline's ``finetune`` section, except for keys given on the command line."""
+    given = {a.split("=", 1)[0][len("finetune.") :] for a in argv if a.startswith("finetune.") and "=" in a}
+    style = style_finetune(cfg["style"])
+    keep = {k: v for k, v in style.items() if k not in given}
+    if keep:
+        cfg = {**cfg, "finetune": {**cfg["finetune"], **keep}, "style_finetune": keep}
+    return cfg
 
 
 def split_dp(dp: Path, dp_rm: Path, dp_rl: Path, seed: int) -> None:
@@ -121,7 +113,8 @@ def _cli(args: list[str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else argv
+    cfg = with_style_finetune(load_config(DEFAULT_CONFIG, argv), argv)
     until = cfg.get("until")
     if until is not None and until not in STAGES:
         raise ValueError(f"until must be one of {', '.join(STAGES)} (or null), got {until!r}")

@@ -77,3 +77,30 @@ PREF = PreferenceKeys()
 SOURCES = ("highway", "commonroad")
 
 TRAJECTORY_KEY: NestedKey = "trajectory"  # [L, 3] the plan a reward scores (the DenoisingEnv's final x_0 in metres)
+
+
+@dataclass(frozen=True)
+class EnvKeys:
+    """Keys of the denoising environment and its actor (docs/dpgrpo.md has the specs).
+
+    Example:
+        >>> ENV.x_t, ENV.action_log_prob, ENV.reward
+        ('x_t', 'action_log_prob', ('next', 'reward'))
+    """
+
+    x_t: NestedKey = "x_t"  # [N, L, 2] the current noisy normalised action sequence
+    t: NestedKey = "t"  # [N, 1] int64 the diffusion step of x_t (T at reset)
+    scene_uid: NestedKey = "scene_uid"  # [N] int64 id of the scene in the scene cache
+    group_id: NestedKey = "group_id"  # [N] int64 the group (same scene) of the row
+    loc: NestedKey = "loc"  # [N, L, 2] the step's noise-free mean (the actor writes it beside the action)
+    scale: NestedKey = "scale"  # [N, L, 2] the step's std
+    action: NestedKey = "action"  # [N, L, 2] x_{t-1}
+    action_log_prob: NestedKey = "action_log_prob"  # [N] log pi(action | state), summed over L x 2
+    reward: NestedKey = ("next", "reward")  # [N, 1] r(o, x_0) at the last step, 0 before
+    done: NestedKey = ("next", "done")  # [N, 1] bool after the T-th step
+    advantage: NestedKey = "advantage"  # [N, T, 1] written by an advantage module
+    value_target: NestedKey = "value_target"  # [N, T, 1] (PPO)
+    state_value: NestedKey = "state_value"  # [N, T, 1] (PPO's critic)
+
+
+ENV = EnvKeys()

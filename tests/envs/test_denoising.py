@@ -125,7 +125,7 @@ def test_multiprocess_collector_and_loss_in_main(scenes, tmp_path):
         assert not set(groups[0].tolist()) & set(groups[1].tolist())  # workers never share a group id
         GroupRelativeAdvantage()(batch)
         out = loss(batch)
-        assert torch.isfinite(out["loss_rl"]) and out["loss_bc"].requires_grad
+        assert torch.isfinite(out["loss_objective"]) and out["loss_bc"].requires_grad
     col.shutdown()
 
 

@@ -31,7 +31,7 @@ def planner(scenes):
 
 def test_dpo_is_log2_at_the_reference(pairs):
     out = DiffusionDPOLoss(planner(pairs), beta=50.0, generator=torch.Generator().manual_seed(0))(pairs)
-    assert out["loss_dpo"].item() == pytest.approx(math.log(2.0), abs=1e-5)
+    assert out["loss_objective"].item() == pytest.approx(math.log(2.0), abs=1e-5)
     assert out["implicit_margin"].item() == pytest.approx(0.0, abs=1e-5)
 
 
@@ -81,7 +81,7 @@ def test_dpo_loss_matches_its_closed_form(pairs):
     margin = -3.5 * ((cur_w - ref_w) - (cur_l - ref_l))
     expected = -torch.nn.functional.logsigmoid(margin).mean()
     assert abs(margin.mean().item()) > 1e-3
-    torch.testing.assert_close(out["loss_dpo"].detach(), expected, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out["loss_objective"].detach(), expected, rtol=1e-4, atol=1e-5)
 
 
 def test_dpo_steps_prefer_winners_and_keep_the_reference(pairs):
@@ -92,11 +92,11 @@ def test_dpo_steps_prefer_winners_and_keep_the_reference(pairs):
     for _ in range(30):
         out = loss(pairs)
         opt.zero_grad()
-        out["loss_dpo"].backward()
+        out["loss_objective"].backward()
         opt.step()
     loss.generator = torch.Generator().manual_seed(5)
     after = loss(pairs)
-    assert after["loss_dpo"].item() < math.log(2.0) - 0.05
+    assert after["loss_objective"].item() < math.log(2.0) - 0.05
     assert after["reward_accuracy"].item() > 0.5
     assert (loss.ref_params == ref0).all()
     # the direction, measured outside the loss: the winners' denoising error fell relative to the
@@ -107,6 +107,6 @@ def test_dpo_steps_prefer_winners_and_keep_the_reference(pairs):
 
 def test_ddpm_loss_matches_planner_eps_loss(pairs):
     p = planner(pairs)
-    a = DDPMLoss(p, generator=torch.Generator().manual_seed(3))(pairs)["loss_eps"]
+    a = DDPMLoss(p, generator=torch.Generator().manual_seed(3))(pairs)["loss_objective"]
     b = p.eps_loss(pairs, generator=torch.Generator().manual_seed(3)).mean()
     torch.testing.assert_close(a, b)

@@ -71,7 +71,7 @@ def test_loss_keys_and_diagnostics(scenes):
     batch = next(collect(env, policy))
     GroupRelativeAdvantage()(batch)
     out = loss(batch)
-    assert out["loss_rl"].requires_grad and out["loss_bc"].requires_grad
+    assert out["loss_objective"].requires_grad and out["loss_bc"].requires_grad
     for k in ("clip_fraction", "kl_ref", "advantage_std", "reward_mean", "ratio"):
         assert not out[k].requires_grad
     assert out["kl_ref"].item() == pytest.approx(0.0, abs=1e-6)  # the policy is still the reference
@@ -90,7 +90,7 @@ def _one_step_delta(scenes, sign):
     before = policy.get_dist(obs.clone()).log_prob(batch["action"]).detach()
     out = loss(batch)
     opt.zero_grad()
-    out["loss_rl"].backward()
+    out["loss_objective"].backward()
     opt.step()
     after = policy.get_dist(obs.clone()).log_prob(batch["action"]).detach()
     return (after - before).mean(-1)  # per chain
@@ -115,7 +115,7 @@ def finetune(scenes, alpha, iters=25, lr=3e-3, seed=0):
         adv(batch)
         out = loss(batch)
         opt.zero_grad()
-        (out["loss_rl"] + out["loss_bc"]).backward()
+        (out["loss_objective"] + out["loss_bc"]).backward()
         opt.step()
         rewards.append(batch["next", "reward"][:, -1].mean().item())
         kls.append(out["kl_ref"].item())
@@ -143,7 +143,7 @@ def test_ratio_clip(scenes):
     for _ in range(3):
         out = loss(batch)
         opt.zero_grad()
-        out["loss_rl"].backward()
+        out["loss_objective"].backward()
         opt.step()
     assert loss(batch)["clip_fraction"].item() > 0
 
@@ -256,3 +256,53 @@ def test_bc_regulariser_on_mixed_scenes_with_other_keys(scenes, highway_scenes):
     GroupRelativeAdvantage()(batch)
     out = loss(batch)
     assert torch.isfinite(out["loss_bc"]) and out["loss_bc"].requires_grad
+
+
+def _chains(rewards: torch.Tensor, groups: torch.Tensor, T: int = 3) -> TensorDict:
+    r = torch.zeros(len(rewards), T, 1)
+    r[:, -1, 0] = rewards
+    done = torch.zeros(len(rewards), T, 1, dtype=torch.bool)
+    done[:, -1] = True
+    return TensorDict(
+        {"group_id": groups[:, None].expand(-1, T), "next": {"reward": r, "done": done}}, batch_size=[len(rewards), T]
+    )
+
+
+def test_group_advantage_matches_torchrl_mc_advantage():
+    """Parity with TorchRL's MCAdvantage (trajectory returns normalised within a group) at gamma = 1."""
+    from torchrl.objectives.llm import MCAdvantage
+
+    g = torch.Generator().manual_seed(0)
+    rewards, groups = torch.rand(12, generator=g), torch.arange(12) // 4
+    td = _chains(rewards, groups)
+    mc = MCAdvantage(grpo_size=4, prompt_key="group_id", trajectory_return="sum")
+    theirs = [out for i in range(12) if (out := mc.inv(td[i])) is not None]
+    theirs = torch.cat([o["advantage"].reshape(4, -1)[:, 0] for o in theirs])
+    ours = GroupRelativeAdvantage(gamma=1.0)(td)["advantage"][:, 0, 0]
+    torch.testing.assert_close(ours, theirs, atol=1e-4, rtol=1e-4)
+
+
+def test_group_advantage_set_keys():
+    td = _chains(torch.tensor([1.0, 3.0]), torch.zeros(2, dtype=torch.long))
+    td.rename_key_(("next", "reward"), ("next", "score"))
+    adv = GroupRelativeAdvantage(gamma=1.0).set_keys(reward=("next", "score"), advantage="adv")
+    out = adv(td)
+    torch.testing.assert_close(out["adv"][:, -1, 0], torch.tensor([-0.7071, 0.7071]), atol=1e-4, rtol=0)
+    assert "advantage" not in out.keys()
+    with pytest.raises(ValueError, match=r"\['bogus'\] are not keys of GroupRelativeAdvantage"):
+        adv.set_keys(bogus="x")
+
+
+def test_loss_value_estimator_is_the_group_advantage(scenes):
+    _, env, policy, loss = setup(scenes)
+    loss.make_value_estimator(gamma=0.5, std_floor=0.05)
+    assert isinstance(loss.value_estimator, GroupRelativeAdvantage) and loss.value_estimator.gamma == 0.5
+    (batch,) = collect(env, policy, 1)
+    expected = GroupRelativeAdvantage(gamma=0.5, std_floor=0.05)(batch.clone())["advantage"]
+    torch.testing.assert_close(loss.value_estimator(batch)["advantage"], expected)
+    loss.set_keys(advantage="adv2")  # forwarded: the estimator writes what the loss reads
+    assert loss.value_estimator.tensor_keys.advantage == "adv2"
+    from torchrl.objectives.utils import ValueEstimators
+
+    with pytest.raises(NotImplementedError, match="GAE\\) is PPOWithReferenceKL's"):
+        loss.make_value_estimator(ValueEstimators.GAE)

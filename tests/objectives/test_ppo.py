@@ -61,3 +61,18 @@ def test_optimizer_refuses_a_parameter_twice():
     lin = torch.nn.Linear(3, 1)
     with pytest.raises(ValueError, match="more than once"):
         make_optimizer([*lin.parameters(), lin.weight], lr=1e-3)
+
+
+def test_ppo_set_keys_and_value_estimator_reach_the_wrapped_loss(scenes):
+    from torchrl.objectives.utils import ValueEstimators
+    from torchrl.objectives.value import TD0Estimator
+
+    _, _, policy, _ = setup(scenes, alpha=0.0)
+    loss = PPOWithReferenceKL(policy, make_critic(policy))
+    loss.set_keys(advantage="adv2", value_target="vt2")
+    assert loss.ppo.tensor_keys.advantage == "adv2" and loss.gae.tensor_keys.value_target == "vt2"
+    assert loss.tensor_keys.advantage == "adv2"
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.9)
+    assert isinstance(loss.value_estimator, TD0Estimator) and loss.gae is loss.value_estimator
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss.set_keys(bogus="x")

@@ -64,7 +64,7 @@ def test_finetune_runs_logs_and_keeps_pretrained(setup, tmp_path):
     for name in (
         "train/reward_mean",
         "train/kl_ref",
-        "train/loss_rl",
+        "train/loss_objective",
         "train/loss_bc",
         "time/collect",
         "time/loss",
@@ -132,7 +132,7 @@ def test_ppo_critic_warmup_leaves_the_policy_unchanged(setup, tmp_path):
     after = load_planner(out / "model").state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)  # only the critic trained
     state = torch.load(out / "ckpt" / "last.pt", weights_only=False)
-    assert state["critic"] is not None
+    assert state["objective"]["modules"]["critic"] is not None
 
 
 def test_data_fraction_subsets_the_train_split(setup, tmp_path):

@@ -56,12 +56,13 @@ def test_experiment_script_tables_intervals_and_resume(tmp_path):
         f"docs={tmp_path / 'results.md'}",
         "seeds=2",
         "workers=2",
-        "rows={rl_alone: {name: RL alone}, sl: {name: SL, objective: sl, set: {offline.steps: 2}}}",
+        "rows={rl_alone: {name: RL alone}, sl: {name: SL, objective: sl, set: {offline.steps: 2}}, "
+        "rl_nofloor: {name: RL no floor, set: {grpo.adv_std_floor: 0.0}}}",
         "rl.grpo.iterations=2",
         "rl.grpo.num_scenes=2",
         "rl.grpo.group_size=2",
         "rl.grpo.regularizer_scenes=2",
-        "ablations={floor: {base: rl_alone, points: {'0.05': {grpo.adv_std_floor: 0.05}, "
+        "ablations={floor: {base: rl_alone, plot: floor, points: {'0.05': {grpo.adv_std_floor: 0.05}, "
         "'0': {grpo.adv_std_floor: 0.0}}}}",
         "dpo_beta_sweep={style: aggressive, values: [5.0]}",
         "evaluate.k=2",
@@ -70,7 +71,7 @@ def test_experiment_script_tables_intervals_and_resume(tmp_path):
     exp = load_recipe("pipeline/experiment")
     res = exp.main(args)
     rows = res["styles"]["aggressive"]["style"]
-    assert set(rows) == {"w/o FT", "SL", "RL alone"}
+    assert set(rows) == {"w/o FT", "SL", "RL alone", "RL no floor"}
     cell = rows["RL alone"]["min_ade"]
     assert cell["n"] == 2 and cell["ci95"] >= 0  # a mean and an interval over the two seeds
     assert 0 <= rows["SL"]["boe_oracle"]["mean"] <= 1
@@ -78,7 +79,8 @@ def test_experiment_script_tables_intervals_and_resume(tmp_path):
     assert b["boe_oracle"]["mean"] == pytest.approx(b["boe_oracle_wins"]["mean"] + b["boe_oracle_ties"]["mean"])
     assert rows["RL alone"]["kl_ref"]["n"] == 2 and "kl_ref" not in rows["SL"]  # RL diagnostics, RL rows only
     points = res["ablations"]["floor"]["aggressive"]
-    assert set(points) == {"0.05 (RL alone)", "0"}
+    assert set(points) == {"0.05 (RL alone)", "0 (RL no floor)"}  # a point equal to a row is that row's job
+    assert (out / "figures" / "ablation_floor_aggressive.png").is_file()  # a numeric ablation is plotted
     text = (tmp_path / "results.md").read_text()
     assert "Code version `" in text and "EM ADE" in text and "oracle wins" in text
     assert "### Ablation: floor (aggressive)" in text and "beta = 5.0" in text
@@ -156,3 +158,23 @@ def test_finetune_section_is_forwarded_whole():
     ]
     with pytest.raises(ValueError, match="finetune.bogus: not a key"):
         pipe.finetune_overrides({"bogus": 1})
+
+
+def test_style_file_finetune_settings_apply_under_the_command_line(tmp_path, monkeypatch):
+    """A style file's ``finetune`` section sets the pipeline's finetune keys, except those given on
+    the command line; a style without one changes nothing; a malformed section names the file."""
+    pipe = _recipe()
+    styles = tmp_path / "styles"
+    styles.mkdir()
+    base = (Path(__file__).resolve().parents[2] / "envs" / "styles" / "aggressive.yaml").read_text()
+    base = "\n".join(line for line in base.splitlines() if not line.startswith(("finetune:", "  alpha:")))
+    (styles / "mine.yaml").write_text(base.replace("name: aggressive", "name: mine") + "\nfinetune:\n  alpha: 0.7\n")
+    (styles / "plain.yaml").write_text(base.replace("name: aggressive", "name: plain"))
+    (styles / "bad.yaml").write_text(base + "\nfinetune: [1, 2]\n")
+    monkeypatch.setenv("TRAJHF_ENVS_DIR", str(tmp_path))
+    cfg = {"style": "mine", "finetune": {"alpha": 0.1, "lr": 1e-4}}
+    assert pipe.with_style_finetune(cfg, [])["finetune"] == {"alpha": 0.7, "lr": 1e-4}
+    assert pipe.with_style_finetune(cfg, ["finetune.alpha=0.2"])["finetune"]["alpha"] == 0.1  # the user's wins
+    assert pipe.with_style_finetune({**cfg, "style": "plain"}, [])["finetune"]["alpha"] == 0.1
+    with pytest.raises(ValueError, match=r"bad.yaml: field 'finetune' must be a mapping"):
+        pipe.with_style_finetune({**cfg, "style": "bad"}, [])

@@ -56,6 +56,25 @@ def _load_yaml(path: Path) -> dict:
     return data
 
 
+def style_finetune(name: str) -> dict:
+    """A style file's optional ``finetune:`` section: the RL settings measured for that style (keys
+    of the pipeline's ``finetune`` section, e.g. ``alpha: 0.5``), applied under the user's overrides
+    by the pipeline and the experiment script. Empty when the file has none (a user style).
+
+    Example:
+        >>> style_finetune("aggressive")["alpha"] > 0
+        True
+    """
+    path = _resolve(name, "styles")
+    sec = _load_yaml(path).get("finetune") or {}
+    if not isinstance(sec, dict):
+        raise ProfileError(f"{path}: field 'finetune' must be a mapping of finetune keys, got {sec!r}")
+    for k, v in sec.items():
+        if isinstance(v, dict | list):
+            raise ProfileError(f"{path}: finetune.{k} must be a single value, got {v!r}")
+    return dict(sec)
+
+
 @dataclass(frozen=True)
 class StyleProfile:
     """IDM/MOBIL parameters that define a driving style.

@@ -34,63 +34,18 @@ Conditions are encoded once per scene at reset (stored in the cache, never in th
 from __future__ import annotations
 
 import torch
-import torch.distributions as D
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
-from torchrl.modules import ProbabilisticActor
 
+from trajhf_rl.data.source import SceneSource
 from trajhf_rl.envs.rewards import SCENE_UID_KEY, TRAJECTORY_KEY
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import DiffusionPlanner
-from trajhf_rl.training.device import autocast, check_amp
+from trajhf_rl.modules.policy import PlannerStep, TrajectoryNormal, make_policy
 
-
-class TrajectoryNormal(D.Independent):
-    """Diagonal Gaussian over a whole [.., L, 2] action (both dims are the event).
-
-    ``log_prob`` is the exact density: the sum over the L x 2 action entries.
-    """
-
-    num_params: int = 2
-
-    def __init__(self, loc: torch.Tensor, scale: torch.Tensor):
-        super().__init__(D.Normal(loc, scale), 2)
-
-    @property
-    def deterministic_sample(self) -> torch.Tensor:
-        return self.mean
-
-
-class SceneSource:
-    """Draws B scenes per reset from a scene TensorDict (e.g. a memmap split) or a replay buffer.
-
-    From a TensorDict the B scenes are distinct rows (drawn without replacement) and their row
-    indices are returned as ids, so every process can find them again in the same store.
-    """
-
-    def __init__(self, source, generator: torch.Generator | None = None):
-        self.source = source
-        self.generator = generator or torch.Generator().manual_seed(0)
-
-    @property
-    def store(self) -> TensorDictBase | None:
-        return self.source if isinstance(self.source, TensorDictBase) else None
-
-    def __call__(self, b: int) -> tuple[TensorDict, torch.Tensor | None]:
-        if isinstance(self.source, TensorDictBase):
-            n = self.source.batch_size[0]
-            if b > n:
-                raise ValueError(f"asked for {b} distinct scenes per batch from a source of {n}")
-            idx = torch.randperm(n, generator=self.generator)[:b]
-            return self.source[idx].clone(), idx
-        if hasattr(self.source, "sample"):
-            return self.source.sample(b).clone(), None
-        if callable(self.source):
-            return self.source(b), None
-        raise TypeError(f"scene source must be a TensorDict, a replay buffer or a callable, got {type(self.source)}")
+__all__ = ["DenoisingEnv", "SceneSource", "PlannerStep", "TrajectoryNormal", "make_policy", "denoising_env_factory"]
 
 
 class DenoisingEnv(EnvBase):
@@ -227,95 +182,6 @@ class DenoisingEnv(EnvBase):
         td.set(TRAJECTORY_KEY, self.planner.actions_to_plans(x0))
         td.set(SCENE_UID_KEY, scene_uid)  # lets a learned reward encode each scene once, not K times
         return self.reward_fn(td).float()
-
-
-class PlannerStep(nn.Module):
-    """The planner's reverse step as a policy head: (x_t, t, scene_uid) -> (loc, scale).
-
-    Rows are grouped by scene: the conditions of each *unique* scene are looked up in the cache
-    (no grad) or, when ``train_encoder`` and gradients are on, re-encoded once from the cached
-    scenes; the denoiser then runs all rows of a scene against one condition set.
-    """
-
-    def __init__(
-        self,
-        planner: DiffusionPlanner,
-        cache: SceneCache,
-        *,
-        std_floor: float = 0.1,
-        train_encoder: bool = False,
-        amp: str = "none",
-    ):
-        super().__init__()
-        self.planner, self.cache = planner, cache
-        self.std_floor, self.train_encoder = std_floor, train_encoder
-        self.amp = check_amp(amp)
-
-    def conditions(self, uids: torch.Tensor) -> TensorDict:
-        dev = next(self.planner.parameters()).device
-        if self.train_encoder and torch.is_grad_enabled():
-            return self.planner.encode(self.cache.scenes(uids).to(dev))
-        cond = self.cache.conditions(uids)
-        if cond is None:  # e.g. a policy in another process than the env: encode once, then cache
-            with torch.no_grad():
-                cond = self.planner.encode(self.cache.scenes(uids).to(dev))
-            self.cache.put_conditions(uids, cond)
-        return cond.to(dev)
-
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, scene_uid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        with autocast(x_t.device, self.amp):
-            mean, std = self._forward(x_t, t, scene_uid)
-        return mean.float(), std.float()  # the distribution and its log-prob stay in float32
-
-    def _forward(
-        self, x_t: torch.Tensor, t: torch.Tensor, scene_uid: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        lead = x_t.shape[:-2]
-        x = x_t.reshape(-1, *x_t.shape[-2:])
-        tt = t.reshape(-1)
-        uid = scene_uid.reshape(-1)
-        uniq, inv, counts = torch.unique(uid, return_inverse=True, return_counts=True)
-        order = torch.argsort(inv, stable=True)
-        cond = self.conditions(uniq)
-        if bool((counts == counts[0]).all()):
-            c = int(counts[0])
-            xg = x[order].reshape(len(uniq), c, *x.shape[-2:])
-            tg = tt[order].reshape(len(uniq), c)
-            mean, std = self.planner.step_distribution(xg, tg, cond, self.std_floor)
-            mean = mean.reshape(-1, *x.shape[-2:])
-            std = std.reshape(-1, *x.shape[-2:])
-            out_m, out_s = torch.empty_like(mean), torch.empty_like(std)
-            out_m[order], out_s[order] = mean, std
-        else:  # uneven groups: one condition row per action row
-            rows = cond[inv]
-            out_m, out_s = self.planner.step_distribution(x.unsqueeze(1), tt.unsqueeze(1), rows, self.std_floor)
-            out_m, out_s = out_m[:, 0], out_s[:, 0]
-        return out_m.reshape(*lead, *x.shape[-2:]), out_s.reshape(*lead, *x.shape[-2:])
-
-
-def make_policy(
-    planner: DiffusionPlanner,
-    cache: SceneCache,
-    *,
-    std_floor: float = 0.1,
-    train_encoder: bool = False,
-    spec=None,
-    amp: str = "none",
-) -> ProbabilisticActor:
-    """The planner step as a ``ProbabilisticActor`` over ``TrajectoryNormal`` (log-prob under ``action_log_prob``).
-
-    ``amp="bf16"`` runs the denoiser under bf16 autocast; loc and scale come back in float32.
-    """
-    step = PlannerStep(planner, cache, std_floor=std_floor, train_encoder=train_encoder, amp=amp)
-    module = TensorDictModule(step, in_keys=["x_t", "t", "scene_uid"], out_keys=["loc", "scale"])
-    return ProbabilisticActor(
-        module,
-        in_keys=["loc", "scale"],
-        out_keys=["action"],
-        distribution_class=TrajectoryNormal,
-        return_log_prob=True,
-        spec=spec,
-    )
 
 
 def _build_env(

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
+from trajhf_rl.keys import SCENE, NestedKey
+
 
 class DDPMLoss(LossModule):
-    """``loss_eps = mean ||eps - eps_theta(x_t, t, o)||^2`` with t ~ U{1..T}, over a scene batch.
+    """``loss_objective = mean ||eps - eps_theta(x_t, t, o)||^2`` with t ~ U{1..T}, over a scene batch.
 
     Example:
         >>> import torch
@@ -19,12 +23,21 @@ class DDPMLoss(LossModule):
         >>> from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
         >>> cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
         >>> planner = DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer(torch.zeros(8, 2), torch.ones(8, 2)))
-        >>> DDPMLoss(planner)(empty_scenes(4))["loss_eps"].requires_grad
+        >>> DDPMLoss(planner)(empty_scenes(4))["loss_objective"].requires_grad
         True
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        """The target trajectory the eps-MSE fits (``set_keys(future=...)``, e.g. another label)."""
+
+        future: NestedKey = SCENE.future
+
+    default_keys = _AcceptedKeys
+
     def __init__(self, planner, *, generator: torch.Generator | None = None):
         super().__init__()
+        self._set_deprecated_ctor_keys()
         self.planner = planner
         self.generator = generator
 
@@ -32,5 +45,7 @@ class DDPMLoss(LossModule):
         pass
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        if self.tensor_keys.future != SCENE.future:  # the planner reads the scene's future: point it at the target
+            tensordict = tensordict.clone(False).set(SCENE.future, tensordict.get(self.tensor_keys.future))
         per_scene = self.planner.eps_loss(tensordict, generator=self.generator)
-        return TensorDict({"loss_eps": per_scene.mean(), "eps_mse_std": per_scene.detach().std()}, batch_size=[])
+        return TensorDict({"loss_objective": per_scene.mean(), "eps_mse_std": per_scene.detach().std()}, batch_size=[])

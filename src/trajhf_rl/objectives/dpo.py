@@ -19,15 +19,15 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictParams
 from torchrl.objectives import LossModule
 
 from trajhf_rl.diffusion.actions import trajectory_to_actions
 from trajhf_rl.keys import PREF
+from trajhf_rl.modules.policy import frozen_copy
 
 
 class DiffusionDPOLoss(LossModule):
-    """``loss_dpo`` with diagnostics ``reward_accuracy`` (share of pairs with a positive implicit margin),
+    """``loss_objective`` with diagnostics ``reward_accuracy`` (share of pairs with a positive implicit margin),
     ``implicit_margin`` and ``mse_winner`` / ``mse_loser``.
     """
 
@@ -42,7 +42,7 @@ class DiffusionDPOLoss(LossModule):
         super().__init__()
         self._set_deprecated_ctor_keys()
         self.planner, self.beta, self.generator = planner, beta, generator
-        self.ref_params = TensorDictParams(TensorDict.from_module(planner).detach().clone(), no_convert=True)
+        self.ref_params = frozen_copy(planner)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -67,7 +67,7 @@ class DiffusionDPOLoss(LossModule):
         margin = -0.5 * self.beta * inner
         return TensorDict(
             {
-                "loss_dpo": -F.logsigmoid(margin).mean(),
+                "loss_objective": -F.logsigmoid(margin).mean(),
                 "reward_accuracy": (margin > 0).float().mean().detach(),
                 "implicit_margin": margin.mean().detach(),
                 "mse_winner": mse_w.mean().detach(),

@@ -35,16 +35,17 @@ the current policy with gradients.
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictParams
 from torch import nn
 from torchrl.objectives import LossModule
 
-from trajhf_rl.envs.denoising import PlannerStep, SceneSource
+from trajhf_rl.data.source import SceneSource
+from trajhf_rl.keys import ENV, NestedKey
 from trajhf_rl.modules.planner import DiffusionPlanner
+from trajhf_rl.modules.policy import PlannerStep, frozen_copy, gaussian_step_kl, planner_step, reference_mean
 
 _REG_UID_BASE = 1 << 50  # scene ids of the regulariser's extra scenes (the env's ids are row indices or small)
 
@@ -65,21 +66,56 @@ class GroupRelativeAdvantage(nn.Module):
         [[-0.3536, -0.7071], [0.3536, 0.7071], [0.0, 0.0], [0.0, 0.0]]
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read (reward, group) and written (advantage, reward_group_std, return); change them with
+        :meth:`set_keys`, as on TorchRL's value estimators."""
+
+        reward: NestedKey = ENV.reward
+        group: NestedKey = ENV.group_id
+        advantage: NestedKey = ENV.advantage
+        reward_group_std: NestedKey = "reward_group_std"
+        value_target: NestedKey = "return"
+
+    default_keys = _AcceptedKeys
+
     def __init__(
         self,
         *,
         gamma: float = 0.99,
         eps: float = 1e-6,
         std_floor: float = 0.0,
-        reward_key=("next", "reward"),
-        group_key="group_id",
-        advantage_key="advantage",
+        reward_key: NestedKey = ENV.reward,
+        group_key: NestedKey = ENV.group_id,
+        advantage_key: NestedKey = ENV.advantage,
     ):
         super().__init__()
         if std_floor < 0:
             raise ValueError(f"std_floor must be >= 0, got {std_floor}")
         self.gamma, self.eps, self.std_floor = gamma, eps, std_floor
-        self.reward_key, self.group_key, self.advantage_key = reward_key, group_key, advantage_key
+        self.tensor_keys = self._AcceptedKeys(reward=reward_key, group=group_key, advantage=advantage_key)
+
+    def set_keys(self, **kwargs) -> GroupRelativeAdvantage:
+        """Rename the keys read or written (``reward``, ``group``, ``advantage``, ``reward_group_std``,
+        ``value_target``); an unknown name is a ``ValueError``. Returns ``self``."""
+        known = set(self._AcceptedKeys.__dataclass_fields__)
+        bad = set(kwargs) - known
+        if bad:
+            raise ValueError(f"{sorted(bad)} are not keys of {type(self).__name__} (accepted: {sorted(known)})")
+        self.tensor_keys = replace(self.tensor_keys, **kwargs)
+        return self
+
+    @property
+    def reward_key(self) -> NestedKey:
+        return self.tensor_keys.reward
+
+    @property
+    def group_key(self) -> NestedKey:
+        return self.tensor_keys.group
+
+    @property
+    def advantage_key(self) -> NestedKey:
+        return self.tensor_keys.advantage
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -97,9 +133,10 @@ class GroupRelativeAdvantage(nn.Module):
         std = var.sqrt()[inv]
         a = (r - mean[inv]) / (std.clamp_min(self.std_floor) + self.eps)
         disc = self.gamma ** torch.arange(T - 1, -1, -1, dtype=torch.float32, device=dev)
-        td.set(self.advantage_key, (a[:, None] * disc[None]).reshape(*lead, T, 1))
-        td.set("reward_group_std", std.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
-        td.set("return", r.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
+        k = self.tensor_keys
+        td.set(k.advantage, (a[:, None] * disc[None]).reshape(*lead, T, 1))
+        td.set(k.reward_group_std, std.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
+        td.set(k.value_target, r.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
         return td
 
 
@@ -107,20 +144,20 @@ class DPGRPOLoss(LossModule):
     """DPGRPO loss: group-relative policy gradient over denoising chains + BC to the reference.
 
     Args:
-        actor_network: the ``ProbabilisticActor`` from :func:`trajhf_rl.envs.denoising.make_policy`.
+        actor_network: the ``ProbabilisticActor`` from :func:`trajhf_rl.modules.policy.make_policy`.
 
     Keyword Args:
         alpha: regulariser weight (0.1; 0 disables the regulariser).
         regularizer: ``"bc"`` (sampled BC on reference chains, the paper's) or ``"kl"`` (analytic KL to
             the reference on the batch's states).
         regularizer_source: optional scene source (a TensorDict of scenes, e.g. normal driving, or a
-            :class:`~trajhf_rl.envs.denoising.SceneSource`) mixed into the regulariser's batch.
+            :class:`~trajhf_rl.data.source.SceneSource`) mixed into the regulariser's batch.
         regularizer_scenes: scenes drawn from ``regularizer_source`` per call.
         clip_epsilon: ratio clip for several epochs per batch (None: plain log-prob weighting).
         bc_chains: reference chains per unique scene for the BC term.
         log_prob_reduction: ``"sum"`` (exact density) or ``"mean"`` over the L x 2 action entries.
 
-    Output keys: ``loss_rl`` and ``loss_bc`` or ``loss_kl`` (differentiable); detached ``clip_fraction``,
+    Output keys: ``loss_objective`` and ``loss_bc`` or ``loss_kl`` (differentiable); detached ``clip_fraction``,
     ``kl_ref`` (mean KL(pi_theta || pi_ref) per step, closed form for equal-std Gaussians),
     ``ratio``, ``advantage_mean``, ``advantage_std``, ``reward_mean``, ``reward_std``, ``log_prob`` and
     ``reward_group_std`` (the mean within-group reward std, from :class:`GroupRelativeAdvantage`).
@@ -157,9 +194,7 @@ class DPGRPOLoss(LossModule):
     ):
         super().__init__()
         self._set_deprecated_ctor_keys()
-        step = actor_network.module[0].module if hasattr(actor_network.module[0], "module") else None
-        if not isinstance(step, PlannerStep):
-            raise TypeError("actor_network must come from trajhf_rl.envs.denoising.make_policy")
+        step = planner_step(actor_network)
         if log_prob_reduction not in ("sum", "mean"):
             raise ValueError(f"log_prob_reduction must be 'sum' or 'mean', got {log_prob_reduction!r}")
         if regularizer not in ("bc", "kl"):
@@ -172,8 +207,7 @@ class DPGRPOLoss(LossModule):
         self.alpha, self.clip_epsilon, self.bc_chains = alpha, clip_epsilon, bc_chains
         self.log_prob_reduction = log_prob_reduction
         self.generator = generator or torch.Generator(device=next(self.planner.parameters()).device).manual_seed(0)
-        ref = TensorDict.from_module(self.planner).detach().clone()
-        self.ref_params = TensorDictParams(ref, no_convert=True)
+        self.ref_params = frozen_copy(self.planner)
         self.regularizer, self.regularizer_scenes = regularizer, int(regularizer_scenes)
         if regularizer_source is not None and not isinstance(regularizer_source, SceneSource):
             regularizer_source = SceneSource(regularizer_source, torch.Generator().manual_seed(17))
@@ -181,7 +215,30 @@ class DPGRPOLoss(LossModule):
         self._reg_uid = _REG_UID_BASE  # ids of the regulariser's scenes in the cache, apart from the env's
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        if self._value_estimator is not None:  # the estimator writes what the loss reads
+            ours = {"advantage": "advantage", "reward": "reward"}
+            self._value_estimator.set_keys(**{ours[k]: v for k, v in kwargs.items() if k in ours and v is not None})
+
+    def make_value_estimator(self, value_type=None, **hyperparams) -> DPGRPOLoss:
+        """This loss's advantage estimator, TorchRL's way: a :class:`GroupRelativeAdvantage` (``value_type``
+        None or that class, with ``hyperparams`` such as ``gamma`` and ``std_floor``; or an instance),
+        with this loss's reward and advantage keys; ``loss.value_estimator(batch)`` then writes
+        ``advantage`` on a collected batch [N, T]. Other estimators (TD, GAE) have no meaning without a
+        critic: a ``NotImplementedError`` names the way to PPO."""
+        hyperparams.pop("device", None)
+        if value_type is None or value_type is GroupRelativeAdvantage:
+            est = GroupRelativeAdvantage(**hyperparams)
+        elif isinstance(value_type, GroupRelativeAdvantage):
+            est = value_type
+        else:
+            raise NotImplementedError(
+                f"DPGRPOLoss estimates group-relative advantages (GroupRelativeAdvantage), got value_type="
+                f"{value_type!r}; a critic-based estimator (GAE) is PPOWithReferenceKL's"
+            )
+        est.set_keys(advantage=self.tensor_keys.advantage, reward=self.tensor_keys.reward)
+        self._value_estimator = est
+        self.value_type = GroupRelativeAdvantage
+        return self
 
     def _scale(self, lp: torch.Tensor) -> torch.Tensor:
         if self.log_prob_reduction == "mean":
@@ -230,8 +287,7 @@ class DPGRPOLoss(LossModule):
 
     def _kl(self, dist, ref_loc: torch.Tensor) -> torch.Tensor:
         """Per-transition KL(pi_theta || pi_ref) of the equal-std Gaussian steps, summed over L x 2."""
-        scale = dist.base_dist.scale.detach()
-        return ((dist.mean - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2))
+        return gaussian_step_kl(dist, ref_loc)
 
     def _regularizer(self, td: TensorDictBase, dist, ref_loc: torch.Tensor) -> torch.Tensor:
         k = self.tensor_keys
@@ -247,8 +303,7 @@ class DPGRPOLoss(LossModule):
             return self._scale(kl).mean()
         own = self.reference_chains(extra, reference=False)  # the current policy's states on those scenes
         obs = own.select(k.x_t, k.t, k.scene_uid)
-        with torch.no_grad(), self.ref_params.to_module(self.planner):
-            own_ref = self._dist(obs.clone()).mean
+        own_ref = reference_mean(self.actor_network, self.ref_params, obs)
         kl_extra = self._kl(self._dist(obs.clone()), own_ref)
         return self._scale(torch.cat([kl, kl_extra])).mean()
 
@@ -258,20 +313,19 @@ class DPGRPOLoss(LossModule):
         adv = td.get(k.advantage).reshape(-1)
         old_lp = td.get(k.sample_log_prob).reshape(-1)
         # reference means for the KL (diagnostic, or the regulariser), under the frozen parameters
-        with torch.no_grad(), self.ref_params.to_module(self.planner):
-            ref_loc = self._dist(td.select(k.x_t, k.t, k.scene_uid).clone()).mean
+        ref_loc = reference_mean(self.actor_network, self.ref_params, td.select(k.x_t, k.t, k.scene_uid))
         dist = self._dist(td.select(k.x_t, k.t, k.scene_uid).clone())
         lp = dist.log_prob(td.get(k.action))
         log_ratio = lp - old_lp
         ratio = log_ratio.exp()
         if self.clip_epsilon is None:
-            loss_rl = -(self._scale(lp) * adv).mean()
+            loss_objective = -(self._scale(lp) * adv).mean()
             clip_fraction = torch.zeros((), device=lp.device)
         else:
             clipped = ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon)
-            loss_rl = -torch.min(ratio * adv, clipped * adv).mean()
+            loss_objective = -torch.min(ratio * adv, clipped * adv).mean()
             clip_fraction = ((ratio - 1).abs() > self.clip_epsilon).float().mean()
-        out = TensorDict({"loss_rl": loss_rl}, batch_size=[])
+        out = TensorDict({"loss_objective": loss_objective}, batch_size=[])
         reg_key = f"loss_{self.regularizer}"
         if self.alpha > 0:
             out.set(reg_key, self.alpha * self._regularizer(td, dist, ref_loc))

@@ -5,15 +5,18 @@ reference policy (closed form for the equal-std Gaussians of the reverse step).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictParams
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.objectives import ClipPPOLoss, LossModule
 from torchrl.objectives.value import GAE
 
-from trajhf_rl.envs.denoising import PlannerStep
+from trajhf_rl.keys import ENV, NestedKey
 from trajhf_rl.modules.denoiser import timestep_embedding
+from trajhf_rl.modules.policy import PlannerStep, frozen_copy, gaussian_step_kl, planner_step, reference_mean
 
 
 class DenoisingCritic(nn.Module):
@@ -44,7 +47,7 @@ class DenoisingCritic(nn.Module):
 
 def make_critic(policy, hidden: int = 128) -> TensorDictModule:
     """The critic as a TensorDictModule writing ``state_value``."""
-    step = policy.module[0].module
+    step = planner_step(policy)
     return TensorDictModule(DenoisingCritic(step, hidden), in_keys=["x_t", "t", "scene_uid"], out_keys=["state_value"])
 
 
@@ -52,8 +55,28 @@ class PPOWithReferenceKL(LossModule):
     """ClipPPOLoss + ``loss_kl_ref = kl_coef * KL(pi_theta || pi_ref)``; GAE over the denoising steps.
 
     Call :meth:`compute_advantage` on a collected batch [N, T] first (writes ``advantage`` and
-    ``value_target``), then the loss.
+    ``value_target``), then the loss. Output keys: ``loss_objective`` (the clipped policy term, the
+    same name as DPGRPO's and DPO's), ``loss_critic``, ``loss_kl_ref`` and TorchRL's diagnostics.
+    :meth:`set_keys` renames keys on the wrapped ``ClipPPOLoss`` and its GAE too;
+    :meth:`make_value_estimator` swaps the estimator (any of TorchRL's, e.g. ``ValueEstimators.TDLambda``).
     """
+
+    @dataclass
+    class _AcceptedKeys:
+        advantage: NestedKey = ENV.advantage
+        value_target: NestedKey = ENV.value_target
+        value: NestedKey = ENV.state_value
+        sample_log_prob: NestedKey = ENV.action_log_prob
+        action: NestedKey = ENV.action
+        reward: NestedKey = ENV.reward
+        done: NestedKey = ENV.done
+        x_t: NestedKey = ENV.x_t
+        t: NestedKey = ENV.t
+        scene_uid: NestedKey = ENV.scene_uid
+
+    default_keys = _AcceptedKeys
+    _PPO_KEYS = ("advantage", "value_target", "value", "sample_log_prob", "action", "reward", "done")
+    _GAE_KEYS = ("advantage", "value_target", "value", "reward", "done")
 
     def __init__(
         self,
@@ -69,11 +92,30 @@ class PPOWithReferenceKL(LossModule):
         self.ppo = ClipPPOLoss(policy, critic, clip_epsilon=clip_epsilon, entropy_bonus=False, normalize_advantage=True)
         self.gae = GAE(gamma=gamma, lmbda=lmbda, value_network=critic, average_gae=False, deactivate_vmap=True)
         self.policy, self.kl_coef = policy, kl_coef
-        self.planner = policy.module[0].module.planner
-        self.ref_params = TensorDictParams(TensorDict.from_module(self.planner).detach().clone(), no_convert=True)
+        self.planner = planner_step(policy).planner
+        self.ref_params = frozen_copy(self.planner)
+        self._set_deprecated_ctor_keys()
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        given = {k: v for k, v in kwargs.items() if v is not None}
+        self.ppo.set_keys(**{k: v for k, v in given.items() if k in self._PPO_KEYS})
+        self.gae.set_keys(**{k: v for k, v in given.items() if k in self._GAE_KEYS})
+
+    def make_value_estimator(self, value_type=None, **hyperparams) -> PPOWithReferenceKL:
+        """Replace the GAE with another TorchRL value estimator (built by the wrapped ``ClipPPOLoss``,
+        on the same critic and keys)."""
+        self.ppo.make_value_estimator(value_type, **hyperparams)
+        self.gae = self.ppo.value_estimator
+        self.value_type = self.ppo.value_type
+        return self
+
+    @property
+    def value_estimator(self):
+        return self.gae
+
+    @value_estimator.setter
+    def value_estimator(self, value) -> None:
+        self.gae = value
 
     @torch.no_grad()
     def compute_advantage(self, batch: TensorDictBase) -> TensorDictBase:
@@ -82,12 +124,11 @@ class PPOWithReferenceKL(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         td = tensordict.reshape(-1)
         out = self.ppo(td.clone(False))
-        obs = td.select("x_t", "t", "scene_uid")
-        with torch.no_grad(), self.ref_params.to_module(self.planner):
-            ref_loc = self.policy.get_dist(obs.clone()).mean
+        k = self.tensor_keys
+        obs = td.select(k.x_t, k.t, k.scene_uid)
+        ref_loc = reference_mean(self.policy, self.ref_params, obs)
         dist = self.policy.get_dist(obs.clone())
-        scale = dist.base_dist.scale.detach()
-        kl = ((dist.mean - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2)).mean()
+        kl = gaussian_step_kl(dist, ref_loc).mean()
         result = TensorDict({k: v for k, v in out.items()}, batch_size=[])
         result.set("loss_kl_ref", self.kl_coef * kl)
         result.set("kl_ref", kl.detach())

@@ -49,6 +49,38 @@ def load_recipe(name: str) -> ModuleType:
     return mod
 
 
+FINETUNE_ALIASES = {"refresh_steps": "refresh.steps"}
+
+
+def finetune_keys(section: dict) -> dict:
+    """A ``finetune`` section (the pipeline's, or a style file's) as keys of recipes/finetune/config.yaml:
+    a key of the recipe's ``grpo`` section may be given bare (``lr`` -> ``grpo.lr``), any other recipe
+    key with its section (``ppo.kl_coef``) or at the top level (``objective``, ``device``).
+
+    Example:
+        >>> finetune_keys({"alpha": 0.5, "ppo": {"kl_coef": 0.2}, "objective": "ppo", "refresh_steps": 0})
+        {'grpo.alpha': 0.5, 'ppo.kl_coef': 0.2, 'objective': 'ppo', 'refresh.steps': 0}
+    """
+    import yaml
+
+    from trajhf_rl.training.state import flatten_config
+
+    recipe = yaml.safe_load((RECIPES_DIR / "finetune" / "config.yaml").read_text())
+    out = {}
+    for k, v in flatten_config(section).items():
+        head = k.split(".")[0]
+        if k in FINETUNE_ALIASES:
+            key = FINETUNE_ALIASES[k]
+        elif "." in k or (head in recipe and not isinstance(recipe[head], dict)):
+            key = k
+        elif k in recipe["grpo"]:
+            key = f"grpo.{k}"
+        else:
+            raise ValueError(f"finetune.{k}: not a key of recipes/finetune/config.yaml (nor of its grpo section)")
+        out[key] = v
+    return out
+
+
 def recipe_help(mod: ModuleType, prog: str | None = None) -> str:
     """A recipe's help text: its docstring, how overrides work, and its config file (keys, defaults and
     the comments that explain them)."""

@@ -1,0 +1,196 @@
+"""Objectives by name: one :func:`make_objective` for grpo | ppo | dpo | sl (and any registered one).
+
+An :class:`Objective` is everything a finetune recipe needs to train with one objective: its loss
+module, whether its batches come from a collector on the denoising environment (``online``: grpo,
+ppo) or from a dataset (``offline``: sl, dpo), the estimator that writes advantages on a collected
+batch, the parameters the optimiser holds (PPO adds its critic's), the training data of an offline
+objective, and the state a checkpoint keeps (RNGs, the critic). Each loss is built only when its
+objective is asked for, so a recipe never branches on the objective's name.
+
+Example:
+    >>> sorted(OBJECTIVES)
+    ['dpo', 'grpo', 'ppo', 'sl']
+    >>> objective_spec("ppo").online, objective_spec("sl").online
+    (True, False)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.objectives import LossModule
+
+from trajhf_rl.modules.policy import planner_step
+from trajhf_rl.training.loop import total_loss
+
+
+@dataclass
+class ObjectiveContext:
+    """What a builder may read: the recipe config (``grpo``, ``ppo``, ``dpo``, ``offline`` sections),
+    the planner, the policy (online objectives), the train split, device, seed, rank, and an optional
+    scene source for the regulariser's extra scenes (normal driving)."""
+
+    cfg: dict
+    planner: nn.Module
+    train: TensorDictBase
+    policy: nn.Module | None = None
+    device: torch.device | str = "cpu"
+    seed: int = 0
+    rank: int = 0
+    regularizer_source: object = None
+
+
+@dataclass
+class Objective:
+    """A built objective (see the module docstring). ``total(losses, it)`` is the scalar to minimise
+    at iteration ``it``; ``state_dict``/``load_state_dict`` carry what a resumed run needs."""
+
+    name: str
+    loss: LossModule
+    online: bool
+    params: list[nn.Parameter]
+    estimator: Callable[[TensorDictBase], TensorDictBase] | None = None
+    data: TensorDictBase | None = None
+    generator: torch.Generator | None = None
+    modules: dict[str, nn.Module] = field(default_factory=dict)
+    warmup_steps: int = 0  # PPO: iterations that train only ``warmup_key`` (the critic)
+    warmup_key: str | None = None
+
+    def total(self, losses: TensorDictBase, it: int = 0) -> torch.Tensor:
+        if self.warmup_key is not None and it < self.warmup_steps:
+            return losses[self.warmup_key]
+        return total_loss(losses)
+
+    def state_dict(self) -> dict:
+        return {
+            "generator": self.generator.get_state() if self.generator is not None else None,
+            "modules": {k: m.state_dict() for k, m in self.modules.items()},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.generator is not None and state.get("generator") is not None:
+            self.generator.set_state(state["generator"])
+        for k, m in self.modules.items():
+            if state.get("modules", {}).get(k) is not None:
+                m.load_state_dict(state["modules"][k])
+
+
+@dataclass(frozen=True)
+class ObjectiveSpec:
+    """A registry entry: the builder and whether the objective trains from collected chains."""
+
+    build: Callable[[ObjectiveContext], Objective]
+    online: bool
+    doc: str = ""
+
+
+def _trainable(planner: nn.Module) -> list[nn.Parameter]:
+    return [p for p in planner.parameters() if p.requires_grad]
+
+
+def _generator(ctx: ObjectiveContext, offset: int) -> torch.Generator:
+    return torch.Generator(device=ctx.device).manual_seed(ctx.seed + offset + ctx.rank)
+
+
+def _grpo(ctx: ObjectiveContext) -> Objective:
+    from trajhf_rl.objectives.grpo import DPGRPOLoss
+
+    gc = ctx.cfg["grpo"]
+    src = ctx.regularizer_source
+    loss = DPGRPOLoss(
+        ctx.policy,
+        alpha=float(gc["alpha"]),
+        clip_epsilon=gc.get("clip_epsilon"),
+        bc_chains=int(gc.get("bc_chains", 1)),
+        generator=_generator(ctx, 7),
+        regularizer=str(gc.get("regularizer", "bc")),
+        regularizer_source=src,
+        regularizer_scenes=int(gc.get("regularizer_scenes", 0)) if src is not None else 0,
+    )
+    loss.make_value_estimator(gamma=float(gc["gamma"]), std_floor=float(gc.get("adv_std_floor", 0.0)))
+    return Objective(
+        "grpo", loss, True, _trainable(ctx.planner), estimator=loss.value_estimator, generator=loss.generator
+    )
+
+
+def _ppo(ctx: ObjectiveContext) -> Objective:
+    from trajhf_rl.objectives.ppo import PPOWithReferenceKL, make_critic
+
+    gc, pc = ctx.cfg["grpo"], ctx.cfg["ppo"]
+    critic = make_critic(ctx.policy).to(ctx.device)
+    loss = PPOWithReferenceKL(
+        ctx.policy,
+        critic,
+        clip_epsilon=float(pc["clip_epsilon"]),
+        kl_coef=float(pc["kl_coef"]),
+        gamma=float(gc["gamma"]),
+        lmbda=float(pc["lmbda"]),
+    )
+    return Objective(
+        "ppo",
+        loss,
+        True,
+        _trainable(ctx.planner) + list(critic.parameters()),
+        estimator=loss.compute_advantage,
+        modules={"critic": critic},
+        warmup_steps=int(pc.get("critic_warmup", 0)),
+        warmup_key="loss_critic",
+    )
+
+
+def _sl(ctx: ObjectiveContext) -> Objective:
+    from trajhf_rl.objectives.ddpm import DDPMLoss
+
+    g = _generator(ctx, 13)
+    return Objective(
+        "sl", DDPMLoss(ctx.planner, generator=g), False, _trainable(ctx.planner), data=ctx.train, generator=g
+    )
+
+
+def _dpo(ctx: ObjectiveContext) -> Objective:
+    from trajhf_rl.objectives.dpo import DiffusionDPOLoss
+    from trajhf_rl.preferences.pairs import build_pairs, planner_samples
+
+    dc = ctx.cfg["dpo"]
+    if dc.get("pairs"):
+        data = TensorDict.load_memmap(dc["pairs"])
+    else:  # pairs from D_p: the style trajectory beats a pretrained-planner sample
+        data = build_pairs(ctx.train, planner_samples(ctx.planner, ctx.train, int(dc["q"]), seed=ctx.seed), None)
+    g = _generator(ctx, 13)
+    loss = DiffusionDPOLoss(ctx.planner, beta=float(dc["beta"]), generator=g)
+    return Objective("dpo", loss, False, _trainable(ctx.planner), data=data, generator=g)
+
+
+OBJECTIVES: dict[str, ObjectiveSpec] = {
+    "grpo": ObjectiveSpec(
+        _grpo, True, "DPGRPO: group-relative advantage over denoising chains, KL/BC to the reference"
+    ),
+    "ppo": ObjectiveSpec(_ppo, True, "PPO: ClipPPOLoss, a critic and GAE over the steps, KL to the reference"),
+    "sl": ObjectiveSpec(_sl, False, "supervised eps-MSE on the preference scenes D_p"),
+    "dpo": ObjectiveSpec(_dpo, False, "Diffusion-DPO on preference pairs against a frozen reference"),
+}
+
+
+def register_objective(name: str, build: Callable[[ObjectiveContext], Objective], *, online: bool, doc: str = ""):
+    """Add an objective (``objective=NAME`` in the finetune recipe then builds it)."""
+    OBJECTIVES[name] = ObjectiveSpec(build, online, doc)
+
+
+def objective_spec(name: str) -> ObjectiveSpec:
+    if name not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {', '.join(sorted(OBJECTIVES))}, got {name!r}")
+    return OBJECTIVES[name]
+
+
+def make_objective(name: str, ctx: ObjectiveContext) -> Objective:
+    """Build objective ``name`` (only its own loss); an online objective needs ``ctx.policy``."""
+    spec = objective_spec(name)
+    if spec.online:
+        if ctx.policy is None:
+            raise ValueError(f"objective {name!r} trains from collected chains: it needs the policy (make_policy)")
+        planner_step(ctx.policy)  # a TypeError for a policy that is not the planner step
+    return spec.build(ctx)

@@ -9,10 +9,11 @@ import torch
 from torchrl.collectors import Collector
 
 from trajhf_rl.data.dataset import SceneDataset
-from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
+from trajhf_rl.envs.denoising import DenoisingEnv
 from trajhf_rl.envs.rewards import NegativeADEReward
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.modules.policy import make_policy
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 
 checkpoint, data = sys.argv[1], sys.argv[2]

@@ -325,12 +325,6 @@ def _run(cfg: dict) -> dict:
             plans=plans["DPGRPO"][0][:12],
         )
         results["splits"][split_name] = row
-        save_scene_grid(
-            test[:12],
-            out / "report" / f"samples_{split_name}_dpgrpo.png",
-            samples=plans["DPGRPO"][1][:12],
-            plans=plans["DPGRPO"][0][:12],
-        )
     results["reward_model"] = {
         k: v for k, v in json.loads((rm / "results.json").read_text()).items() if k != "calibration"
     }

@@ -1,4 +1,4 @@
-# Paper-scale pretraining (TrajHF implementation details, METHOD.md section 3): used as
+# Paper-scale pretraining (TrajHF implementation details, docs/method.md section 3): used as
 #   python recipes/pretrain/pretrain.py $(python benchmarks/model_size.py --overrides recipes/pretrain/paper_scale.yaml) data=DIR
 # or read by benchmarks/model_size.py for the memory and FLOPs estimate. The data must be generated
 # with the matching raster: trajhf-rl data highway ... --raster-rows 256 --raster-cols 256 --raster-resolution 0.25

@@ -38,7 +38,7 @@ def _import_data_api() -> None:
 
 
 DEFAULT_STYLES = ("normal", "aggressive", "defensive")
-MIXTURE = "normal:0.7,aggressive:0.15,defensive:0.15"  # the pretraining mixture (METHOD.md section 10)
+MIXTURE = "normal:0.7,aggressive:0.15,defensive:0.15"  # the pretraining mixture (docs/method.md section 10)
 
 
 def _schema(args: argparse.Namespace) -> SceneSchema:

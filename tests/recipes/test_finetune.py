@@ -163,3 +163,19 @@ def test_style_selects_inputs_from_a_pipeline_folder(setup, tmp_path):
         _recipe().main([*a, f"pipeline={tmp_path / 'pipe-{style}'}", "style=defensive"])
     with pytest.raises(ValueError, match="set pretrained=, data= or style= with a pipeline folder"):
         _recipe().main([*a, "pipeline=null"])
+
+
+@pytest.mark.parametrize("objective", ["ppo", "sl"])
+def test_swap_objectives_example_runs(setup, objective):
+    """examples/swap_objectives.py: one loop for an online and an offline objective from the factory."""
+    import subprocess
+
+    script = REPO / "examples" / "swap_objectives.py"
+    r = subprocess.run(
+        [sys.executable, str(script), str(setup / "pre"), str(setup / "ds"), objective, "2"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.count("loss_objective") == 2

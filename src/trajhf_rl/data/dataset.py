@@ -284,10 +284,6 @@ class SceneDataset:
             raise DatasetError(f"{card}: field 'schema' is not a scene schema ({e})") from None
         self._splits: dict[str, TensorDict] = {}
 
-    @property
-    def style_names(self) -> list[str]:
-        return list(self.card.get("styles", []))
-
     def split(self, name: str) -> TensorDict:
         """The memory-mapped TensorDict of a split (nothing is read until indexed)."""
         if name not in SPLITS:

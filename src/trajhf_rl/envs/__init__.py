@@ -1,1 +1,2 @@
-"""Environments: the denoising chain as a TorchRL MDP, reward modules (closed-loop driving later)."""
+"""Environments: the denoising chain as a TorchRL MDP (``denoising``), its scene cache, reward modules
+(``rewards``), and highway-env driven closed loop by a planner (``closed_loop``)."""

@@ -87,18 +87,6 @@ class StyleRuleReward(nn.Module):
         return self.sign * r - self.comfort * st.get("jerk")
 
 
-class NormalizedReward(nn.Module):
-    """Wrap a reward module and standardise its output with fixed (mean, std)."""
-
-    def __init__(self, reward: nn.Module, mean: float = 0.0, std: float = 1.0):
-        super().__init__()
-        self.reward, self.mean, self.std = reward, mean, std
-
-    @torch.no_grad()
-    def forward(self, td: TensorDict) -> torch.Tensor:
-        return (self.reward(td) - self.mean) / self.std
-
-
 REWARD_FORMS = ("raw", "sigmoid", "peak")
 
 

@@ -1,4 +1,4 @@
-"""BOE (better-or-equal rate) and automatic judges (METHOD.md section 8).
+"""BOE (better-or-equal rate) and automatic judges (docs/method.md section 8).
 
 Each evaluator says, per scene, model 1 better (+1), tie (0) or model 2 better (-1), blind to
 which model is which; ``BOE_m1 = |h >= 0| / |D|``, averaged over evaluators. Human judgments

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# NAVSIM v1.1 comfort bounds (METHOD.md section 8)
+# NAVSIM v1.1 comfort bounds (docs/method.md section 8)
 COMFORT_BOUNDS = {
     "lon_acc": (-4.05, 2.40),
     "lat_acc": 4.89,

@@ -1,4 +1,4 @@
-"""The trajectory reconstruction autoencoder f_eta (METHOD.md section 5).
+"""The trajectory reconstruction autoencoder f_eta (docs/method.md section 5).
 
 Symmetric 1D convolutions over the L waypoints (channels = x, y): two conv layers with ReLU in
 the encoder, two transposed-role conv layers in the decoder. Trained with

@@ -1,4 +1,4 @@
-"""Bradley-Terry reward-model loss with a margin (METHOD.md section 5).
+"""Bradley-Terry reward-model loss with a margin (docs/method.md section 5).
 
 ``loss = -log sigmoid(r_c - r_i) + max(0, m - (r_c - r_i))`` with m = 1, averaged over pairs.
 TorchRL's ``RewardModelLoss`` has no margin term, hence this LossModule.

@@ -1,4 +1,4 @@
-"""Diffusion-DPO (Wallace et al. 2024) on preference pairs with a frozen reference (METHOD.md section 7).
+"""Diffusion-DPO (Wallace et al. 2024) on preference pairs with a frozen reference (docs/method.md section 7).
 
 For a pair (o, x_w, x_l) (winner ``pref.chosen``, loser ``pref.rejected``, in metres) both
 trajectories are noised with the *same* t ~ U{1..T} and the same eps; with

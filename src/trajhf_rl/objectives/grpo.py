@@ -1,6 +1,6 @@
 """DPGRPO: group-relative policy optimisation over the denoising chain, with a BC regulariser.
 
-Formulas (METHOD.md section 6; the paper's notation):
+Formulas (docs/method.md section 6; the paper's notation):
 
 - group advantage ``A_k = (r_k - mean(r_1..K)) / (max(std(r_1..K), std_floor) + eps)`` with the
   *unbiased* std (ddof = 1, as TorchRL's ``MCAdvantage``), eps = 1e-6; equal rewards give A = 0.

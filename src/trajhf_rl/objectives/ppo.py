@@ -1,4 +1,4 @@
-"""PPO on the denoising MDP (after Wang et al. 2024, METHOD.md section 7): TorchRL's ``ClipPPOLoss``
+"""PPO on the denoising MDP (after Wang et al. 2024, docs/method.md section 7): TorchRL's ``ClipPPOLoss``
 with a learned critic V(scene, x_t, t), GAE over the T steps, and a KL penalty toward the frozen
 reference policy (closed form for the equal-std Gaussians of the reverse step).
 """

@@ -1,4 +1,4 @@
-"""Semi-synthetic preference pairs D_R = {(scene, x_c, x_i)} (METHOD.md section 5).
+"""Semi-synthetic preference pairs D_R = {(scene, x_c, x_i)} (docs/method.md section 5).
 
 For each preference scene, q = 3 trajectories x_raw are drawn from the pretrained planner and
 passed through the trajectory reconstruction autoencoder: x_i = f_eta(x_raw). The human

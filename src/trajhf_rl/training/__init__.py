@@ -1,1 +1,3 @@
-"""Shared training utilities for the recipes: config files with overrides, resume state, loggers."""
+"""Training utilities for the recipes: configs with overrides, resume state and loggers, the shared
+optimiser step (``loop``), the finetune building blocks (``builders``), devices, distributed helpers and
+the recipe loader (``recipes``)."""

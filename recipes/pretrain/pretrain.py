@@ -29,6 +29,7 @@ from trajhf_rl.training.config import load_config
 from trajhf_rl.training.device import autocast as _autocast
 from trajhf_rl.training.device import resolve_device as _resolve_device
 from trajhf_rl.training.distributed import barrier, check_divisible, cleanup, init_distributed, shard_batch
+from trajhf_rl.training.loop import optimizer_step
 from trajhf_rl.training.state import (
     epoch_batches,
     load_state,
@@ -169,10 +170,8 @@ def main(argv: list[str] | None = None) -> dict:
             with autocast(device, cfg["train"].get("amp", "none")):
                 loss = loss_module(batch)
             loss = loss.float()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(planner.parameters(), tc["grad_clip"])
-            opt.step()
+            # DDP (when distributed) all-reduces the gradients in backward: no explicit all-reduce here
+            gnorm = optimizer_step(loss, opt, planner.parameters(), grad_clip=float(tc["grad_clip"]))
             sched.step()
             step += 1
             batch_in_epoch += 1
@@ -183,7 +182,7 @@ def main(argv: list[str] | None = None) -> dict:
                 loss_value /= info.world_size
             metrics = {
                 "train/loss": loss_value.item(),
-                "train/grad_norm": gnorm.item(),
+                "train/grad_norm": gnorm,
                 "train/lr": sched.get_last_lr()[0],
             }
             if info.is_main and (step % int(cfg["eval"]["every"]) == 0 or step == steps):

@@ -43,7 +43,8 @@ from trajhf_rl.preferences.hard_negatives import hard_negative_pairs
 from trajhf_rl.preferences.pairs import build_pairs, planner_samples, train_autoencoder
 from trajhf_rl.training.config import load_config
 from trajhf_rl.training.device import autocast, check_amp, resolve_device
-from trajhf_rl.training.distributed import average_gradients, check_divisible, cleanup, init_distributed, shard_batch
+from trajhf_rl.training.distributed import check_divisible, cleanup, init_distributed, shard_batch
+from trajhf_rl.training.loop import optimizer_step
 from trajhf_rl.training.state import epoch_batches, make_logger, seed_everything
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
@@ -125,10 +126,7 @@ def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logg
             with autocast(device, amp):
                 out_td = loss_fn(batch)
             loss = out_td["loss_bt"] + out_td["loss_margin"]
-            opt.zero_grad()
-            loss.backward()
-            average_gradients(model.parameters(), info)
-            opt.step()
+            optimizer_step(loss, opt, model.parameters(), info=info)
             step += 1
             if logger is not None:
                 logger.log_metrics(

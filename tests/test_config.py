@@ -26,3 +26,16 @@ def test_load_recipe_names_the_missing_file():
     assert hasattr(load_recipe("pretrain/pretrain"), "main")
     with pytest.raises(FileNotFoundError, match="no such recipe"):
         load_recipe("nope/nope")
+
+
+def test_open_sections_take_new_keys_but_check_known_ones(tmp_path):
+    from trajhf_rl.training.config import ConfigError, load_config
+
+    f = tmp_path / "c.yaml"
+    f.write_text("a: 1\nstage:\n  steps: 10\n")
+    cfg = load_config(f, ["stage.lr=0.5", "stage.model.dim=8"], open_sections=("stage",))
+    assert cfg["stage"] == {"steps": 10, "lr": 0.5, "model": {"dim": 8}}
+    with pytest.raises(ConfigError, match="expected an integer"):
+        load_config(f, ["stage.steps=abc"], open_sections=("stage",))  # a known key keeps its type
+    with pytest.raises(ConfigError, match="unknown key 'b'"):
+        load_config(f, ["b=1"], open_sections=("stage",))  # outside the open sections: strict

@@ -7,6 +7,10 @@ out: runs/pipeline-aggressive
 seed: 0
 until: null                         # stop after this stage (data | pretrain | mine | reward_model | judge_model | finetune)
 threads: 2
+device: cpu                         # every training stage (pretrain, reward models, finetune): cpu | cuda | auto
+amp: none                           # every training stage: none | bf16
+logger: csv                         # every training stage: csv | tensorboard | wandb | mlflow | trackio
+progress: true                      # the stages' progress bars (false: one line per stage)
 source: highway                     # highway (generated) | commonroad (recorded driving, e.g. NGSIM)
 commonroad_dir: ../shared/data/ngsim-commonroad   # for source=commonroad: a folder of CommonRoad XML files
 data:
@@ -24,19 +28,20 @@ data:
   style_scenes: 2000                # target-style scenes (with the normal counterfactual, for mining)
   normal_scenes: 500                # the normal test split
   workers: 2
-pretrain:
-  steps: 2500
+pretrain:                           # any key of recipes/pretrain/config.yaml: bare for its train section
+  steps: 2500                       # (steps -> train.steps), with its section otherwise (model.dim), or top-level
 mine:
   reject_below: 0.3                 # model rejection: drop scenes the planner covers (minADE@8, m)
   split: all                        # source=commonroad: which split of the recordings to mine (all: the data are few)
-reward_model:
+reward_model:                       # disjoint and q are the pipeline's; any other key goes to recipes/reward_model
+                                    # (bare for its reward_model section: epochs -> reward_model.epochs; autoencoder.epochs)
   disjoint: true                    # fit the reward model on one half of D_p's recordings (OUT/dp_rm) and finetune
                                     # on the other (OUT/dp_rl): RL rewards are out of sample (false: both on D_p)
   epochs: 50                        # early stopping (patience 10) usually ends highway training within 15
   q:                                # planner samples x_raw per preference scene, by source
     highway: 3                      # the paper's q
     commonroad: 5                   # ~100 NGSIM preference scenes: 5 lifts the CV accuracy (docs/reward_model.md)
-judge_model:
+judge_model:                        # the reward model's settings, then these (same keys)
   epochs: 15                        # the judge only scores BOE; its validation accuracy plateaus within ~10 epochs
 finetune:                           # any key of recipes/finetune/config.yaml: bare for its grpo section (lr ->
                                     # grpo.lr), with its section otherwise (ppo.kl_coef, refresh.lr), or top-level

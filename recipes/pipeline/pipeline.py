@@ -18,18 +18,17 @@ from pathlib import Path
 
 import torch
 
-from trajhf_rl import jsonio
-from trajhf_rl.cli import MIXTURE
-from trajhf_rl.cli import main as cli
+from trajhf_rl import jsonio, stages
 from trajhf_rl.data.dataset import SceneDataset, write_dataset
 from trajhf_rl.data.profiles import StyleProfile, style_finetune
 from trajhf_rl.evaluation.comparison import compare_planners
-from trajhf_rl.evaluation.plots import save_scene_grid
+from trajhf_rl.evaluation.plots import save_learning_curves, save_scene_grid
 from trajhf_rl.keys import SCENE
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
+from trajhf_rl.stages import MIXTURE
 from trajhf_rl.training.config import load_config
-from trajhf_rl.training.recipes import finetune_keys, load_recipe
+from trajhf_rl.training.recipes import finetune_keys, recipe_keys
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 # data.setting -> the pretraining mixture (docs/pipeline.md). switch: the paper's setting, a normal
@@ -107,14 +106,51 @@ def split_dp(dp: Path, dp_rm: Path, dp_rl: Path, seed: int) -> None:
             )
 
 
-def _cli(args: list[str]) -> None:
-    if cli(args) != 0:
-        raise RuntimeError(f"trajhf-rl {' '.join(args)} failed")
+RM_PIPELINE_KEYS = ("disjoint", "q")  # the pipeline's own reward_model keys (the others go to the recipe)
+STAGE_SECTIONS = ("pretrain", "reward_model", "judge_model", "finetune")  # forwarded whole to their recipes
+
+
+def resolve_config(argv: list[str]) -> dict:
+    """The pipeline config after the command line and the style file's finetune settings, with every
+    stage section checked against its recipe (what ``--print-config`` prints and the run uses)."""
+    cfg = with_style_finetune(load_config(DEFAULT_CONFIG, argv, open_sections=STAGE_SECTIONS), argv)
+    check_stage_sections(cfg)
+    return cfg
+
+
+def check_stage_sections(cfg: dict) -> None:
+    """Every forwarded stage section against its recipe's config (unknown keys, wrong types), before any
+    stage runs: a typo fails in a second, not after the data and pretraining stages."""
+    from trajhf_rl.training.recipes import RECIPES_DIR
+
+    rm_section = {k: v for k, v in cfg["reward_model"].items() if k not in RM_PIPELINE_KEYS}
+    checks = (
+        ("pretrain", "pretrain/pretrain", "train", cfg["pretrain"]),
+        ("reward_model", "reward_model/train", "reward_model", rm_section),
+        ("judge_model", "reward_model/train", "reward_model", {**rm_section, **(cfg.get("judge_model") or {})}),
+        ("finetune", "finetune/finetune", "grpo", cfg["finetune"]),
+    )
+    for section, recipe, bare, values in checks:
+        try:
+            keys = finetune_keys(values) if section == "finetune" else recipe_keys(values, recipe, bare)
+            ovs = [f"{k}={'null' if v is None else v}" for k, v in keys.items()]
+            load_config(RECIPES_DIR / Path(recipe).parent / "config.yaml", ovs)
+        except ValueError as e:
+            msg = str(e)
+            raise ValueError(msg if msg.startswith(f"{section}.") else f"{section}.{msg}") from None
+
+
+def stage_overrides(cfg: dict, recipe: str, bare: str, section: dict, *, device_key: str, amp_key: str) -> list[str]:
+    """A training stage's overrides: the pipeline-wide ``device``, ``amp``, ``logger`` and ``progress``,
+    then the stage's whole section (any key of the recipe's config, bare keys of its ``bare`` section)."""
+    keys = {device_key: cfg.get("device", "cpu"), amp_key: cfg.get("amp", "none"), "logger": cfg.get("logger", "csv")}
+    keys["progress"] = bool(cfg.get("progress", True))
+    keys.update(recipe_keys(section, recipe, bare))
+    return [f"{k}={'null' if v is None else v}" for k, v in keys.items()]
 
 
 def main(argv: list[str] | None = None) -> dict:
-    argv = sys.argv[1:] if argv is None else argv
-    cfg = with_style_finetune(load_config(DEFAULT_CONFIG, argv), argv)
+    cfg = resolve_config(sys.argv[1:] if argv is None else argv)
     until = cfg.get("until")
     if until is not None and until not in STAGES:
         raise ValueError(f"until must be one of {', '.join(STAGES)} (or null), got {until!r}")
@@ -132,7 +168,7 @@ def _run(cfg: dict) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     d, log = out / "data", {"_until": cfg.get("until")}
     dc = cfg["data"]
-    common = ["--workers", str(dc["workers"]), "--quiet"]
+    progress = bool(cfg.get("progress", True))
 
     source = cfg.get("source", "highway")
     if source not in ("highway", "commonroad"):
@@ -145,15 +181,13 @@ def _run(cfg: dict) -> dict:
             folder = Path(cfg["commonroad_dir"])
             if not folder.is_dir():
                 raise FileNotFoundError(f"commonroad_dir: {folder} is not a folder of CommonRoad XML files")
-            _cli(["data", "commonroad", str(folder), "--out", str(d / "recorded"), "--stride", "0.5", "--quiet"])
+            stages.commonroad_dataset([folder], d / "recorded", stride_s=0.5, progress=progress)
         pre_set = str(dc.get("commonroad_pretrain", "normal"))
         if pre_set not in ("normal", "all"):
             raise ValueError(f"data.commonroad_pretrain must be 'normal' or 'all', got {pre_set!r}")
         if pre_set == "normal":
             if not (d / "normal" / "card.json").exists():
-                _cli(
-                    ["prefs", "normal", "--data", str(d / "recorded"), "--out", str(d / "normal"), "--seed", str(seed)]
-                )
+                stages.normal_driving(d / "recorded", d / "normal", seed=seed)
             links = {"mixture": "normal"}
         else:
             links = {"mixture": "recorded", "normal": "recorded"}
@@ -169,28 +203,23 @@ def _run(cfg: dict) -> dict:
         if setting not in SETTINGS:
             raise ValueError(f"data.setting must be one of {', '.join(SETTINGS)}, got {setting!r}")
         mixture = dc.get("mixture") or SETTINGS[setting].format(style=style)
-        style_data = [f"normal>{style}"] if setting == "switch" else [style, "--counterfactual", "normal"]
+        style_data = (f"normal>{style}", None) if setting == "switch" else (style, "normal")
         jobs = (
-            ("mixture", [mixture], dc["mixture_scenes"], 1),
+            ("mixture", (mixture, None), dc["mixture_scenes"], 1),
             (style, style_data, dc["style_scenes"], 2),
-            ("normal", ["normal"], dc["normal_scenes"], 3),
+            ("normal", ("normal", None), dc["normal_scenes"], 3),
         )
-        for name, spec, n, offset in jobs:
+        for name, (spec, counterfactual), n, offset in jobs:
             if not (d / name / "card.json").exists():
-                _cli(
-                    [
-                        "data",
-                        "highway",
-                        "--style",
-                        *spec,
-                        "--scenes",
-                        str(n),
-                        "--seed",
-                        str(seed + offset),
-                        "--out",
-                        str(d / name),
-                        *common,
-                    ]
+                print(f"[pipeline] data: {name} ({spec}, {n} scenes)", flush=True)
+                stages.highway_dataset(
+                    d / name,
+                    spec,
+                    int(n),
+                    seed=seed + offset,
+                    workers=int(dc["workers"]),
+                    counterfactual=counterfactual,
+                    progress=progress,
                 )
         (d / "done").write_text("ok")
 
@@ -199,15 +228,17 @@ def _run(cfg: dict) -> dict:
     _stage(
         "pretrain",
         pre / "model" / "config.json",
-        lambda: load_recipe("pretrain/pretrain").main(
+        lambda: stages.train(
+            "pretrain",
             [
                 f"data={d / 'mixture'}",
                 f"out={pre}",
-                f"train.steps={cfg['pretrain']['steps']}",
                 f"train.num_threads={th}",
                 f"seed={seed}",
-                "progress=false",
-            ]
+                *stage_overrides(
+                    cfg, "pretrain/pretrain", "train", cfg["pretrain"], device_key="train.device", amp_key="train.amp"
+                ),
+            ],
         ),
         log,
     )
@@ -215,25 +246,14 @@ def _run(cfg: dict) -> dict:
     _stage(
         "mine",
         dp / "card.json",
-        lambda: _cli(
-            [
-                "prefs",
-                "mine",
-                "--style",
-                style,
-                "--data",
-                str(d / ("recorded" if source == "commonroad" else style)),
-                "--split",
-                str(cfg["mine"].get("split", "train")) if source == "commonroad" else "train",
-                "--planner",
-                str(pre / "model"),
-                "--out",
-                str(dp),
-                "--reject-below",
-                str(cfg["mine"]["reject_below"]),
-                "--threads",
-                th,
-            ]
+        lambda: stages.mine(
+            d / ("recorded" if source == "commonroad" else style),
+            style,
+            dp,
+            planner=pre / "model",
+            split=str(cfg["mine"].get("split", "train")) if source == "commonroad" else "train",
+            reject_below=float(cfg["mine"]["reject_below"]),
+            threads=int(th),
         ),
         log,
     )
@@ -247,20 +267,22 @@ def _run(cfg: dict) -> dict:
         _stage("split", dp_rl / "card.json", lambda: split_dp(dp, dp_rm, dp_rl, seed), log)
     rm = out / "reward_model"
     rm_q = int(cfg["reward_model"]["q"][source])
+    rm_section = {k: v for k, v in cfg["reward_model"].items() if k not in RM_PIPELINE_KEYS}
+    rm_keys = dict(device_key="device", amp_key="amp")
     _stage(
         "reward_model",
         rm / "results.json",
-        lambda: load_recipe("reward_model/train").main(
+        lambda: stages.train(
+            "reward-model",
             [
                 f"planner={pre / 'model'}",
                 f"dp={dp_rm}",
                 f"out={rm}",
-                f"reward_model.epochs={cfg['reward_model']['epochs']}",
                 f"q={rm_q}",
                 f"threads={th}",
                 f"seed={seed}",
-                "progress=false",
-            ]
+                *stage_overrides(cfg, "reward_model/train", "reward_model", rm_section, **rm_keys),
+            ],
         ),
         log,
     )
@@ -272,17 +294,21 @@ def _run(cfg: dict) -> dict:
             src = SceneDataset(dp)
             scenes = torch.cat([src.split(s)[:] for s in ("train", "val", "test")])
             write_dataset(dpj, scenes, schema=src.schema, meta={**src.card, "judge_of": str(dp)}, split_seed=seed + 100)
-        load_recipe("reward_model/train").main(
+        judge_section = {
+            **rm_section,
+            **(cfg.get("judge_model") or {}),
+        }  # the reward model's settings, then the judge's
+        stages.train(
+            "reward-model",
             [
                 f"planner={pre / 'model'}",
                 f"dp={dpj}",
                 f"out={rmj}",
-                f"reward_model.epochs={(cfg.get('judge_model') or {}).get('epochs', cfg['reward_model']['epochs'])}",
                 f"q={rm_q}",
                 f"threads={th}",
                 f"seed={seed + 100}",
-                "progress=false",
-            ]
+                *stage_overrides(cfg, "reward_model/train", "reward_model", judge_section, **rm_keys),
+            ],
         )
 
     _stage("judge_model", rmj / "results.json", judge, log)
@@ -290,7 +316,8 @@ def _run(cfg: dict) -> dict:
     _stage(
         "finetune",
         ft / "summary.json",
-        lambda: load_recipe("finetune/finetune").main(
+        lambda: stages.train(
+            "finetune",
             [
                 f"pretrained={pre / 'model'}",
                 f"data={dp_rl}",
@@ -298,18 +325,21 @@ def _run(cfg: dict) -> dict:
                 "objective=grpo",
                 "reward=rm",
                 f"reward_model={rm / 'model'}",
-                *finetune_overrides(fc, normal_data=d / "normal"),
                 f"threads={th}",
                 f"seed={seed}",
-                "progress=false",
-            ]
+                *stage_overrides(cfg, "finetune/finetune", "grpo", {}, device_key="device", amp_key="amp"),
+                *finetune_overrides(fc, normal_data=d / "normal"),
+            ],
         ),
         log,
     )
+    curves = save_learning_curves(ft / "logs", out / "report" / "learning_curves.png")
 
     # evaluation: pretrained (w/o FT) vs DPGRPO on the style and the normal test splits
     ec = cfg["evaluate"]
-    models = {"w/o FT": load_planner(pre / "model"), "DPGRPO": load_planner(ft / "model")}
+    ft_summary = json.loads((ft / "summary.json").read_text())
+    name = finetuned_name(ft_summary)
+    models = {"w/o FT": load_planner(pre / "model"), name: load_planner(ft / "model")}
     judge_model = load_reward_model(rmj / "model")
     log.pop("_until", None)
     results: dict = {"style": style, "stages": log, "splits": {}}
@@ -320,9 +350,9 @@ def _run(cfg: dict) -> dict:
         )
         save_scene_grid(
             test[:12],
-            out / "report" / f"samples_{split_name}_dpgrpo.png",
-            samples=plans["DPGRPO"][1][:12],
-            plans=plans["DPGRPO"][0][:12],
+            out / "report" / f"samples_{split_name}_finetuned.png",
+            samples=plans[name][1][:12],
+            plans=plans[name][0][:12],
         )
         results["splits"][split_name] = row
     results["reward_model"] = {
@@ -334,12 +364,24 @@ def _run(cfg: dict) -> dict:
             "reward_model": SceneDataset(dp_rm).card["num_scenes"],
             "rl": SceneDataset(dp_rl).card["num_scenes"],
         }
+    results["objective"], results["finetuned"] = ft_summary.get("objective", "grpo"), name
+    results["learning_curves"] = curves.name if curves is not None else None
     (out / "report").mkdir(exist_ok=True)
     (out / "report" / "results.json").write_text(jsonio.dumps(results, indent=2))
     md = report_markdown(results)
     (out / "report" / "results.md").write_text(md)
     print(md)
     return results
+
+
+OBJECTIVE_NAMES = {"grpo": "DPGRPO", "ppo": "PPO", "dpo": "DPO", "sl": "SL"}
+
+
+def finetuned_name(summary: dict) -> str:
+    """The finetuned model's row name: what produced it (``DPGRPO``, ``PPO + refresh``, ``SL``, ...)."""
+    objective = summary.get("objective", "grpo")
+    name = OBJECTIVE_NAMES.get(objective, objective)
+    return name + (" + refresh" if int(summary.get("refresh_steps", 0) or 0) > 0 else "")
 
 
 def report_markdown(res: dict) -> str:
@@ -352,7 +394,7 @@ def report_markdown(res: dict) -> str:
             f"{row['speed_gt_mean']:.2f}) | BOE vs w/o FT (oracle) | BOE (reward-model judge) |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for name in ("w/o FT", "DPGRPO"):
+        for name in ("w/o FT", res.get("finetuned", "DPGRPO")):
             r = row[name]
             b = f"{r['boe_oracle']:.3f}" if "boe_oracle" in r else "-"
             bj = f"{r['boe_rm_judge']:.3f}" if "boe_rm_judge" in r else "-"
@@ -382,6 +424,12 @@ def report_markdown(res: dict) -> str:
         "Stages: " + ", ".join(f"{k} {v}" for k, v in res["stages"].items()),
         "",
     ]
+    if res.get("learning_curves"):
+        lines += [
+            "Learning curves of the finetuning (reward, KL to the reference, losses): "
+            f"![curves]({res['learning_curves']})",
+            "",
+        ]
     return "\n".join(lines)
 
 

@@ -45,7 +45,7 @@ from trajhf_rl.training.config import load_config
 from trajhf_rl.training.device import autocast, check_amp, resolve_device
 from trajhf_rl.training.distributed import check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.loop import optimizer_step
-from trajhf_rl.training.state import epoch_batches, make_logger, seed_everything
+from trajhf_rl.training.state import epoch_batches, make_logger, record_config, seed_everything
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
@@ -199,6 +199,8 @@ def main(argv: list[str] | None = None) -> dict:
     check_divisible(int(cfg["reward_model"]["batch_size"]), info)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
+    if info.is_main:
+        record_config(out, cfg)  # what produced this reward model (no resume checkpoint: the run starts over)
     seed = int(cfg["seed"])
     seed_everything(seed)
     t0 = time.perf_counter()

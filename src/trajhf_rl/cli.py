@@ -11,34 +11,23 @@ import logging
 import math
 import os
 import sys
-import time
 from pathlib import Path
 
-from trajhf_rl import __version__, jsonio
+from trajhf_rl import __version__, jsonio, stages
+from trajhf_rl.stages import MIXTURE, TRAIN_RECIPES
 
 log = logging.getLogger("trajhf_rl")
-
-# the recipes that `trajhf-rl train NAME` runs (recipes/<path>.py)
-TRAIN_RECIPES = {
-    "pretrain": "pretrain/pretrain",
-    "finetune": "finetune/finetune",
-    "reward-model": "reward_model/train",
-    "experiment": "pipeline/experiment",
-}
 
 
 def _import_data_api() -> None:
     """Import the dataset layer (torch, tensordict) into this module's namespace: called once a
     command runs, so that parsing and ``--help`` stay light."""
-    global DatasetError, SceneDataset, check_output_dir, stack_scenes, write_dataset
-    global ScenarioSuite, StyleProfile, RasterConfig, SceneSchema
-    from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, stack_scenes, write_dataset
-    from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+    global DatasetError, SceneDataset, RasterConfig, SceneSchema
+    from trajhf_rl.data.dataset import DatasetError, SceneDataset
     from trajhf_rl.data.schema import RasterConfig, SceneSchema
 
 
 DEFAULT_STYLES = ("normal", "aggressive", "defensive")
-MIXTURE = "normal:0.7,aggressive:0.15,defensive:0.15"  # the pretraining mixture (docs/method.md section 10)
 
 
 def _schema(args: argparse.Namespace) -> SceneSchema:
@@ -103,65 +92,34 @@ def _card_summary(card: dict) -> str:
 
 
 def cmd_data_highway(args: argparse.Namespace) -> int:
-    from trajhf_rl.data.highway import generate_highway, parse_style_mixture, split_switch
-
-    out = Path(args.out)
-    check_output_dir(out, overwrite=args.overwrite)
-    mixture = parse_style_mixture(args.style)
-    styles = []
-    for n, w in mixture:
-        hist, fut = split_switch(n)
-        styles.append((StyleProfile.load(fut), w, StyleProfile.load(hist) if hist else None))
-    suite = ScenarioSuite.load(args.suite)
-    if args.scenes < 1:
-        raise ValueError(f"--scenes must be >= 1, got {args.scenes}")
-    schema = _schema(args)
-    t = time.perf_counter()
-    cf = StyleProfile.load(args.counterfactual) if getattr(args, "counterfactual", None) else None
-    scenes, meta = generate_highway(
-        styles,
-        suite,
+    card = stages.highway_dataset(
+        args.out,
+        args.style,
         args.scenes,
+        suite=args.suite,
         seed=args.seed,
         workers=args.workers,
-        schema=schema,
+        schema=_schema(args),
         prune=not args.no_prune,
+        counterfactual=getattr(args, "counterfactual", None),
         progress=not args.quiet,
-        counterfactual=cf,
+        overwrite=args.overwrite,
     )
-    td = stack_scenes(scenes, schema)
-    seconds = time.perf_counter() - t
-    style_name = meta["styles"][0] if len(styles) == 1 else "mixture"
-    meta.update(
-        {
-            "source": "highway",
-            "style": style_name,
-            "seconds": seconds,
-            "scenes_per_s": len(scenes) / seconds,
-            "workers": args.workers,
-        }
-    )
-    card = write_dataset(out, td, schema=schema, meta=meta, split_seed=args.seed, overwrite=args.overwrite)
-    print(f"wrote {out}\n{_card_summary(card)}")
+    print(f"wrote {args.out}\n{_card_summary(card)}")
     return 0
 
 
 def cmd_data_commonroad(args: argparse.Namespace) -> int:
-    from trajhf_rl.data.commonroad import collect_xml, commonroad_scenes
-
-    out = Path(args.out)
-    check_output_dir(out, overwrite=args.overwrite)
-    files = collect_xml(args.paths)
-    schema = _schema(args)
-    t = time.perf_counter()
-    scenes, meta = commonroad_scenes(files, schema, stride_s=args.stride, progress=not args.quiet)
-    if not scenes:
-        raise DatasetError("no scene could be cut from the given files (each needs a vehicle with 4 s of future)")
-    td = stack_scenes(scenes, schema)
-    seconds = time.perf_counter() - t
-    meta.update({"source": "commonroad", "style": "human", "seconds": seconds, "seed": args.seed})
-    card = write_dataset(out, td, schema=schema, meta=meta, split_seed=args.seed, overwrite=args.overwrite)
-    print(f"wrote {out} ({len(files)} files)\n{_card_summary(card)}")
+    card = stages.commonroad_dataset(
+        args.paths,
+        args.out,
+        stride_s=args.stride,
+        seed=args.seed,
+        schema=_schema(args),
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+    )
+    print(f"wrote {args.out} ({len(card.get('files') or [])} files)\n{_card_summary(card)}")
     return 0
 
 
@@ -412,74 +370,29 @@ def cmd_label_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _split_scenes(ds: SceneDataset, split: str):
-    """One split of a dataset, or all of them concatenated (``split="all"``)."""
-    import torch
-
-    if split == "all":
-        return torch.cat([ds.split(s)[:] for s in ("train", "val", "test")])
-    return ds.split(split)[:]
-
-
 def cmd_prefs_mine(args: argparse.Namespace) -> int:
-    import torch
-
-    from trajhf_rl.modules.planner import load_planner
-    from trajhf_rl.preferences.mining import mine_preferences
-
-    torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    check_output_dir(out, overwrite=args.overwrite)
-    ds = SceneDataset(args.data)
-    source = ds.card.get("source")
-    scenes = _split_scenes(ds, args.split)
-    planner = load_planner(args.planner) if args.planner else None
-    kept, info = mine_preferences(scenes, args.style, source, planner, reject_below=args.reject_below, k=args.k)
-    if kept.batch_size[0] < 3:
-        raise DatasetError(f"only {kept.batch_size[0]} preference scenes survived the rules: {info['counts']}")
-    meta = {
-        "source": source,
-        "style": args.style,
-        "styles": [args.style],
-        "kind": "preference_scenes",
-        "mined_from": f"{args.data} [{args.split}]",
-        "planner": args.planner,
-        **info,
-    }
-    card = write_dataset(out, kept, schema=ds.schema, meta=meta, split_seed=args.seed, overwrite=args.overwrite)
-    print(f"wrote {out}: {card['num_scenes']} preference scenes ({args.style}, {source})")
-    for k, v in info["counts"].items():
+    card = stages.mine(
+        args.data,
+        args.style,
+        args.out,
+        planner=args.planner,
+        split=args.split,
+        reject_below=args.reject_below,
+        k=args.k,
+        seed=args.seed,
+        threads=args.threads,
+        overwrite=args.overwrite,
+    )
+    print(f"wrote {args.out}: {card['num_scenes']} preference scenes ({args.style}, {card.get('source')})")
+    for k, v in card.get("counts", {}).items():
         print(f"  {k}: {v}")
     return 0
 
 
 def cmd_prefs_normal(args: argparse.Namespace) -> int:
-    from trajhf_rl.preferences.mining import ngsim_normal_driving
-
-    out = Path(args.out)
-    check_output_dir(out, overwrite=args.overwrite)
-    ds = SceneDataset(args.data)
-    source = ds.card.get("source")
-    if source != "commonroad":
-        raise DatasetError(
-            f"{args.data}: 'prefs normal' selects normal driving from recorded data (card source 'commonroad'), "
-            f"got source {source!r}; generate highway normal driving with `trajhf-rl data highway --style normal`"
-        )
-    scenes = _split_scenes(ds, args.split)
-    keep, counts = ngsim_normal_driving(scenes)
-    if int(keep.sum()) < 3:
-        raise DatasetError(f"{args.data}: only {int(keep.sum())} scenes are normal driving: {counts}")
-    meta = {k: v for k, v in ds.card.items() if k in ("source", "styles", "files", "stride_s")}
-    meta.update({"kind": "normal_driving", "selected_from": f"{args.data} [{args.split}]", "counts": counts})
-    card = write_dataset(
-        out,
-        scenes[keep.nonzero().flatten()],
-        schema=ds.schema,
-        meta=meta,
-        split_seed=args.seed,
-        overwrite=args.overwrite,
-    )
-    print(f"wrote {out}: {card['num_scenes']} normal-driving scenes of {counts['input']}")
+    card = stages.normal_driving(args.data, args.out, split=args.split, seed=args.seed, overwrite=args.overwrite)
+    counts = card.get("counts", {})
+    print(f"wrote {args.out}: {card['num_scenes']} normal-driving scenes of {counts.get('input')}")
     for k, v in counts.items():
         print(f"  {k}: {v}")
     return 0

@@ -36,13 +36,46 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     tiny = [*TINY, "pretrain.steps=6"]
     res = _recipe().main(["style=aggressive", f"out={out}", *tiny])
     assert set(res["splits"]) == {"aggressive", "normal"}
+    name = "DPGRPO + refresh"  # the row says what produced it (TINY has one refresh step)
     for split in res["splits"].values():
-        assert {"w/o FT", "DPGRPO"} <= set(split) and 0 <= split["DPGRPO"]["boe_oracle"] <= 1
-        assert 0 <= split["DPGRPO"]["boe_rm_judge"] <= 1
+        assert {"w/o FT", name} <= set(split) and 0 <= split[name]["boe_oracle"] <= 1
+        assert 0 <= split[name]["boe_rm_judge"] <= 1
     assert (out / "report" / "results.md").read_text().startswith("# TrajHF pipeline")
+    assert (out / "report" / "learning_curves.png").is_file() and "learning_curves.png" in (
+        out / "report" / "results.md"
+    ).read_text()
     again = _recipe().main(["style=aggressive", f"out={out}", *tiny])
     assert all(v == "kept" for v in again["stages"].values())
     assert json.loads((out / "report" / "results.json").read_text())["style"] == "aggressive"
+
+
+def test_pipeline_forwards_whole_stage_sections(tmp_path):
+    """Any key of a stage's recipe passes through its pipeline section (and device/amp/logger/progress
+    reach every training stage); the finetuned row is named after its objective."""
+    out = tmp_path / "run"
+    extra = [
+        "finetune.objective=ppo",
+        "finetune.refresh_steps=0",
+        "device=cpu",
+        "logger=csv",
+        "progress=false",
+        "pretrain.train.lr=5.0e-4",
+        "pretrain.batch_size=8",
+        "reward_model.autoencoder.epochs=2",
+        "judge_model.lr=2.0e-3",
+    ]
+    res = _recipe().main(["style=aggressive", f"out={out}", *TINY, *extra])
+    assert "PPO" in res["splits"]["aggressive"] and res["objective"] == "ppo"
+    pre = json.loads((out / "pretrain" / "config.resolved.json").read_text())
+    assert pre["train"]["lr"] == 5.0e-4 and pre["train"]["batch_size"] == 8 and pre["progress"] is False
+    rm = json.loads((out / "reward_model" / "config.resolved.json").read_text())
+    judge = json.loads((out / "judge_model" / "config.resolved.json").read_text())
+    assert rm["autoencoder"]["epochs"] == 2 and judge["autoencoder"]["epochs"] == 2  # the judge inherits
+    assert judge["reward_model"]["lr"] == 2.0e-3 and rm["reward_model"]["lr"] != 2.0e-3
+    ft = json.loads((out / "finetune" / "config.resolved.json").read_text())
+    assert ft["objective"] == "ppo" and ft["logger"] == "csv" and ft["device"] == "cpu"
+    with pytest.raises(ValueError, match="bogus: not a key of recipes/pretrain/config.yaml"):
+        _recipe().main(["style=aggressive", f"out={tmp_path / 'b'}", *TINY, "pretrain.bogus=1"])
 
 
 def test_experiment_script_tables_intervals_and_resume(tmp_path):

@@ -93,3 +93,61 @@ def save_scene_grid(
     fig.savefig(path, dpi=140)
     plt.close(fig)
     return path
+
+
+LEARNING_CURVES = (
+    ("train/reward_mean", "mean reward"),
+    ("train/kl_ref", "KL to the reference (per step)"),
+    ("train/loss_objective", "policy loss (loss_objective)"),
+    ("train/loss_kl", "regulariser (loss_kl)"),
+    ("train/loss_bc", "regulariser (loss_bc)"),
+    ("train/loss_critic", "critic loss"),
+    ("train/reward_group_std", "within-group reward std"),
+)
+
+
+def read_scalar_logs(log_dir: str | Path) -> dict[str, tuple[list[int], list[float]]]:
+    """The scalars a TorchRL CSV logger wrote under ``log_dir`` (``scalars/<a>/<b>.csv`` holding
+    ``step,value`` rows) as ``{"a/b": (steps, values)}``; the latest value of a step logged twice (a
+    resumed run) counts."""
+    root = Path(log_dir)
+    out: dict[str, tuple[list[int], list[float]]] = {}
+    for f in sorted(root.rglob("scalars/**/*.csv")):
+        rows: dict[int, float] = {}
+        for line in f.read_text().splitlines():
+            parts = line.split(",")
+            if len(parts) >= 2:
+                try:
+                    rows[int(float(parts[0]))] = float(parts[1])
+                except ValueError:
+                    continue
+        key = str(f.relative_to(next(p for p in f.parents if p.name == "scalars")).with_suffix(""))
+        steps = sorted(rows)
+        out[key] = (steps, [rows[s] for s in steps])
+    return out
+
+
+def save_learning_curves(log_dir: str | Path, path: str | Path, curves=LEARNING_CURVES) -> Path | None:
+    """A PNG of the finetuning's learning curves (reward, KL to the reference, losses) from its CSV
+    logs, one panel per logged curve; None when none of ``curves`` was logged (e.g. another logger)."""
+    logs = read_scalar_logs(log_dir)
+    found = [(k, title) for k, title in curves if k in logs and logs[k][0]]
+    if not found:
+        return None
+    cols = min(3, len(found))
+    rows = (len(found) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.8 * rows), squeeze=False)
+    for ax, (key, title) in zip(axes.flat, found, strict=False):
+        steps, values = logs[key]
+        ax.plot(steps, values, lw=1.2)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("iteration", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(found) :]:
+        ax.axis("off")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -32,25 +32,32 @@ def parse_value(raw: str, where: str = "") -> object:
     return value
 
 
-def apply_overrides(cfg: dict, overrides: list[str], *, strict: bool = False) -> dict:
-    """Return a copy of ``cfg`` with ``a.b.c=value`` overrides applied (values parsed as YAML)."""
+def apply_overrides(
+    cfg: dict, overrides: list[str], *, strict: bool = False, open_sections: tuple[str, ...] = ()
+) -> dict:
+    """Return a copy of ``cfg`` with ``a.b.c=value`` overrides applied (values parsed as YAML).
+
+    ``strict``: an unknown key or a value of the wrong type is an error, except under the top-level
+    ``open_sections``, which take new keys (sections another tool validates, e.g. the pipeline's
+    stage sections, checked against each stage's recipe)."""
     cfg = copy.deepcopy(cfg)
     for ov in overrides:
         if "=" not in ov:
             raise ConfigError(f"override {ov!r} is not of the form key=value")
         key, raw = ov.split("=", 1)
         parts = key.strip().split(".")
+        strict_here = strict and not (len(parts) > 1 and parts[0] in open_sections)
         node = cfg
         for p in parts[:-1]:
             if p not in node or not isinstance(node[p], dict):
-                if strict:
+                if strict_here:
                     raise ConfigError(f"override {ov!r}: no section '{p}'")
                 node[p] = {}
             node = node[p]
-        if strict and parts[-1] not in node:
+        if strict_here and parts[-1] not in node:
             raise ConfigError(f"override {ov!r}: unknown key '{key}'")
         value = parse_value(raw, ov)
-        if strict:
+        if strict and parts[-1] in node:
             value = _check_type(key.strip(), node[parts[-1]], value)
         node[parts[-1]] = value
     return cfg
@@ -86,8 +93,9 @@ def _check_type(key: str, default: object, value: object) -> object:
     return value
 
 
-def load_config(path: str | Path, overrides: list[str] | None = None) -> dict:
-    """Read a YAML config and apply overrides; unknown keys in overrides are errors."""
+def load_config(path: str | Path, overrides: list[str] | None = None, open_sections: tuple[str, ...] = ()) -> dict:
+    """Read a YAML config and apply overrides; unknown keys in overrides are errors (except under
+    ``open_sections``, see :func:`apply_overrides`)."""
     path = Path(path)
     try:
         cfg = yaml.safe_load(path.read_text()) or {}
@@ -95,4 +103,4 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> dict:
         raise ConfigError(f"{path}: config file not found") from e
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML ({e})") from e
-    return apply_overrides(cfg, overrides or [], strict=True)
+    return apply_overrides(cfg, overrides or [], strict=True, open_sections=tuple(open_sections))

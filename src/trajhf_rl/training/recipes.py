@@ -52,33 +52,52 @@ def load_recipe(name: str) -> ModuleType:
 FINETUNE_ALIASES = {"refresh_steps": "refresh.steps"}
 
 
-def finetune_keys(section: dict) -> dict:
-    """A ``finetune`` section (the pipeline's, or a style file's) as keys of recipes/finetune/config.yaml:
-    a key of the recipe's ``grpo`` section may be given bare (``lr`` -> ``grpo.lr``), any other recipe
-    key with its section (``ppo.kl_coef``) or at the top level (``objective``, ``device``).
+def recipe_keys(section: dict, recipe: str, bare: str | None = None, aliases: dict | None = None) -> dict:
+    """A config section of another tool (the pipeline's ``pretrain``, ``reward_model`` or ``finetune``
+    section, or a style file's) as keys of ``recipes/<recipe>.py``'s config: a dotted key passes as it is
+    (``ppo.kl_coef``), a bare key is the recipe's top-level key if it has one (``objective``, ``device``),
+    else a key of its ``bare`` section (``lr`` -> ``grpo.lr``); ``aliases`` rename keys first. An
+    unknown key is a ``ValueError`` naming the recipe's config.
 
     Example:
-        >>> finetune_keys({"alpha": 0.5, "ppo": {"kl_coef": 0.2}, "objective": "ppo", "refresh_steps": 0})
-        {'grpo.alpha': 0.5, 'ppo.kl_coef': 0.2, 'objective': 'ppo', 'refresh.steps': 0}
+        >>> recipe_keys({"steps": 100, "model": {"dim": 32}, "logger": "csv"}, "pretrain/pretrain", "train")
+        {'train.steps': 100, 'model.dim': 32, 'logger': 'csv'}
     """
     import yaml
 
     from trajhf_rl.training.state import flatten_config
 
-    recipe = yaml.safe_load((RECIPES_DIR / "finetune" / "config.yaml").read_text())
+    path = RECIPES_DIR / Path(recipe).parent / "config.yaml"
+    cfg = yaml.safe_load(path.read_text())
     out = {}
     for k, v in flatten_config(section).items():
         head = k.split(".")[0]
-        if k in FINETUNE_ALIASES:
-            key = FINETUNE_ALIASES[k]
-        elif "." in k or (head in recipe and not isinstance(recipe[head], dict)):
+        if aliases and k in aliases:
+            key = aliases[k]
+        elif "." in k or (head in cfg and not isinstance(cfg[head], dict)):
             key = k
-        elif k in recipe["grpo"]:
-            key = f"grpo.{k}"
+        elif bare and isinstance(cfg.get(bare), dict) and k in cfg[bare]:
+            key = f"{bare}.{k}"
         else:
-            raise ValueError(f"finetune.{k}: not a key of recipes/finetune/config.yaml (nor of its grpo section)")
+            where = f" (nor of its {bare} section)" if bare else ""
+            raise ValueError(f"{k}: not a key of {path.relative_to(RECIPES_DIR.parent)}{where}")
         out[key] = v
     return out
+
+
+def finetune_keys(section: dict) -> dict:
+    """A ``finetune`` section (the pipeline's, or a style file's) as keys of recipes/finetune/config.yaml:
+    bare keys of the recipe's ``grpo`` section (``lr`` -> ``grpo.lr``), other keys with their section or
+    at the top level (:func:`recipe_keys`).
+
+    Example:
+        >>> finetune_keys({"alpha": 0.5, "ppo": {"kl_coef": 0.2}, "objective": "ppo", "refresh_steps": 0})
+        {'grpo.alpha': 0.5, 'ppo.kl_coef': 0.2, 'objective': 'ppo', 'refresh.steps': 0}
+    """
+    try:
+        return recipe_keys(section, "finetune/finetune", "grpo", FINETUNE_ALIASES)
+    except ValueError as e:
+        raise ValueError(f"finetune.{e}") from None
 
 
 def recipe_help(mod: ModuleType, prog: str | None = None) -> str:
@@ -102,7 +121,8 @@ def recipe_help(mod: ModuleType, prog: str | None = None) -> str:
 
 def recipe_flags(mod: ModuleType, argv: list[str], prog: str | None = None) -> bool:
     """Answer ``-h``/``--help`` (the recipe's help) and ``--print-config`` (the config after the other
-    arguments' overrides, as YAML) on stdout; True when one was answered (the recipe is not run)."""
+    arguments' overrides, as YAML: the recipe's ``resolve_config(argv)`` when it has one) on stdout; True
+    when one was answered (the recipe is not run)."""
     if "-h" in argv or "--help" in argv:
         sys.stdout.write(recipe_help(mod, prog))
         return True
@@ -112,7 +132,9 @@ def recipe_flags(mod: ModuleType, argv: list[str], prog: str | None = None) -> b
         from trajhf_rl.training.config import load_config
 
         rest = [a for a in argv if a != "--print-config"]
-        sys.stdout.write(yaml.safe_dump(load_config(mod.DEFAULT_CONFIG, rest), sort_keys=False))
+        resolve = getattr(mod, "resolve_config", None)  # a recipe that adds to its config (the pipeline)
+        cfg = resolve(rest) if callable(resolve) else load_config(mod.DEFAULT_CONFIG, rest)
+        sys.stdout.write(yaml.safe_dump(cfg, sort_keys=False))
         return True
     return False
 

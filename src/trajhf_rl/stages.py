@@ -1,0 +1,206 @@
+"""The pipeline's stages as library calls: dataset generation (highway-env, CommonRoad), normal
+driving from recordings, preference mining, and the training recipes. The ``trajhf-rl`` command
+line and the one-command pipeline both call these functions; each writes its output folder
+atomically and returns the dataset card (or the recipe's result).
+
+Example:
+    >>> from trajhf_rl.stages import MIXTURE, train
+    >>> MIXTURE
+    'normal:0.7,aggressive:0.15,defensive:0.15'
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+MIXTURE = "normal:0.7,aggressive:0.15,defensive:0.15"  # the pretraining mixture (docs/method.md section 10)
+
+# the recipes that `trajhf-rl train NAME` and :func:`train` run (recipes/<path>.py)
+TRAIN_RECIPES = {
+    "pretrain": "pretrain/pretrain",
+    "finetune": "finetune/finetune",
+    "reward-model": "reward_model/train",
+    "experiment": "pipeline/experiment",
+}
+
+
+def highway_dataset(
+    out: str | Path,
+    style: str,
+    scenes: int,
+    *,
+    suite: str = "highway",
+    seed: int = 0,
+    workers: int = 1,
+    schema=None,
+    prune: bool = True,
+    counterfactual: str | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> dict:
+    """Generate ``scenes`` highway-env scenes of ``style`` (a profile, a mixture ``a:0.7,b:0.3`` or a
+    switch ``normal>aggressive``) into ``out``; the dataset card."""
+    from trajhf_rl.data.dataset import check_output_dir, stack_scenes, write_dataset
+    from trajhf_rl.data.highway import generate_highway, parse_style_mixture, split_switch
+    from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+    from trajhf_rl.data.schema import SceneSchema
+
+    out = Path(out)
+    check_output_dir(out, overwrite=overwrite)
+    if scenes < 1:
+        raise ValueError(f"--scenes must be >= 1, got {scenes}")
+    styles = []
+    for n, w in parse_style_mixture(style):
+        hist, fut = split_switch(n)
+        styles.append((StyleProfile.load(fut), w, StyleProfile.load(hist) if hist else None))
+    schema = schema or SceneSchema()
+    t = time.perf_counter()
+    cf = StyleProfile.load(counterfactual) if counterfactual else None
+    rows, meta = generate_highway(
+        styles,
+        ScenarioSuite.load(suite),
+        scenes,
+        seed=seed,
+        workers=workers,
+        schema=schema,
+        prune=prune,
+        progress=progress,
+        counterfactual=cf,
+    )
+    td = stack_scenes(rows, schema)
+    seconds = time.perf_counter() - t
+    meta.update(
+        {
+            "source": "highway",
+            "style": meta["styles"][0] if len(styles) == 1 else "mixture",
+            "seconds": seconds,
+            "scenes_per_s": len(rows) / seconds,
+            "workers": workers,
+        }
+    )
+    return write_dataset(out, td, schema=schema, meta=meta, split_seed=seed, overwrite=overwrite)
+
+
+def commonroad_dataset(
+    paths: list[str | Path],
+    out: str | Path,
+    *,
+    stride_s: float = 0.5,
+    seed: int = 0,
+    schema=None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> dict:
+    """Cut scenes from CommonRoad XML files or folders (e.g. NGSIM) into ``out``; the dataset card."""
+    from trajhf_rl.data.commonroad import collect_xml, commonroad_scenes
+    from trajhf_rl.data.dataset import DatasetError, check_output_dir, stack_scenes, write_dataset
+    from trajhf_rl.data.schema import SceneSchema
+
+    out = Path(out)
+    check_output_dir(out, overwrite=overwrite)
+    files = collect_xml([str(p) for p in paths])
+    schema = schema or SceneSchema()
+    t = time.perf_counter()
+    rows, meta = commonroad_scenes(files, schema, stride_s=stride_s, progress=progress)
+    if not rows:
+        raise DatasetError("no scene could be cut from the given files (each needs a vehicle with 4 s of future)")
+    td = stack_scenes(rows, schema)
+    meta.update({"source": "commonroad", "style": "human", "seconds": time.perf_counter() - t, "seed": seed})
+    return write_dataset(out, td, schema=schema, meta=meta, split_seed=seed, overwrite=overwrite)
+
+
+def split_scenes(ds, split: str):
+    """One split of a dataset, or all of them concatenated (``split="all"``)."""
+    import torch
+
+    if split == "all":
+        return torch.cat([ds.split(s)[:] for s in ("train", "val", "test")])
+    return ds.split(split)[:]
+
+
+def normal_driving(data: str | Path, out: str | Path, *, split: str = "all", seed: int = 0, overwrite: bool = False):
+    """The recorded scenes no style's rules select (normal driving) of a CommonRoad dataset; the card."""
+    from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, write_dataset
+    from trajhf_rl.preferences.mining import ngsim_normal_driving
+
+    out = Path(out)
+    check_output_dir(out, overwrite=overwrite)
+    ds = SceneDataset(data)
+    source = ds.card.get("source")
+    if source != "commonroad":
+        raise DatasetError(
+            f"{data}: 'prefs normal' selects normal driving from recorded data (card source 'commonroad'), "
+            f"got source {source!r}; generate highway normal driving with `trajhf-rl data highway --style normal`"
+        )
+    scenes = split_scenes(ds, split)
+    keep, counts = ngsim_normal_driving(scenes)
+    if int(keep.sum()) < 3:
+        raise DatasetError(f"{data}: only {int(keep.sum())} scenes are normal driving: {counts}")
+    meta = {k: v for k, v in ds.card.items() if k in ("source", "styles", "files", "stride_s")}
+    meta.update({"kind": "normal_driving", "selected_from": f"{data} [{split}]", "counts": counts})
+    sel = scenes[keep.nonzero().flatten()]
+    return write_dataset(out, sel, schema=ds.schema, meta=meta, split_seed=seed, overwrite=overwrite)
+
+
+def mine(
+    data: str | Path,
+    style: str,
+    out: str | Path,
+    *,
+    planner: str | Path | None = None,
+    split: str = "train",
+    reject_below: float = 0.3,
+    k: int = 8,
+    seed: int = 0,
+    threads: int = 2,
+    overwrite: bool = False,
+) -> dict:
+    """Mine the preference scenes D_p of ``style`` from a dataset (model rejection with ``planner``); the card."""
+    import torch
+
+    from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, write_dataset
+    from trajhf_rl.modules.planner import load_planner
+    from trajhf_rl.preferences.mining import mine_preferences
+
+    torch.set_num_threads(threads)
+    out = Path(out)
+    check_output_dir(out, overwrite=overwrite)
+    ds = SceneDataset(data)
+    source = ds.card.get("source")
+    scenes = split_scenes(ds, split)
+    model = load_planner(planner) if planner else None
+    kept, info = mine_preferences(scenes, style, source, model, reject_below=reject_below, k=k)
+    if kept.batch_size[0] < 3:
+        raise DatasetError(f"only {kept.batch_size[0]} preference scenes survived the rules: {info['counts']}")
+    meta = {
+        "source": source,
+        "style": style,
+        "styles": [style],
+        "kind": "preference_scenes",
+        "mined_from": f"{data} [{split}]",
+        "planner": str(planner) if planner else None,
+        **info,
+    }
+    return write_dataset(out, kept, schema=ds.schema, meta=meta, split_seed=seed, overwrite=overwrite)
+
+
+def overrides(settings: dict | list[str] | None) -> list[str]:
+    """Recipe overrides from a dict of dotted keys (nested sections allowed) or a ``key=value`` list."""
+    if settings is None:
+        return []
+    if isinstance(settings, list | tuple):
+        return [str(s) for s in settings]
+    from trajhf_rl.training.state import flatten_config
+
+    return [f"{k}={'null' if v is None else v}" for k, v in flatten_config(settings).items()]
+
+
+def train(recipe: str, settings: dict | list[str] | None = None) -> dict:
+    """Run a training recipe (``pretrain``, ``finetune``, ``reward-model``, ``experiment``) with overrides
+    of its config (a dict of dotted keys or a ``key=value`` list); the recipe's result."""
+    from trajhf_rl.training.recipes import load_recipe
+
+    if recipe not in TRAIN_RECIPES:
+        raise ValueError(f"recipe must be one of {', '.join(TRAIN_RECIPES)}, got {recipe!r}")
+    return load_recipe(TRAIN_RECIPES[recipe]).main(overrides(settings))

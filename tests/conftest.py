@@ -46,3 +46,18 @@ def run_and_kill():
         return path.exists() and not finished
 
     return run
+
+
+def tiny_planner(scenes=None, *, seed: int = 0, normalizer=None, device: str = "cpu"):
+    """The small diffusion planner the tests share (width 16, one denoiser block), seeded; its action
+    normaliser is fit on ``scenes``' futures (or ``normalizer``). ``from tests.conftest import tiny_planner``."""
+    from trajhf_rl.data.schema import SceneSchema
+    from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
+    from trajhf_rl.modules.denoiser import DenoiserConfig
+    from trajhf_rl.modules.encoders import EncoderConfig
+    from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
+
+    torch.manual_seed(seed)
+    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
+    norm = normalizer if normalizer is not None else ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))
+    return DiffusionPlanner(cfg, SceneSchema(), norm).to(device)

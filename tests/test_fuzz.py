@@ -17,10 +17,10 @@ import threading
 from collections import Counter
 
 import pytest
-import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tests.conftest import tiny_planner
 from trajhf_rl.data.commonroad import CommonRoadError, parse_commonroad
 from trajhf_rl.data.dataset import DatasetError, SceneDataset, stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
@@ -176,15 +176,9 @@ def test_fuzz_dataset_cards_and_memmaps(tmp_path_factory, dataset_dir, card_edit
 
 @pytest.fixture(scope="module")
 def checkpoint_dir(tmp_path_factory, highway_scenes):
-    from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
-    from trajhf_rl.modules.denoiser import DenoiserConfig
-    from trajhf_rl.modules.encoders import EncoderConfig
-    from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
 
     scenes = stack_scenes(highway_scenes[0], SceneSchema())
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    p = DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"])))
+    p = tiny_planner(scenes)
     d = tmp_path_factory.mktemp("ck") / "m"
     p.save_pretrained(d)
     return d

@@ -6,12 +6,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from tests.conftest import tiny_planner
 from trajhf_rl.data.dataset import stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
-from trajhf_rl.modules.denoiser import DenoiserConfig
-from trajhf_rl.modules.encoders import EncoderConfig
-from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig, load_planner
+from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.training.recipes import load_recipe
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,10 +41,7 @@ def dataset(tmp_path_factory, highway_scenes):
 
 
 def _planner(scenes, device):
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    norm = ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))
-    return DiffusionPlanner(cfg, SceneSchema(), norm).to(device)
+    return tiny_planner(scenes, device=device)
 
 
 def test_bf16_autocast_keeps_losses_and_log_probs_float32(highway_scenes):

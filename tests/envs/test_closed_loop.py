@@ -5,13 +5,11 @@ import sys
 import numpy as np
 import pytest
 import torch
+from tests.conftest import tiny_planner
 
 from trajhf_rl.data.schema import SceneSchema, validate
 from trajhf_rl.diffusion.actions import ActionNormalizer
 from trajhf_rl.envs.closed_loop import ClosedLoopDriving, PlanTracker, drive_episode
-from trajhf_rl.modules.denoiser import DenoiserConfig
-from trajhf_rl.modules.encoders import EncoderConfig
-from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
 
 
 def lane_keeping_plan(env: ClosedLoopDriving, speed: float, lane_y: float | None = None) -> np.ndarray:
@@ -99,10 +97,7 @@ def test_tracker_rate_limits():
 
 @pytest.fixture(scope="module")
 def tiny_planner_dir(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    norm = ActionNormalizer(torch.tensor([[10.0, 0.0]] * 8), torch.ones(8, 2))
-    p = DiffusionPlanner(cfg, SceneSchema(), norm)
+    p = tiny_planner(normalizer=ActionNormalizer(torch.tensor([[10.0, 0.0]] * 8), torch.ones(8, 2)))
     out = tmp_path_factory.mktemp("cl") / "tiny"
     p.save_pretrained(out)
     return out

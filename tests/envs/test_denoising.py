@@ -1,29 +1,20 @@
 import pytest
 import torch
+from tests.conftest import tiny_planner
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
 from trajhf_rl.diffusion.schedule import gaussian_log_prob
 from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
 from trajhf_rl.envs.rewards import NegativeADEReward, StyleRuleReward
 from trajhf_rl.envs.scene_cache import SceneCache
-from trajhf_rl.modules.denoiser import DenoiserConfig
-from trajhf_rl.modules.encoders import EncoderConfig
-from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
 
 
 @pytest.fixture(scope="module")
 def scenes(highway_scenes):
     return stack_scenes(highway_scenes[0], SceneSchema())
-
-
-def tiny_planner(scenes):
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    return DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"])))
 
 
 def make(scenes, b=3, k=4, **kw):

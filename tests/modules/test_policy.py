@@ -3,14 +3,11 @@
 import pytest
 import torch
 from tensordict import TensorDict
+from tests.conftest import tiny_planner
 
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
 from trajhf_rl.envs.scene_cache import SceneCache
-from trajhf_rl.modules.denoiser import DenoiserConfig
-from trajhf_rl.modules.encoders import EncoderConfig
-from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
 from trajhf_rl.modules.policy import (
     PlannerStep,
     TrajectoryNormal,
@@ -25,9 +22,7 @@ from trajhf_rl.modules.policy import (
 @pytest.fixture(scope="module")
 def parts(highway_scenes):
     scenes = stack_scenes(highway_scenes[0], SceneSchema())[:2]
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    planner = DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"])))
+    planner = tiny_planner(scenes)
     cache = SceneCache()
     uids = torch.arange(2)
     cache.add(scenes, planner.encode(scenes).detach(), uids)

@@ -3,12 +3,10 @@ import math
 import pytest
 import torch
 
+from tests.conftest import tiny_planner
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
-from trajhf_rl.modules.denoiser import DenoiserConfig
-from trajhf_rl.modules.encoders import EncoderConfig
-from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
+from trajhf_rl.diffusion.actions import trajectory_to_actions
 from trajhf_rl.objectives.ddpm import DDPMLoss
 from trajhf_rl.objectives.dpo import DiffusionDPOLoss
 
@@ -24,9 +22,7 @@ def pairs(highway_scenes):
 
 
 def planner(scenes):
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    return DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"])))
+    return tiny_planner(scenes)
 
 
 def test_dpo_is_log2_at_the_reference(pairs):

@@ -3,14 +3,11 @@ import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 
+from tests.conftest import tiny_planner
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
 from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
 from trajhf_rl.envs.scene_cache import SceneCache
-from trajhf_rl.modules.denoiser import DenoiserConfig
-from trajhf_rl.modules.encoders import EncoderConfig
-from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 
 
@@ -27,9 +24,7 @@ def scenes(highway_scenes):
 
 
 def setup(scenes, alpha=0.1, seed=0, **kw):
-    torch.manual_seed(seed)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    planner = DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"])))
+    planner = tiny_planner(scenes, seed=seed)
     cache = SceneCache()
     env = DenoisingEnv(planner, scenes, LeftReward(), num_scenes=4, group_size=8, cache=cache, seed=seed)
     policy = make_policy(planner, cache, spec=env.action_spec)

@@ -4,13 +4,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from tests.conftest import tiny_planner
 
 from trajhf_rl.data.dataset import stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
-from trajhf_rl.modules.denoiser import DenoiserConfig
-from trajhf_rl.modules.encoders import EncoderConfig
-from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig, load_planner
+from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.training.recipes import load_recipe
 
 REPO = Path(__file__).resolve().parents[2]
@@ -22,11 +20,7 @@ def setup(tmp_path_factory, highway_scenes):
     root = tmp_path_factory.mktemp("ft")
     scenes = stack_scenes(highway_scenes[0], SceneSchema())
     write_dataset(root / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
-        root / "pre"
-    )
+    tiny_planner(scenes).save_pretrained(root / "pre")
     return root
 
 

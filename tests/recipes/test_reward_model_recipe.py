@@ -4,13 +4,10 @@ import sys
 from pathlib import Path
 
 import torch
+from tests.conftest import tiny_planner
 
 from trajhf_rl.data.dataset import stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
-from trajhf_rl.modules.denoiser import DenoiserConfig
-from trajhf_rl.modules.encoders import EncoderConfig
-from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.training.recipes import load_recipe
 
@@ -25,11 +22,7 @@ def _dp_and_planner(tmp_path, highway_scenes):
     """A style D_p at tmp_path/dp and a tiny pretrained planner at tmp_path/pre; returns the scenes."""
     scenes = stack_scenes(highway_scenes[0], SceneSchema())
     write_dataset(tmp_path / "dp", scenes, schema=SceneSchema(), meta={"source": "highway", "style": "aggressive"})
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
-        tmp_path / "pre"
-    )
+    tiny_planner(scenes).save_pretrained(tmp_path / "pre")
     return scenes
 
 

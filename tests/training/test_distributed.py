@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from tests.conftest import tiny_planner
 
 from trajhf_rl.data.dataset import stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
@@ -134,21 +135,12 @@ def test_shards():
 
 def test_two_process_reward_model_and_finetuning(dataset, tmp_path):
     """The reward-model and finetune recipes run under torchrun too; rank 0 writes the one output."""
-    import torch
 
     from trajhf_rl.data.dataset import SceneDataset
-    from trajhf_rl.diffusion.actions import ActionNormalizer, trajectory_to_actions
-    from trajhf_rl.modules.denoiser import DenoiserConfig
-    from trajhf_rl.modules.encoders import EncoderConfig
-    from trajhf_rl.modules.planner import DiffusionPlanner, PlannerConfig
     from trajhf_rl.modules.reward_model import load_reward_model
 
     scenes = SceneDataset(dataset).split("train")[:]
-    torch.manual_seed(0)
-    cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
-    DiffusionPlanner(cfg, SceneSchema(), ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))).save_pretrained(
-        tmp_path / "pre"
-    )
+    tiny_planner(scenes).save_pretrained(tmp_path / "pre")
     rm_recipe = REPO / "recipes" / "reward_model" / "train.py"
     r = subprocess.run(
         [

@@ -3,7 +3,10 @@
 1. A TorchRL ``Collector`` rollout of B scenes x K x T (default 32 x 8 x 10) against a bare torch
    loop doing the same policy forwards (encode once, T reverse steps with the same std floor and
    sampling), timed side by side in one run.
-2. One DPGRPO iteration broken down: collect, advantage, loss forward, backward + step.
+2. One full DPGRPO iteration (BC regulariser) broken down: collect, advantage, loss forward, backward
+   + step, against a bare torch loop doing the same policy forwards, backward and step
+   (``bare_iteration``), interleaved; ``--kl-rows`` sets how many transitions the ``kl_ref``
+   diagnostic's reference forward covers (0: all, the earlier behaviour).
 
 Usage:
     python benchmarks/grpo_benchmark.py --checkpoint runs/pretrain/model --data data/highway-aggressive
@@ -27,6 +30,7 @@ from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.policy import planner_step
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
+from trajhf_rl.training.loop import optimizer_step, total_loss
 
 
 @torch.no_grad()
@@ -45,6 +49,45 @@ def bare_rollout(
     return reward(rep)
 
 
+def bare_iteration(planner, ref, source, b, k, std_floor, reward, g, opt, alpha=0.1, gamma=0.99) -> None:
+    """One DPGRPO iteration (BC regulariser) as a bare torch loop: the same policy forwards (a K-chain
+    rollout per scene, the loss forward on every transition, one reference chain per scene and its
+    forward) and the backward + Adam step, without TorchRL or TensorDicts in the way."""
+    T, L = planner.T, planner.config.denoiser.horizon
+
+    def chains(cond, n):
+        x = torch.randn(b, 1, L, 2, generator=g).expand(b, n, L, 2).clone()
+        xs, ts, acts = [], [], []
+        for step in range(T, 0, -1):
+            t = torch.full((b, n), step, dtype=torch.long)
+            mean, std = planner.step_distribution(x, t, cond, std_floor)
+            a = mean + std * torch.randn(x.shape, generator=g)
+            xs.append(x), ts.append(t), acts.append(a)
+            x = a
+        return torch.stack(xs, 2), torch.stack(ts, 2), torch.stack(acts, 2), mean
+
+    def log_prob(cond, x, t, a, n):
+        mean, std = planner.step_distribution(x.reshape(b, n * T, L, 2), t.reshape(b, n * T), cond, std_floor)
+        return torch.distributions.Normal(mean, std).log_prob(a.reshape(b, n * T, L, 2)).sum((-1, -2))
+
+    with torch.no_grad():
+        scenes, _ = source(b)
+        cond = planner.encode(scenes)
+        x, t, a, last_mean = chains(cond, k)
+        rep = scenes[torch.arange(b).repeat_interleave(k)].clone()
+        rep.set("trajectory", planner.actions_to_plans(last_mean.reshape(b * k, L, 2)))
+        r = reward(rep).reshape(b, k)
+        adv = (r - r.mean(1, keepdim=True)) / (r.std(1, keepdim=True) + 1e-6)
+        with ref.to_module(planner):
+            bx, bt, ba, _ = chains(cond, 1)
+    lp = log_prob(cond, x, t, a, k).reshape(b, k, T)
+    disc = gamma ** torch.arange(T - 1, -1, -1, dtype=torch.float32)
+    loss = -(lp * adv[..., None] * disc).mean() - alpha * log_prob(cond, bx, bt, ba, 1).mean()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
 def timed_once(fn) -> float:
     t = time.perf_counter()
     fn()
@@ -60,7 +103,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--kl-rows", type=int, default=256, help="transitions of the kl_ref diagnostic (0: all)")
     args = ap.parse_args()
+    args.kl_rows = args.kl_rows or None
     torch.set_num_threads(args.threads)
     planner = load_planner(args.checkpoint)
     for p in planner.encoder.parameters():
@@ -92,11 +137,15 @@ def main() -> None:
         bare_rollout(planner, src, args.scenes, args.k, 0.1, reward, g)
         t_bare.append(time.perf_counter() - t)
     col_s, bare_s = min(t_col), min(t_bare)
-    # one DPGRPO iteration broken down
+    # one DPGRPO iteration broken down (BC regulariser, the paper's), interleaved with the bare loop's
     adv = GroupRelativeAdvantage()
-    loss = DPGRPOLoss(policy, alpha=0.1)
-    opt = torch.optim.Adam([p for p in planner.parameters() if p.requires_grad], lr=1e-5)
+    loss = DPGRPOLoss(policy, alpha=0.1, regularizer="bc", kl_diagnostic_rows=args.kl_rows)
+    params = [p for p in planner.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=1e-5)
+    bare_opt = torch.optim.Adam(params, lr=1e-5)
     parts = {"collect": [], "advantage": [], "loss": [], "backward": []}
+    t_bare_it = []
+    bare_iteration(planner, loss.ref_params, src, args.scenes, args.k, 0.1, reward, g, bare_opt)  # warm-up
     for _ in range(args.repeats):
         t = time.perf_counter()
         batch = next(it)
@@ -108,10 +157,13 @@ def main() -> None:
         out = loss(batch)
         parts["loss"].append(time.perf_counter() - t)
         t = time.perf_counter()
-        opt.zero_grad()
-        (out["loss_objective"] + out["loss_bc"]).backward()
-        opt.step()
+        optimizer_step(total_loss(out), opt, params, grad_clip=1.0)
         parts["backward"].append(time.perf_counter() - t)
+        t_bare_it.append(
+            timed_once(
+                lambda: bare_iteration(planner, loss.ref_params, src, args.scenes, args.k, 0.1, reward, g, bare_opt)
+            )
+        )
     collector.shutdown()
     # carrying the encodings per row (as a TensorDict entry would) vs one condition set per scene (the cache)
     td0 = env.reset()
@@ -143,6 +195,9 @@ def main() -> None:
         "overhead_ratio": col_s / bare_s,
         "iteration_breakdown_s": med,
         "iteration_s": sum(med.values()),
+        "bare_iteration_s": sorted(t_bare_it)[len(t_bare_it) // 2],
+        "iteration_ratio": sum(med.values()) / sorted(t_bare_it)[len(t_bare_it) // 2],
+        "kl_diagnostic_rows": args.kl_rows,
         "policy_step_grouped_s": t_grouped,
         "policy_step_per_row_s": t_rows,
     }
@@ -157,7 +212,8 @@ def main() -> None:
     print(
         "DPGRPO iteration (median): "
         + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in med.items())
-        + f"; total {res['iteration_s'] * 1e3:.0f} ms"
+        + f"; total {res['iteration_s'] * 1e3:.0f} ms; bare torch iteration {res['bare_iteration_s'] * 1e3:.0f} ms"
+        + f" -> {res['iteration_ratio']:.2f}x (kl_ref on {args.kl_rows or 'all'} transitions)"
     )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

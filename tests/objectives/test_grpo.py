@@ -301,3 +301,22 @@ def test_loss_value_estimator_is_the_group_advantage(scenes):
 
     with pytest.raises(NotImplementedError, match="GAE\\) is PPOWithReferenceKL's"):
         loss.make_value_estimator(ValueEstimators.GAE)
+
+
+def test_kl_diagnostic_on_a_subset_leaves_the_loss_unchanged(scenes):
+    """With the BC regulariser the reference forward only feeds kl_ref: on a subset of transitions the
+    losses are bit-identical and kl_ref estimates the full mean."""
+    planner, env, policy, _ = setup(scenes)
+    (batch,) = collect(env, policy, 1)
+    GroupRelativeAdvantage()(batch)
+    kw = dict(alpha=0.1, regularizer="bc")
+    full = DPGRPOLoss(policy, kl_diagnostic_rows=None, generator=torch.Generator().manual_seed(1), **kw)
+    sub = DPGRPOLoss(policy, kl_diagnostic_rows=64, generator=torch.Generator().manual_seed(1), **kw)
+    with torch.no_grad():  # the policy moves away from the references both losses copied
+        for p in planner.parameters():
+            p.add_(0.02 * torch.randn_like(p))
+    a, b = full(batch.clone()), sub(batch.clone())
+    assert torch.equal(a["loss_objective"], b["loss_objective"]) and torch.equal(a["loss_bc"], b["loss_bc"])
+    assert a["kl_ref"] > 0 and abs(b["kl_ref"].item() - a["kl_ref"].item()) < 0.5 * a["kl_ref"].item()
+    with pytest.raises(ValueError, match="kl_diagnostic_rows must be >= 1"):
+        DPGRPOLoss(policy, kl_diagnostic_rows=0)

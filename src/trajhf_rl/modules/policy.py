@@ -171,8 +171,12 @@ def reference_mean(actor, ref_params: TensorDictParams, obs: TensorDictBase) -> 
         return actor.get_dist(obs.clone()).mean
 
 
+def step_kl(mean: torch.Tensor, scale: torch.Tensor, ref_loc: torch.Tensor) -> torch.Tensor:
+    """``sum ||mean - ref_loc||^2 / (2 scale^2)`` over the last two (L x 2) dims; ``scale`` is detached."""
+    return ((mean - ref_loc) ** 2 / (2 * scale.detach() ** 2)).sum((-1, -2))
+
+
 def gaussian_step_kl(dist, ref_loc: torch.Tensor) -> torch.Tensor:
     """Per-transition ``KL(pi_theta || pi_ref) = sum ||mu_theta - mu_ref||^2 / (2 s^2)`` over the L x 2
     action entries, for equal-std Gaussian steps (the std is the schedule's, not learned)."""
-    scale = dist.base_dist.scale.detach()
-    return ((dist.mean - ref_loc) ** 2 / (2 * scale**2)).sum((-1, -2))
+    return step_kl(dist.mean, dist.base_dist.scale, ref_loc)

@@ -45,7 +45,14 @@ from torchrl.objectives import LossModule
 from trajhf_rl.data.source import SceneSource
 from trajhf_rl.keys import ENV, NestedKey
 from trajhf_rl.modules.planner import DiffusionPlanner
-from trajhf_rl.modules.policy import PlannerStep, frozen_copy, gaussian_step_kl, planner_step, reference_mean
+from trajhf_rl.modules.policy import (
+    PlannerStep,
+    frozen_copy,
+    gaussian_step_kl,
+    planner_step,
+    reference_mean,
+    step_kl,
+)
 
 _REG_UID_BASE = 1 << 50  # scene ids of the regulariser's extra scenes (the env's ids are row indices or small)
 
@@ -156,6 +163,8 @@ class DPGRPOLoss(LossModule):
         clip_epsilon: ratio clip for several epochs per batch (None: plain log-prob weighting).
         bc_chains: reference chains per unique scene for the BC term.
         log_prob_reduction: ``"sum"`` (exact density) or ``"mean"`` over the L x 2 action entries.
+        kl_diagnostic_rows: with the BC regulariser (or alpha 0) the reference forward only feeds the
+            ``kl_ref`` diagnostic: it runs on at most this many evenly spaced transitions (None: all).
 
     Output keys: ``loss_objective`` and ``loss_bc`` or ``loss_kl`` (differentiable); detached ``clip_fraction``,
     ``kl_ref`` (mean KL(pi_theta || pi_ref) per step, closed form for equal-std Gaussians),
@@ -191,6 +200,7 @@ class DPGRPOLoss(LossModule):
         regularizer: str = "bc",
         regularizer_source=None,
         regularizer_scenes: int = 0,
+        kl_diagnostic_rows: int | None = 256,
     ):
         super().__init__()
         self._set_deprecated_ctor_keys()
@@ -212,6 +222,9 @@ class DPGRPOLoss(LossModule):
         if regularizer_source is not None and not isinstance(regularizer_source, SceneSource):
             regularizer_source = SceneSource(regularizer_source, torch.Generator().manual_seed(17))
         self.regularizer_source = regularizer_source
+        if kl_diagnostic_rows is not None and kl_diagnostic_rows < 1:
+            raise ValueError(f"kl_diagnostic_rows must be >= 1 or None, got {kl_diagnostic_rows}")
+        self.kl_diagnostic_rows = kl_diagnostic_rows
         self._reg_uid = _REG_UID_BASE  # ids of the regulariser's scenes in the cache, apart from the env's
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -312,9 +325,19 @@ class DPGRPOLoss(LossModule):
         td = tensordict.reshape(-1)
         adv = td.get(k.advantage).reshape(-1)
         old_lp = td.get(k.sample_log_prob).reshape(-1)
-        # reference means for the KL (diagnostic, or the regulariser), under the frozen parameters
-        ref_loc = reference_mean(self.actor_network, self.ref_params, td.select(k.x_t, k.t, k.scene_uid))
-        dist = self._dist(td.select(k.x_t, k.t, k.scene_uid).clone())
+        obs = td.select(k.x_t, k.t, k.scene_uid)
+        n = td.batch_size[0]
+        # the reference means: on every transition when the KL is the regulariser; else they only feed the
+        # kl_ref diagnostic, estimated on whole chains (every step: the KL differs by step), evenly spaced,
+        # at most kl_diagnostic_rows transitions
+        need_all = self.alpha > 0 and self.regularizer == "kl"
+        rows = None
+        if not need_all and self.kl_diagnostic_rows is not None and n > self.kl_diagnostic_rows:
+            T = tensordict.batch_size[-1] if tensordict.ndim >= 2 else 1
+            chains = torch.linspace(0, n // T - 1, max(1, self.kl_diagnostic_rows // T), device=adv.device).long()
+            rows = (chains[:, None] * T + torch.arange(T, device=adv.device)).reshape(-1)
+        ref_loc = reference_mean(self.actor_network, self.ref_params, obs if rows is None else obs[rows])
+        dist = self._dist(obs.clone())
         lp = dist.log_prob(td.get(k.action))
         log_ratio = lp - old_lp
         ratio = log_ratio.exp()
@@ -332,7 +355,10 @@ class DPGRPOLoss(LossModule):
         else:
             out.set(reg_key, torch.zeros((), device=lp.device))
         with torch.no_grad():
-            kl = self._kl(dist, ref_loc)
+            mean, scale = dist.mean, dist.base_dist.scale
+            if rows is not None:
+                mean, scale = mean[rows], scale[rows]
+            kl = step_kl(mean, scale, ref_loc)
         r = td.get(k.reward).reshape(-1)[td.get(k.done).reshape(-1)]  # terminal rewards (0 is a valid reward)
         out.update(
             {

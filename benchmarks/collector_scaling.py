@@ -1,4 +1,5 @@
-"""DenoisingEnv collection throughput: in-process Collector vs TorchRL's MultiSyncCollector with 1 and 2 workers.
+"""DenoisingEnv collection throughput: in-process Collector vs TorchRL's MultiSyncCollector with 1 and 2 workers,
+its torch.distributed DistributedCollector and (with the ray extra) its RayCollector, 2 workers each.
 
 Usage:
     python benchmarks/collector_scaling.py --checkpoint runs/pretrain-mix/model --data data/highway-aggressive
@@ -8,6 +9,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import time
 from pathlib import Path
@@ -83,8 +85,28 @@ def main() -> None:
         collector_kwargs={"auto_register_policy_transforms": False},
     )
     res["distributed_2_workers"] = rate(col, 2 * per_env, args.batches)
+    if importlib.util.find_spec("ray") is not None:  # TorchRL's Ray collector on a local 2-CPU cluster
+        import ray
+
+        from trajhf_rl.training.builders import make_ray_collector
+
+        policy = make_policy(planner, SceneCache(store=store))
+        t = time.perf_counter()
+        col = make_ray_collector(
+            [make_env] * 2,
+            policy,
+            frames_per_batch=2 * per_env,
+            total_frames=2 * per_env * (args.batches + 1),
+            num_cpus=2,
+        )
+        res["ray_start_s"] = time.perf_counter() - t
+        res["ray_2_workers"] = rate(col, 2 * per_env, args.batches)
+        ray.shutdown()
     for k, v in res.items():
-        print(f"{k}: {v:.0f} transitions/s ({v / planner.T:.0f} denoising chains/s)")
+        if k.endswith("_s"):
+            print(f"{k}: {v:.1f} s")
+        else:
+            print(f"{k}: {v:.0f} transitions/s ({v / planner.T:.0f} denoising chains/s)")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=2))

@@ -77,3 +77,46 @@ def make_collector(env: DenoisingEnv, policy: nn.Module, iterations: int) -> Col
     return Collector(
         env, policy, frames_per_batch=frames, total_frames=frames * iterations, auto_register_policy_transforms=False
     )
+
+
+def make_ray_collector(
+    make_env,
+    policy: nn.Module,
+    *,
+    frames_per_batch: int,
+    total_frames: int,
+    num_collectors: int | None = None,
+    num_cpus: int | None = None,
+    ray_address: str | None = None,
+    sync: bool = True,
+):
+    """TorchRL's Ray-based distributed collector (``torchrl.collectors.distributed.RayCollector``) over
+    denoising environments: one remote collector per entry of ``make_env`` (a list of picklable env
+    constructors such as :func:`trajhf_rl.envs.denoising.denoising_env_factory`), each on one CPU, on a
+    Ray cluster at ``ray_address`` or a local one started with ``num_cpus`` (no dashboard). Needs the
+    ``ray`` extra (``pip install 'trajhf-rl[ray]'``); ``shutdown()`` stops the collectors, and
+    ``ray.shutdown()`` the local cluster.
+
+    The policy's scene cache must be able to find the workers' scenes by id: build it with
+    ``SceneCache(store=<the same split>)`` (as for the multi-process collectors).
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        raise ValueError("the Ray collector needs the ray package: pip install 'trajhf-rl[ray]'")
+    from torchrl.collectors.distributed import RayCollector
+
+    envs = list(make_env) if isinstance(make_env, list | tuple) else [make_env]
+    init = {"address": ray_address} if ray_address else {"num_cpus": num_cpus, "include_dashboard": False}
+    init["log_to_driver"] = False
+    return RayCollector(
+        envs,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        num_collectors=num_collectors or len(envs),
+        ray_init_config=init,
+        remote_configs={"num_cpus": 1, "num_gpus": 0, "memory": 1024**3},
+        collector_kwargs={"auto_register_policy_transforms": False},
+        sync=sync,
+    )

@@ -31,10 +31,10 @@ def test_ray_collector_starts_collects_and_stops_a_local_cluster(tmp_path, highw
     col = make_ray_collector([make_env, make_env], policy, frames_per_batch=2 * per, total_frames=4 * per, num_cpus=2)
     try:
         assert ray.is_initialized()
-        batches = list(col)
+        batches = [b for b in col]  # noqa: C416 (iteration; len() of a RayCollector fails in torchrl 0.15)
         assert len(batches) == 2
         for b in batches:
-            assert b.numel() == 2 * per and b["next", "done"][..., -1].all()  # complete T-step chains
+            assert b.numel() == 2 * per and b["next", "done"][..., -1, 0].all()  # complete T-step chains
             assert torch.isfinite(b["next", "reward"]).all()
             assert b["scene_uid"].max() < store.batch_size[0]  # ids are rows of the shared split
     finally:

@@ -144,7 +144,7 @@ def show_result(result) -> None:
     from trajhf_rl.jsonio import dumps
 
     if result is not None:
-        print(dumps(result, indent=2))
+        sys.stdout.write(dumps(result, indent=2) + "\n")
 
 
 def run_script(main, show=None) -> None:

@@ -135,9 +135,6 @@ def save_closed_loop_plot(runs: dict[str, list], path: str | os.PathLike) -> Pat
         ax.set_ylabel("density")
         ax.legend(fontsize=8)
     fig.suptitle("closed loop: planner-driven frames")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from trajhf_rl.evaluation.plots import save_figure
+
+    return save_figure(fig, path)

@@ -13,6 +13,16 @@ from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.keys import SCENE  # noqa: E402
 
 
+def save_figure(fig, path, dpi: int = 110) -> Path:
+    """Lay out, write (creating the folder) and close a figure; its path."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def plot_scene(
     ax,
     scene: TensorDict,
@@ -87,12 +97,7 @@ def save_scene_grid(
             title=titles[i] if titles else f"scene {int(scenes[i].get(SCENE.scene_id))}",
         )
     axes.flat[0].legend(fontsize=5, loc="lower left")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=140)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=140)
 
 
 LEARNING_CURVES = (
@@ -145,9 +150,4 @@ def save_learning_curves(log_dir: str | Path, path: str | Path, curves=LEARNING_
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(found) :]:
         ax.axis("off")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -76,12 +76,9 @@ def save_calibration_plot(cal: dict, path: str | Path, title: str = "") -> Path:
     ax.set_xlabel("predicted P(chosen preferred)")
     ax.set_ylabel("observed rate")
     ax.set_title(f"{title} (ECE {cal['ece']:.3f})", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    from trajhf_rl.evaluation.plots import save_figure
+
+    return save_figure(fig, path, dpi=130)
 
 
 def velocity_features(traj: torch.Tensor, v0: torch.Tensor | None = None) -> torch.Tensor:

@@ -6,7 +6,11 @@ style: aggressive                   # aggressive | defensive | a user style in e
 out: runs/pipeline-aggressive
 seed: 0
 until: null                         # stop after this stage (data | pretrain | mine | reward_model | judge_model | finetune)
-threads: 2
+threads: 1                          # torch threads per stage process (docs/pipeline.md: on a 2-core CPU, 1 thread
+                                    # per process and two processes side by side beat 2 threads, and hold up when
+                                    # another program competes for the CPU)
+parallel: true                      # run independent stages side by side in a second process: the style and normal
+                                    # splits beside pretraining, the judge beside the reward model and finetuning
 device: cpu                         # every training stage (pretrain, reward models, finetune): cpu | cuda | auto
 amp: none                           # every training stage: none | bf16
 logger: csv                         # every training stage: csv | tensorboard | wandb | mlflow | trackio

@@ -12,6 +12,7 @@ resume from their own checkpoints).
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -51,7 +52,7 @@ class _StopAfter(Exception):
 
 def _stage(name: str, done: Path, fn, log: dict) -> None:
     if done.exists():
-        log[name] = "kept"
+        log.setdefault(name, "kept")  # (or the time of its run beside the other stages)
     else:
         t = time.perf_counter()
         fn()
@@ -59,6 +60,44 @@ def _stage(name: str, done: Path, fn, log: dict) -> None:
         print(f"[pipeline] {name} done in {log[name]}", flush=True)
     if log.get("_until") == name:
         raise _StopAfter(name)
+
+
+class _Beside:
+    """A stage run in a second process beside the stages of this one (``parallel: true``).
+
+    Started with the ``spawn`` method (a fresh interpreter: no torch thread pool inherited across a
+    fork); ``join`` waits for it, logs its time and raises when it failed. A stage whose output
+    exists is not started. Its progress bars are off (two processes' bars would interleave); it
+    prints its own "done" line when joined."""
+
+    def __init__(self, name: str, done: Path, fn, args: tuple, kwargs: dict, log: dict):
+        self.name, self.done, self.log, self.proc = name, done, log, None
+        if done.exists():
+            log[name] = "kept"
+            return
+        self.t0 = time.perf_counter()
+        self.proc = mp.get_context("spawn").Process(target=fn, args=args, kwargs=kwargs, name=f"trajhf-{name}")
+        self.proc.start()
+
+    def join(self) -> None:
+        if self.proc is None:
+            return
+        self.proc.join()
+        code, self.proc = self.proc.exitcode, None
+        if code != 0 or not self.done.exists():
+            raise RuntimeError(
+                f"pipeline stage {self.name} (run beside the others) failed with exit code {code}; its traceback "
+                "is printed above. Start the pipeline again to resume, or set parallel=false to run stages one by one"
+            )
+        self.log[self.name] = f"{time.perf_counter() - self.t0:.0f} s (beside)"
+        print(f"[pipeline] {self.name} done in {self.log[self.name]}", flush=True)
+
+    def stop(self) -> None:
+        """Terminate a stage still running (the main stages failed): its outputs are written atomically,
+        so the next start redoes it."""
+        if self.proc is not None and self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join()
 
 
 def finetune_overrides(fc: dict, normal_data: Path | None = None) -> list[str]:
@@ -154,14 +193,20 @@ def main(argv: list[str] | None = None) -> dict:
     until = cfg.get("until")
     if until is not None and until not in STAGES:
         raise ValueError(f"until must be one of {', '.join(STAGES)} (or null), got {until!r}")
+    beside: list[_Beside] = []
     try:
-        return _run(cfg)
+        return _run(cfg, beside)
     except _StopAfter as stop:
+        for b in beside:  # a stage started beside the others finishes before the pipeline stops
+            b.join()
         print(f"[pipeline] stopped after {stop} (until={until})", flush=True)
         return {"style": cfg["style"], "until": until}
+    finally:
+        for b in beside:
+            b.stop()
 
 
-def _run(cfg: dict) -> dict:
+def _run(cfg: dict, beside: list[_Beside]) -> dict:
     StyleProfile.load(str(cfg["style"]))  # an unknown style is refused before any stage runs
     torch.set_num_threads(int(cfg["threads"]))
     out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"])
@@ -169,6 +214,8 @@ def _run(cfg: dict) -> dict:
     d, log = out / "data", {"_until": cfg.get("until")}
     dc = cfg["data"]
     progress = bool(cfg.get("progress", True))
+    until = cfg.get("until")
+    parallel = bool(cfg.get("parallel", True))
 
     source = cfg.get("source", "highway")
     if source not in ("highway", "commonroad"):
@@ -196,34 +243,42 @@ def _run(cfg: dict) -> dict:
                 (d / link).symlink_to(target)
         (d / "done").write_text("ok")
 
-    def data():
-        if source == "commonroad":
-            return data_commonroad()
+    def data() -> list[tuple]:
         setting = str(dc.get("setting", "switch"))
         if setting not in SETTINGS:
             raise ValueError(f"data.setting must be one of {', '.join(SETTINGS)}, got {setting!r}")
         mixture = dc.get("mixture") or SETTINGS[setting].format(style=style)
         style_data = (f"normal>{style}", None) if setting == "switch" else (style, "normal")
-        jobs = (
-            ("mixture", (mixture, None), dc["mixture_scenes"], 1),
-            (style, style_data, dc["style_scenes"], 2),
-            ("normal", ("normal", None), dc["normal_scenes"], 3),
-        )
-        for name, (spec, counterfactual), n, offset in jobs:
-            if not (d / name / "card.json").exists():
-                print(f"[pipeline] data: {name} ({spec}, {n} scenes)", flush=True)
-                stages.highway_dataset(
-                    d / name,
-                    spec,
-                    int(n),
-                    seed=seed + offset,
-                    workers=int(dc["workers"]),
-                    counterfactual=counterfactual,
-                    progress=progress,
-                )
-        (d / "done").write_text("ok")
+        return [
+            (str(d / "mixture"), mixture, None, int(dc["mixture_scenes"]), seed + 1),
+            (str(d / style), *style_data, int(dc["style_scenes"]), seed + 2),
+            (str(d / "normal"), "normal", None, int(dc["normal_scenes"]), seed + 3),
+        ]
 
-    _stage("data", d / "done", data, log)
+    workers = int(dc["workers"])
+
+    def show(jobs: list[tuple], where: str = "") -> list[tuple]:
+        for folder, spec, _, n, _ in jobs:
+            if not (Path(folder) / "card.json").exists():
+                print(f"[pipeline] data: {Path(folder).name} ({spec}, {n} scenes){where}", flush=True)
+        return jobs
+
+    if source == "commonroad":
+        _stage("data", d / "done", data_commonroad, log)
+    elif parallel and until != "data" and not (d / "done").exists():
+        # the pretraining set first; the style and normal splits (needed from mining on) beside pretraining,
+        # with the cores pretraining leaves free
+        jobs = data()
+        _stage(
+            "data",
+            Path(jobs[0][0]) / "card.json",
+            lambda: stages.highway_datasets(show(jobs[:1]), workers, progress),
+            log,
+        )
+        rest = (show(jobs[1:], ", beside pretraining"), max(1, workers - int(th)), False, d / "done")
+        beside.append(_Beside("data_splits", d / "done", stages.highway_datasets, rest, {}, log))
+    else:
+        _stage("data", d / "done", lambda: stages.highway_datasets(show(data()), workers, progress, d / "done"), log)
     pre = out / "pretrain"
     _stage(
         "pretrain",
@@ -242,6 +297,8 @@ def _run(cfg: dict) -> dict:
         ),
         log,
     )
+    for b in beside:  # mining reads the style split
+        b.join()
     dp = out / "dp"
     _stage(
         "mine",
@@ -265,10 +322,45 @@ def _run(cfg: dict) -> dict:
     dp_rm, dp_rl = (out / "dp_rm", out / "dp_rl") if disjoint else (dp, dp)
     if disjoint:
         _stage("split", dp_rl / "card.json", lambda: split_dp(dp, dp_rm, dp_rl, seed), log)
-    rm = out / "reward_model"
-    rm_q = int(cfg["reward_model"]["q"][source])
+    # the judge: a second reward model, another seed and another split of D_p than the one used for RL;
+    # with parallel, trained beside the reward model and finetuning (it is needed only by the evaluation)
+    dpj, rmj = out / "dp_judge", out / "judge_model"
     rm_section = {k: v for k, v in cfg["reward_model"].items() if k not in RM_PIPELINE_KEYS}
     rm_keys = dict(device_key="device", amp_key="amp")
+    rm_q = int(cfg["reward_model"]["q"][source])
+    judge_section = {**rm_section, **(cfg.get("judge_model") or {})}  # the reward model's settings, then the judge's
+
+    def judge_argv(progress_on: bool) -> list[str]:
+        return [
+            f"planner={pre / 'model'}",
+            f"dp={dpj}",
+            f"out={rmj}",
+            f"q={rm_q}",
+            f"threads={th}",
+            f"seed={seed + 100}",
+            *stage_overrides(cfg, "reward_model/train", "reward_model", judge_section, **rm_keys),
+            *([] if progress_on else ["progress=false"]),
+        ]
+
+    def judge_data() -> None:
+        if not (dpj / "card.json").exists():
+            src = SceneDataset(dp)
+            scenes = torch.cat([src.split(s)[:] for s in ("train", "val", "test")])
+            write_dataset(dpj, scenes, schema=src.schema, meta={**src.card, "judge_of": str(dp)}, split_seed=seed + 100)
+
+    def judge() -> None:
+        judge_data()
+        stages.train("reward-model", judge_argv(progress))
+
+    judge_beside = None
+    if parallel and until not in ("reward_model",) and not (rmj / "results.json").exists():
+        judge_data()
+        print("[pipeline] judge_model: beside the reward model and finetuning", flush=True)
+        judge_beside = _Beside(
+            "judge_model", rmj / "results.json", stages.train, ("reward-model", judge_argv(False)), {}, log
+        )
+        beside.append(judge_beside)
+    rm = out / "reward_model"
     _stage(
         "reward_model",
         rm / "results.json",
@@ -286,32 +378,10 @@ def _run(cfg: dict) -> dict:
         ),
         log,
     )
-    # the judge: a second reward model, another seed and another split of D_p than the one used for RL
-    dpj, rmj = out / "dp_judge", out / "judge_model"
-
-    def judge():
-        if not (dpj / "card.json").exists():
-            src = SceneDataset(dp)
-            scenes = torch.cat([src.split(s)[:] for s in ("train", "val", "test")])
-            write_dataset(dpj, scenes, schema=src.schema, meta={**src.card, "judge_of": str(dp)}, split_seed=seed + 100)
-        judge_section = {
-            **rm_section,
-            **(cfg.get("judge_model") or {}),
-        }  # the reward model's settings, then the judge's
-        stages.train(
-            "reward-model",
-            [
-                f"planner={pre / 'model'}",
-                f"dp={dpj}",
-                f"out={rmj}",
-                f"q={rm_q}",
-                f"threads={th}",
-                f"seed={seed + 100}",
-                *stage_overrides(cfg, "reward_model/train", "reward_model", judge_section, **rm_keys),
-            ],
-        )
-
-    _stage("judge_model", rmj / "results.json", judge, log)
+    if judge_beside is None or until == "judge_model":
+        if judge_beside is not None:
+            judge_beside.join()
+        _stage("judge_model", rmj / "results.json", judge, log)
     ft, fc = out / "finetune", cfg["finetune"]
     _stage(
         "finetune",
@@ -333,6 +403,9 @@ def _run(cfg: dict) -> dict:
         ),
         log,
     )
+    if judge_beside is not None:
+        judge_beside.join()
+        _stage("judge_model", rmj / "results.json", judge, log)
     curves = save_learning_curves(ft / "logs", out / "report" / "learning_curves.png")
 
     # evaluation: pretrained (w/o FT) vs DPGRPO on the style and the normal test splits

@@ -36,7 +36,7 @@ from trajhf_rl.evaluation.reward_eval import (
 from trajhf_rl.keys import PREF, SCENE
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
-from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss
+from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss, with_conditions
 from trajhf_rl.preferences.hard_negatives import KIND_KEY as HARD_KIND
 from trajhf_rl.preferences.hard_negatives import KINDS as HARD_KINDS
 from trajhf_rl.preferences.hard_negatives import hard_negative_pairs
@@ -116,6 +116,11 @@ def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logg
         weight_decay=float(rc.get("weight_decay", 0.0)),
     )
     train, val_pairs = _with_hard(pairs, "train"), _with_hard(pairs, "val")
+    if rc.get("freeze_encoder", False):  # a frozen encoder's output is fixed: encode the pairs' scenes once
+        train, val_pairs = (
+            with_conditions(model.encoder, train.to(device)),
+            with_conditions(model.encoder, val_pairs.to(device)),
+        )
     n_train = train.batch_size[0]
     bs = min(int(rc["batch_size"]), n_train)
     best, best_state, bad, step, epoch = (-1.0, float("inf")), None, 0, 0, 0

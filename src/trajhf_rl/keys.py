@@ -70,6 +70,7 @@ class PreferenceKeys:
     chosen: NestedKey = ("pref", "chosen")  # [L, 3] x_c, the preferred (style) trajectory
     rejected: NestedKey = ("pref", "rejected")  # [L, 3] x_i, the semi-synthetic rejected trajectory
     raw: NestedKey = ("pref", "raw")  # [L, 3] x_raw, the planner sample before the autoencoder
+    cond: NestedKey = ("pref", "cond")  # the reward model's encoded scene (a frozen encoder's output, cached)
 
 
 PREF = PreferenceKeys()

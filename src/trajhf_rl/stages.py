@@ -25,6 +25,20 @@ TRAIN_RECIPES = {
 }
 
 
+def highway_datasets(jobs: list[tuple], workers: int, progress: bool, done: str | Path | None = None) -> None:
+    """Generate several highway datasets, ``(folder, style spec, counterfactual, scenes, seed)`` each
+    (a folder that already holds its dataset is kept), then write the marker file ``done`` when given
+    (the pipeline's data stage: its pretraining, style and normal splits)."""
+    for folder, spec, counterfactual, n, seed in jobs:
+        path = Path(folder)
+        if not (path / "card.json").exists():
+            highway_dataset(
+                path, spec, int(n), seed=int(seed), workers=workers, counterfactual=counterfactual, progress=progress
+            )
+    if done is not None:
+        Path(done).write_text("ok")
+
+
 def highway_dataset(
     out: str | Path,
     style: str,

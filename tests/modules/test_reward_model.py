@@ -10,7 +10,7 @@ from trajhf_rl.envs.rewards import RewardModelReward
 from trajhf_rl.modules.autoencoder import TrajectoryAutoencoder, autoencoder_loss, velocities
 from trajhf_rl.modules.planner import CheckpointError
 from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig, load_reward_model
-from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss
+from trajhf_rl.objectives.bradley_terry import BradleyTerryLoss, with_conditions
 from trajhf_rl.preferences.pairs import train_autoencoder
 
 
@@ -93,6 +93,41 @@ def test_training_prefers_chosen_and_checkpoint_round_trip(tmp_path):
     torch.testing.assert_close(RewardModelReward(back, normalize=False)(td), raw, atol=1e-5, rtol=1e-5)
     with pytest.raises(CheckpointError, match="not a reward-model checkpoint"):
         load_reward_model(tmp_path)
+
+
+def test_cached_conditions_give_the_same_loss_and_gradients_without_the_encoder():
+    torch.manual_seed(0)
+    rm = tiny_rm()
+    td = empty_scenes(6)
+    td["ego", "state"][:, 0] = torch.linspace(20.0, 30.0, 6)
+    td["agents", "pose"] = torch.randn_like(td["agents", "pose"])
+    td["pref", "chosen"] = torch.stack([straight(v) for v in torch.linspace(22.0, 30.0, 6).tolist()])
+    td["pref", "rejected"] = torch.stack([straight(24.0)] * 6)
+    for p in rm.encoder.parameters():
+        p.requires_grad_(False)
+    loss = BradleyTerryLoss(rm)
+    ref = loss(td)
+    (ref["loss_bt"] + ref["loss_margin"]).backward()
+    ref_grads = [p.grad.clone() for p in rm.parameters() if p.requires_grad]
+    rm.zero_grad()
+    cached = with_conditions(rm.encoder, td, batch_size=4)  # two chunks
+    assert ("pref", "cond") not in td.keys(True)  # the input is not modified
+    calls = []
+    rm.encoder.register_forward_hook(lambda *a: calls.append(1))
+    out = loss(cached[torch.tensor([0, 1, 2, 3, 4, 5])])
+    (out["loss_bt"] + out["loss_margin"]).backward()
+    assert not calls  # the encoder did not run
+    for k in ("loss_bt", "loss_margin", "margin"):
+        torch.testing.assert_close(out[k], ref[k], atol=1e-5, rtol=1e-5)
+    for g, p in zip(ref_grads, [p for p in rm.parameters() if p.requires_grad], strict=True):
+        torch.testing.assert_close(p.grad, g, atol=1e-5, rtol=1e-5)
+    # a row's cached condition belongs to its scene: a shuffled cache changes the rewards
+    wrong = cached.clone()
+    wrong["pref", "cond"] = cached["pref", "cond"][torch.tensor([5, 4, 3, 2, 1, 0])]
+    assert not torch.allclose(loss.rewards(wrong)[0], loss.rewards(cached)[0])
+    rm.encoder.norm.weight.requires_grad_(True)
+    with pytest.raises(ValueError, match="trainable parameters"):
+        with_conditions(rm.encoder, td)
 
 
 def test_style_features_read_the_plan_statistics(tmp_path):

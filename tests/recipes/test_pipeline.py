@@ -49,6 +49,37 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     assert json.loads((out / "report" / "results.json").read_text())["style"] == "aggressive"
 
 
+def test_parallel_stages_give_the_results_of_one_by_one(tmp_path):
+    """parallel=true runs the style/normal splits beside pretraining and the judge beside the reward model
+    and finetuning, each in its own process: the same numbers as running the stages one after another."""
+    res = {}
+    for parallel in ("true", "false"):
+        out = tmp_path / parallel
+        res[parallel] = _recipe().main(["style=aggressive", f"out={out}", *TINY, f"parallel={parallel}"])
+    assert res["true"]["splits"] == res["false"]["splits"]
+    assert res["true"]["stages"]["judge_model"].endswith("(beside)")
+    assert res["true"]["stages"]["data_splits"].endswith("(beside)") and "data_splits" not in res["false"]["stages"]
+    # until stops after a stage, with the stages started beside it finished (not killed)
+    out = tmp_path / "until"
+    stopped = _recipe().main(["style=aggressive", f"out={out}", *TINY, "until=pretrain"])
+    assert stopped["until"] == "pretrain"
+    assert (out / "data" / "done").exists() and (out / "data" / "normal" / "card.json").exists()
+    assert not (out / "dp").exists()
+
+
+def test_a_failed_stage_beside_names_itself(tmp_path):
+    import os
+
+    from trajhf_rl.training.recipes import load_recipe
+
+    pipeline = load_recipe("pipeline/pipeline")
+    log: dict = {}
+    side = pipeline._Beside("judge_model", tmp_path / "done", os.remove, (str(tmp_path / "missing"),), {}, log)
+    with pytest.raises(RuntimeError, match="pipeline stage judge_model .* failed with exit code 1"):
+        side.join()
+    assert "judge_model" not in log
+
+
 def test_pipeline_forwards_whole_stage_sections(tmp_path):
     """Any key of a stage's recipe passes through its pipeline section (and device/amp/logger/progress
     reach every training stage); the finetuned row is named after its objective."""

@@ -20,7 +20,10 @@ class BradleyTerryLoss(LossModule):
     """Pairs in, ``loss_bt`` (+ ``loss_margin``) out, with ``reward_accuracy`` and ``margin`` diagnostics.
 
     The input TensorDict [B] holds the scene keys plus ``pref.chosen`` and ``pref.rejected``
-    trajectories [B, L, 3]; the scene is encoded once for both.
+    trajectories [B, L, 3]; the scene is encoded once for both. When the batch also holds
+    ``pref.cond`` (the encoder's output for its scenes, from :func:`with_conditions`) the encoder
+    is not run: with a frozen encoder the conditions of a training set are computed once, not in
+    every epoch.
 
     Example:
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
@@ -37,6 +40,7 @@ class BradleyTerryLoss(LossModule):
     class _AcceptedKeys:
         chosen: tuple = PREF.chosen
         rejected: tuple = PREF.rejected
+        cond: tuple = PREF.cond
 
     default_keys = _AcceptedKeys
 
@@ -49,8 +53,10 @@ class BradleyTerryLoss(LossModule):
         pass
 
     def rewards(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        cond = self.reward_model.encoder(td)
         k = self.tensor_keys
+        cond = td.get(k.cond, None)
+        if cond is None:
+            cond = self.reward_model.encoder(td)
         return self.reward_model(td, td.get(k.chosen), cond), self.reward_model(td, td.get(k.rejected), cond)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -68,3 +74,31 @@ class BradleyTerryLoss(LossModule):
             },
             batch_size=[],
         )
+
+
+@torch.no_grad()
+def with_conditions(encoder, pairs: TensorDictBase, batch_size: int = 256, key=PREF.cond) -> TensorDictBase:
+    """``pairs`` with the encoder's output for its scenes stored under ``key`` (for a frozen encoder,
+    whose output does not change during training: :class:`BradleyTerryLoss` then reads it instead
+    of re-encoding every batch; indexing the pairs indexes the conditions with them).
+
+    Example:
+        >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
+        >>> from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
+        >>> rm = RewardModel(SceneSchema(), RewardModelConfig(dim=32, heads=2))
+        >>> td = with_conditions(rm.encoder, empty_scenes(3))
+        >>> td["pref", "cond", "ego"].shape
+        torch.Size([3, 32])
+    """
+    if any(p.requires_grad for p in encoder.parameters()):
+        raise ValueError(
+            "with_conditions: the encoder has trainable parameters; cache conditions only when it is frozen"
+        )
+    was_training = encoder.training
+    encoder.eval()
+    n = pairs.batch_size[0]
+    conds = [encoder(pairs[i : i + batch_size]) for i in range(0, n, batch_size)]
+    encoder.train(was_training)
+    out = pairs.clone(False)
+    out.set(key, torch.cat(conds) if conds else encoder(pairs))
+    return out

@@ -5,6 +5,6 @@
 #   STYLE=defensive bash scripts/main.sh        # another style;  extra key=value overrides pass through
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+EXTRAS="${EXTRAS-}" bash scripts/setup.sh
 STYLE="${STYLE:-aggressive}"
 "${VENV:-.venv}/bin/trajhf-rl" pipeline --style "$STYLE" --out "${OUT:-runs/pipeline-$STYLE}" "$@"

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create (or reuse) a virtual environment and install trajhf-rl into it.
+# Create (or reuse) a virtual environment and install trajhf-rl into it (with the dev extras unless
+# EXTRAS is set: scripts/main.sh installs the package alone, scripts/test.sh with [dev]).
 # The CPU torch wheel is installed first, so nothing pulls a multi-GB CUDA build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,4 +13,4 @@ fi
 if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
 fi
-"$VENV/bin/python" -m pip install -q -e ".[dev]"
+"$VENV/bin/python" -m pip install -q -e ".${EXTRAS-[dev]}"   # EXTRAS="" (the main job): without the test tools

@@ -34,6 +34,7 @@ data:
   workers: 2
 pretrain:                           # any key of recipes/pretrain/config.yaml: bare for its train section
   steps: 2500                       # (steps -> train.steps), with its section otherwise (model.dim), or top-level
+  eval: {every: 1250}               # validations (100 scenes x 8 samples): two, the last on the exported model
 mine:
   reject_below: 0.3                 # model rejection: drop scenes the planner covers (minADE@8, m)
   split: all                        # source=commonroad: which split of the recordings to mine (all: the data are few)
@@ -41,7 +42,9 @@ reward_model:                       # disjoint and q are the pipeline's; any oth
                                     # (bare for its reward_model section: epochs -> reward_model.epochs; autoencoder.epochs)
   disjoint: true                    # fit the reward model on one half of D_p's recordings (OUT/dp_rm) and finetune
                                     # on the other (OUT/dp_rl): RL rewards are out of sample (false: both on D_p)
-  epochs: 50                        # early stopping (patience 10) usually ends highway training within 15
+  epochs: 20                        # highway: validation accuracy is at 0.99-1.00 from the first epochs and only the
+                                    # validation loss still falls (early stopping ran 34-50 epochs); 20 keeps the main
+                                    # job within 10 minutes (docs/pipeline.md)
   q:                                # planner samples x_raw per preference scene, by source
     highway: 3                      # the paper's q
     commonroad: 5                   # ~100 NGSIM preference scenes: 5 lifts the CV accuracy (docs/reward_model.md)

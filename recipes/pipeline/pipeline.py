@@ -75,7 +75,7 @@ class _Beside:
         if done.exists():
             log[name] = "kept"
             return
-        self.t0 = time.perf_counter()
+        self.t0 = time.time()
         self.proc = mp.get_context("spawn").Process(target=fn, args=args, kwargs=kwargs, name=f"trajhf-{name}")
         self.proc.start()
 
@@ -89,7 +89,7 @@ class _Beside:
                 f"pipeline stage {self.name} (run beside the others) failed with exit code {code}; its traceback "
                 "is printed above. Start the pipeline again to resume, or set parallel=false to run stages one by one"
             )
-        self.log[self.name] = f"{time.perf_counter() - self.t0:.0f} s (beside)"
+        self.log[self.name] = f"{self.done.stat().st_mtime - self.t0:.0f} s (beside)"  # to when it finished
         print(f"[pipeline] {self.name} done in {self.log[self.name]}", flush=True)
 
     def stop(self) -> None:

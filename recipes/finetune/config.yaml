@@ -61,6 +61,6 @@ checkpoint:
 device: cpu                         # cpu | cuda | cuda:N | auto: planner, env, reward model and losses
 amp: none                           # none | bf16: autocast of the denoiser forwards; log-probs, advantages and losses stay float32
 logger: csv                       # csv | tensorboard | wandb | mlflow | trackio (TorchRL loggers)
-threads: 1                          # torch threads: 1 holds up when another program competes for the CPU (docs/pipeline.md)
+threads: auto                       # torch threads, or auto: the faster of 1 and all cores, re-timed as the load changes (docs/pipeline.md)
 progress: true
 force_resume: false                 # resume a run folder whose checkpoint came from another config (both are recorded)

@@ -46,6 +46,7 @@ from trajhf_rl.training.state import (
     seed_everything,
     truncate_csv_logs,
 )
+from trajhf_rl.training.threads import apply_threads, tick
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
@@ -167,7 +168,7 @@ def resolve_inputs(cfg: dict) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     cfg = resolve_inputs(load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv))
     spec = objective_spec(cfg["objective"])
-    torch.set_num_threads(int(cfg["threads"]))
+    tuner = apply_threads(cfg["threads"], every=20, probe=2)  # "auto": ThreadTuner, ticked once per iteration
     info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 600)))
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
@@ -277,6 +278,7 @@ def main(argv: list[str] | None = None) -> dict:
         tail_file = out / "train_tail.jsonl"  # the last iterations' diagnostics, for summary.json
         t_collect = time.perf_counter()
         for batch in collector:
+            tick(tuner)  # (the tick after a batch: the collection of the next one runs under the new setting)
             m: dict = {"time/collect": time.perf_counter() - t_collect}
             t0 = time.perf_counter()
             obj.estimator(batch)
@@ -321,6 +323,7 @@ def main(argv: list[str] | None = None) -> dict:
         bs -= bs % info.world_size
         order = [b for e in range(n_refresh) for b in epoch_batches(train.batch_size[0], bs, seed, e)]
         for step in range(refresh_step, n_refresh):
+            tick(tuner)
             planner.train()
             with autocast(device, amp):
                 loss = planner.eps_loss(train[shard_batch(order[step], info)].to(device), generator=g).mean()

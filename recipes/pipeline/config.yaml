@@ -6,9 +6,9 @@ style: aggressive                   # aggressive | defensive | a user style in e
 out: runs/pipeline-aggressive
 seed: 0
 until: null                         # stop after this stage (data | pretrain | mine | reward_model | judge_model | finetune)
-threads: 1                          # torch threads per stage process (docs/pipeline.md: on a 2-core CPU, 1 thread
-                                    # per process and two processes side by side beat 2 threads, and hold up when
-                                    # another program competes for the CPU)
+threads: auto                       # torch threads of every stage: auto times steps with 1 thread and with all cores
+                                    # and keeps the faster, again and again (trajhf_rl.training.threads): 2 threads
+                                    # alone, 1 beside another stage or a competing program (docs/pipeline.md)
 parallel: true                      # run independent stages side by side in a second process: the style and normal
                                     # splits beside pretraining, the judge beside the reward model and finetuning
 device: cpu                         # every training stage (pretrain, reward models, finetune): cpu | cuda | auto

@@ -30,6 +30,7 @@ from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.stages import MIXTURE
 from trajhf_rl.training.config import load_config
 from trajhf_rl.training.recipes import finetune_keys, recipe_keys
+from trajhf_rl.training.threads import apply_threads
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 # data.setting -> the pretraining mixture (docs/pipeline.md). switch: the paper's setting, a normal
@@ -208,7 +209,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 def _run(cfg: dict, beside: list[_Beside]) -> dict:
     StyleProfile.load(str(cfg["style"]))  # an unknown style is refused before any stage runs
-    torch.set_num_threads(int(cfg["threads"]))
+    apply_threads(cfg["threads"])  # this process: the evaluation ("auto": one thread; the stages tune their own)
     out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"])
     out.mkdir(parents=True, exist_ok=True)
     d, log = out / "data", {"_until": cfg.get("until")}
@@ -275,7 +276,12 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
             lambda: stages.highway_datasets(show(jobs[:1]), workers, progress),
             log,
         )
-        rest = (show(jobs[1:], ", beside pretraining"), max(1, workers - int(th)), False, d / "done")
+        rest = (
+            show(jobs[1:], ", beside pretraining"),
+            max(1, workers - (1 if th == "auto" else int(th))),
+            False,
+            d / "done",
+        )
         beside.append(_Beside("data_splits", d / "done", stages.highway_datasets, rest, {}, log))
     else:
         _stage("data", d / "done", lambda: stages.highway_datasets(show(data()), workers, progress, d / "done"), log)
@@ -310,7 +316,7 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
             planner=pre / "model",
             split=str(cfg["mine"].get("split", "train")) if source == "commonroad" else "train",
             reject_below=float(cfg["mine"]["reject_below"]),
-            threads=int(th),
+            threads=th,
         ),
         log,
     )

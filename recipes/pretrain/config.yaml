@@ -23,7 +23,7 @@ train:
   lr: 1.0e-3
   weight_decay: 1.0e-4
   grad_clip: 1.0
-  num_threads: 1                  # torch threads: 1 holds up when another program competes for the CPU (docs/pipeline.md)
+  num_threads: auto               # torch threads, or auto: the faster of 1 and all cores, re-timed as the load changes (docs/pipeline.md)
   device: cpu                     # cpu | cuda | cuda:N | auto
   amp: none                       # none | bf16 (autocast of the network forward; losses stay float32)
 eval:

@@ -39,6 +39,7 @@ from trajhf_rl.training.state import (
     seed_everything,
     truncate_csv_logs,
 )
+from trajhf_rl.training.threads import apply_threads, tick
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
@@ -87,7 +88,7 @@ class _EpsLoss(torch.nn.Module):
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
-    torch.set_num_threads(int(cfg["train"]["num_threads"]))
+    tuner = apply_threads(cfg["train"]["num_threads"])  # "auto": ThreadTuner, ticked once per step
     dist_cfg = cfg.get("distributed") or {}
     info = init_distributed(dist_cfg.get("backend"), float(dist_cfg.get("timeout_s", 60)))
     check_divisible(int(cfg["train"]["batch_size"]), info)
@@ -165,6 +166,7 @@ def main(argv: list[str] | None = None) -> dict:
     while step < steps:
         batches = epoch_batches(n_train, bs, int(cfg["seed"]), epoch)
         while batch_in_epoch < len(batches) and step < steps:
+            tick(tuner)
             planner.train()
             batch = train[shard_batch(batches[batch_in_epoch], info)].to(device)
             with autocast(device, cfg["train"].get("amp", "none")):

@@ -31,5 +31,5 @@ device: cpu                         # cpu | cuda | cuda:N | auto (planner sampli
 amp: none                           # none | bf16 (autocast of the forwards; the Bradley-Terry loss in float32)
 cv_folds: 0                         # > 1: also a k-fold cross-validated accuracy by recording (for small D_p)
 logger: csv                       # csv | tensorboard | wandb | mlflow | trackio (TorchRL loggers)
-threads: 1                          # torch threads: 1 holds up when another program competes for the CPU (docs/pipeline.md)
+threads: auto                       # torch threads, or auto: the faster of 1 and all cores, re-timed as the load changes (docs/pipeline.md)
 progress: true

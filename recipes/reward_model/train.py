@@ -46,6 +46,7 @@ from trajhf_rl.training.device import autocast, check_amp, resolve_device
 from trajhf_rl.training.distributed import check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.loop import optimizer_step
 from trajhf_rl.training.state import epoch_batches, make_logger, record_config, seed_everything
+from trajhf_rl.training.threads import apply_threads, tick
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
@@ -89,7 +90,9 @@ def _with_hard(pairs: dict, split: str):
     return pairs[split]
 
 
-def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logger=None, progress: bool = False):
+def fit(
+    planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logger=None, progress: bool = False, tuner=None
+):
     """Bradley-Terry training with early stopping on validation accuracy (then loss); returns
     (model on the CPU with its best weights, best (accuracy, -loss), epochs run)."""
     rc = cfg["reward_model"]
@@ -127,6 +130,7 @@ def fit(planner, pairs: dict, cfg: dict, seed: int, device, amp: str, info, logg
     for epoch in tqdm(range(int(rc["epochs"])), desc="reward model", disable=not progress):
         model.train()
         for idx in epoch_batches(n_train, bs, seed, epoch, drop_last=info.enabled):
+            tick(tuner)
             batch = train[shard_batch(idx, info)].to(device)  # every rank builds the same pairs; each takes a shard
             with autocast(device, amp):
                 out_td = loss_fn(batch)
@@ -199,7 +203,7 @@ def cross_validate(planner, dp_scenes, cfg: dict, seed: int, device, amp: str, i
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
-    torch.set_num_threads(int(cfg["threads"]))
+    tuner = apply_threads(cfg["threads"])  # "auto": ThreadTuner, ticked once per batch
     info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 300)))
     check_divisible(int(cfg["reward_model"]["batch_size"]), info)
     out = Path(cfg["out"])
@@ -222,7 +226,9 @@ def main(argv: list[str] | None = None) -> dict:
     # x_raw: q planner samples per scene; the autoencoder is fit on the train split; pairs per split
     pairs, ae_hist = make_pairs(planner, splits, cfg, seed)
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else None
-    model, best, epochs_run = fit(planner, pairs, cfg, seed, device, amp, info, logger, progress=cfg["progress"])
+    model, best, epochs_run = fit(
+        planner, pairs, cfg, seed, device, amp, info, logger, progress=cfg["progress"], tuner=tuner
+    )
     train = pairs["train"]
     # normalisation statistics of the reward on the training pairs
     r_c, r_i = pair_rewards(model, train)

@@ -167,17 +167,17 @@ def mine(
     reject_below: float = 0.3,
     k: int = 8,
     seed: int = 0,
-    threads: int = 2,
+    threads: int | str = 1,
     overwrite: bool = False,
 ) -> dict:
     """Mine the preference scenes D_p of ``style`` from a dataset (model rejection with ``planner``); the card."""
-    import torch
 
     from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, write_dataset
     from trajhf_rl.modules.planner import load_planner
     from trajhf_rl.preferences.mining import mine_preferences
+    from trajhf_rl.training.threads import apply_threads
 
-    torch.set_num_threads(threads)
+    apply_threads(threads)  # (a one-shot job: "auto" runs with one thread)
     out = Path(out)
     check_output_dir(out, overwrite=overwrite)
     ds = SceneDataset(data)

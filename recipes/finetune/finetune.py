@@ -46,7 +46,7 @@ from trajhf_rl.training.state import (
     seed_everything,
     truncate_csv_logs,
 )
-from trajhf_rl.training.threads import apply_threads, tick
+from trajhf_rl.training.threads import apply_threads, threads_summary, tick
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
@@ -354,6 +354,7 @@ def main(argv: list[str] | None = None) -> dict:
         "iterations": iterations,
         "refresh_steps": n_refresh,
         "train_final": train_tail(out / "train_tail.jsonl", iterations),
+        "threads": threads_summary(tuner),
     }
     (out / "summary.json").write_text(jsonio.dumps(summary, indent=2))
     cleanup(info)

@@ -39,7 +39,7 @@ from trajhf_rl.training.state import (
     seed_everything,
     truncate_csv_logs,
 )
-from trajhf_rl.training.threads import apply_threads, tick
+from trajhf_rl.training.threads import apply_threads, threads_summary, tick
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
@@ -221,6 +221,7 @@ def main(argv: list[str] | None = None) -> dict:
         "parameters": planner.num_parameters(),
         **last_eval,
         "train_samples_per_s": seen / max(time.perf_counter() - t_start, 1e-9),
+        "threads": threads_summary(tuner),
     }
     (out / "summary.json").write_text(jsonio.dumps(summary, indent=2))
     cleanup(info)

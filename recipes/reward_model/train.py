@@ -46,7 +46,7 @@ from trajhf_rl.training.device import autocast, check_amp, resolve_device
 from trajhf_rl.training.distributed import check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.loop import optimizer_step
 from trajhf_rl.training.state import epoch_batches, make_logger, record_config, seed_everything
-from trajhf_rl.training.threads import apply_threads, tick
+from trajhf_rl.training.threads import apply_threads, threads_summary, tick
 
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
@@ -292,6 +292,7 @@ def main(argv: list[str] | None = None) -> dict:
         if dst.exists():
             shutil.rmtree(dst)
         os.replace(tmp, dst)
+    res["threads"] = threads_summary(tuner)
     (out / "results.json").write_text(jsonio.dumps(res, indent=2))
     cleanup(info)
     return res

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from trajhf_rl.training.threads import ThreadTuner, apply_threads
+from trajhf_rl.training.threads import ThreadTuner, apply_threads, threads_summary
 
 
 def run(tuner_kwargs: dict, step_seconds, steps: int, warmup_seconds: float = 0.0):
@@ -72,3 +72,12 @@ def test_apply_threads_values():
             ThreadTuner(2, probe=1)
     finally:
         torch.set_num_threads(before)
+
+
+def test_summary_counts_the_steps_of_each_setting_and_the_probe_times():
+    tuner, used = run({"every": 10, "probe": 3}, lambda i, n: 0.002 if n == 2 else 0.003, 16)
+    s = tuner.summary()
+    assert s["steps_with_threads"] == {"1": used.count(1), "2": used.count(2)} == {"1": 3, "2": 13}
+    assert s["probes"] == [{"step": 6, "ms_per_step": {"1": 3.0, "2": 2.0}}]
+    assert threads_summary(tuner) == s
+    assert threads_summary(None) == {"auto": False, "threads": torch.get_num_threads()}

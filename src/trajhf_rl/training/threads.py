@@ -79,6 +79,7 @@ class ThreadTuner:
         self._step = 0
         self._choice: int | None = None
         self._interval = every
+        self.steps_with: dict[int, int] = {n: 0 for n in self.choices}  # steps run under each setting
 
     def _use(self, n: int) -> None:
         if n != self._current:
@@ -115,7 +116,20 @@ class ThreadTuner:
         # the first step of each setting in a probe is a warm-up (the thread pool resizes): not counted
         self._counted = self._probing and len(self._plan) % self.probe != self.probe - 1
         self._use(n)
+        self.steps_with[n] += 1
         self._step += 1
+
+    def summary(self) -> dict:
+        """What the tuner did, for a run's summary: steps per thread count and each probe's best step
+        times (ms)."""
+        return {
+            "auto": True,
+            "steps_with_threads": {str(n): c for n, c in self.steps_with.items()},
+            "probes": [
+                {"step": s, "ms_per_step": {str(n): round(t * 1000, 2) for n, t in best.items()}}
+                for s, best in self.history
+            ],
+        }
 
     _probing = False
     _counted = False
@@ -137,6 +151,15 @@ def apply_threads(value: int | str, *, every: int = 200, probe: int = 3) -> Thre
         raise ValueError(f"threads: expected >= 1 (or 'auto'), got {n}")
     torch.set_num_threads(n)
     return None
+
+
+def threads_summary(tuner: ThreadTuner | None) -> dict:
+    """The thread setting a run used: the tuner's :meth:`ThreadTuner.summary`, else the fixed count."""
+    if tuner is not None:
+        return tuner.summary()
+    import torch
+
+    return {"auto": False, "threads": torch.get_num_threads()}
 
 
 def tick(tuner: ThreadTuner | None) -> None:

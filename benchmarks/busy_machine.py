@@ -4,7 +4,8 @@ A user's laptop or a CI runner is rarely idle: this runs each command twice, alo
 ``python -c "while True: pass"`` running beside it, and prints a Markdown table of the two wall
 times and their ratio. On a machine with N cores one competitor takes 1/N of it: a command that
 uses every core then has a fair slowdown of about N/(N-1) (2x on 2 cores), and a ratio far above
-that means the command loses more than its share (docs/pipeline.md, "A busy machine").
+that means the command loses more than its share (docs/pipeline.md,
+"How long the main job takes, and a busy machine").
 
 Usage (each ``--cmd`` one shell command, run in the current folder; its output is discarded):
     python benchmarks/busy_machine.py \

@@ -3,7 +3,8 @@ threads (and OpenMP's wait policies), on an idle machine and beside one competin
 
 Why: a 2-thread torch process whose second thread loses its core to another program waits at every
 parallel region's barrier (OpenMP spins, then sleeps); this prints how much each choice costs so
-the recipes' thread defaults follow a measurement (docs/pipeline.md, "A busy machine").
+the recipes' thread defaults follow a measurement (docs/pipeline.md,
+"How long the main job takes, and a busy machine").
 
 Usage:
     python benchmarks/threads_under_load.py --checkpoint runs/pipeline-aggressive/pretrain/model \

@@ -2,11 +2,12 @@
 
 On a small CPU shared with other programs, more torch threads are not always faster: when another
 process takes one of two cores, a 2-thread step waits at every parallel region for the thread that
-lost its core, and runs several times slower than with one thread (docs/pipeline.md, "A busy
-machine", measured by benchmarks/threads_under_load.py). Which setting wins depends on the load at
-the moment, and the load changes during a run (the pipeline's own stages side by side, a user's
-browser, a CI neighbour). :class:`ThreadTuner` therefore times a few training steps with one thread
-and with all cores, keeps the faster for the next ``every`` steps, and probes again.
+lost its core, and runs several times slower than with one thread (measured by
+benchmarks/threads_under_load.py; docs/pipeline.md, "How long the main job takes, and a busy
+machine"). Which setting wins depends on the load at the moment, and the load changes during a
+run (the pipeline's own stages side by side, a user's browser, a CI neighbour).
+:class:`ThreadTuner` therefore times a few training steps with one thread and with all cores,
+keeps the faster for the next ``every`` steps, and probes again.
 
 Example:
     >>> from trajhf_rl.training.threads import apply_threads

@@ -86,6 +86,7 @@ def with_conditions(encoder, pairs: TensorDictBase, batch_size: int = 256, key=P
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
         >>> from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
         >>> rm = RewardModel(SceneSchema(), RewardModelConfig(dim=32, heads=2))
+        >>> _ = rm.encoder.requires_grad_(False)  # frozen: its conditions can be computed once
         >>> td = with_conditions(rm.encoder, empty_scenes(3))
         >>> td["pref", "cond", "ego"].shape
         torch.Size([3, 32])

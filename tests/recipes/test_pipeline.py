@@ -30,11 +30,17 @@ def _recipe():
     return load_recipe("pipeline/pipeline")
 
 
-def test_pipeline_end_to_end_and_resume(tmp_path):
-    """The whole pipeline with tiny settings (about 15 s), then a rerun that redoes nothing."""
-    out = tmp_path / "run"
-    tiny = [*TINY, "pretrain.steps=6"]
-    res = _recipe().main(["style=aggressive", f"out={out}", *tiny])
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> tuple[Path, dict]:
+    """One whole pipeline run with TINY settings (the defaults otherwise: parallel=true), shared by the
+    tests that only read it: (its folder, its result)."""
+    out = tmp_path_factory.mktemp("pipeline") / "run"
+    return out, _recipe().main(["style=aggressive", f"out={out}", *TINY])
+
+
+def test_pipeline_end_to_end_and_resume(tiny_run):
+    """The whole pipeline with tiny settings, then a rerun that redoes nothing."""
+    out, res = tiny_run
     assert set(res["splits"]) == {"aggressive", "normal"}
     name = "DPGRPO + refresh"  # the row says what produced it (TINY has one refresh step)
     for split in res["splits"].values():
@@ -44,18 +50,16 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     assert (out / "report" / "learning_curves.png").is_file() and "learning_curves.png" in (
         out / "report" / "results.md"
     ).read_text()
-    again = _recipe().main(["style=aggressive", f"out={out}", *tiny])
+    again = _recipe().main(["style=aggressive", f"out={out}", *TINY])
     assert all(v == "kept" for v in again["stages"].values())
     assert json.loads((out / "report" / "results.json").read_text())["style"] == "aggressive"
 
 
-def test_parallel_stages_give_the_results_of_one_by_one(tmp_path):
+def test_parallel_stages_give_the_results_of_one_by_one(tiny_run, tmp_path):
     """parallel=true runs the style/normal splits beside pretraining and the judge beside the reward model
     and finetuning, each in its own process: the same numbers as running the stages one after another."""
-    res = {}
-    for parallel in ("true", "false"):
-        out = tmp_path / parallel
-        res[parallel] = _recipe().main(["style=aggressive", f"out={out}", *TINY, f"parallel={parallel}"])
+    res = {"true": tiny_run[1]}
+    res["false"] = _recipe().main(["style=aggressive", f"out={tmp_path / 'false'}", *TINY, "parallel=false"])
     assert res["true"]["splits"] == res["false"]["splits"]
     assert res["true"]["stages"]["judge_model"].endswith("(beside)")
     assert res["true"]["stages"]["data_splits"].endswith("(beside)") and "data_splits" not in res["false"]["stages"]
@@ -109,10 +113,9 @@ def test_pipeline_forwards_whole_stage_sections(tmp_path):
         _recipe().main(["style=aggressive", f"out={tmp_path / 'b'}", *TINY, "pretrain.bogus=1"])
 
 
-def test_experiment_script_tables_intervals_and_resume(tmp_path):
+def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path):
     """Two seeds of SL and RL alone plus an ablation on a tiny pipeline folder; a changed job reruns."""
-    base = tmp_path / "pipe"
-    _recipe().main(["style=aggressive", f"out={base}", *TINY])
+    base = tiny_run[0]
     out = tmp_path / "exp"
     args = [
         f"styles={{aggressive: {base}}}",

@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> dict:
 def _run(cfg: dict, beside: list[_Beside]) -> dict:
     StyleProfile.load(str(cfg["style"]))  # an unknown style is refused before any stage runs
     apply_threads(cfg["threads"])  # this process: the evaluation ("auto": one thread; the stages tune their own)
-    out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"])
+    out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"]).strip().lower()
     out.mkdir(parents=True, exist_ok=True)
     d, log = out / "data", {"_until": cfg.get("until")}
     dc = cfg["data"]

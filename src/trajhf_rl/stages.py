@@ -171,7 +171,6 @@ def mine(
     overwrite: bool = False,
 ) -> dict:
     """Mine the preference scenes D_p of ``style`` from a dataset (model rejection with ``planner``); the card."""
-
     from trajhf_rl.data.dataset import DatasetError, SceneDataset, check_output_dir, write_dataset
     from trajhf_rl.modules.planner import load_planner
     from trajhf_rl.preferences.mining import mine_preferences

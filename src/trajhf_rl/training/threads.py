@@ -81,6 +81,8 @@ class ThreadTuner:
         self._choice: int | None = None
         self._interval = every
         self.steps_with: dict[int, int] = {n: 0 for n in self.choices}  # steps run under each setting
+        self._probing = False  # the step now running belongs to a probe
+        self._counted = False  # ... and is timed (not its setting's warm-up)
 
     def _use(self, n: int) -> None:
         if n != self._current:
@@ -131,9 +133,6 @@ class ThreadTuner:
                 for s, best in self.history
             ],
         }
-
-    _probing = False
-    _counted = False
 
 
 def apply_threads(value: int | str, *, every: int = 200, probe: int = 3) -> ThreadTuner | None:

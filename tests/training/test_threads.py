@@ -81,3 +81,14 @@ def test_summary_counts_the_steps_of_each_setting_and_the_probe_times():
     assert s["probes"] == [{"step": 6, "ms_per_step": {"1": 3.0, "2": 2.0}}]
     assert threads_summary(tuner) == s
     assert threads_summary(None) == {"auto": False, "threads": torch.get_num_threads()}
+
+
+def test_available_cores_are_shared_among_torchrun_processes(monkeypatch):
+    from trajhf_rl.training.threads import available_cores
+
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    alone = available_cores()
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    assert available_cores() == max(1, alone // 2)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", str(alone * 4))
+    assert available_cores() == 1

@@ -25,11 +25,17 @@ from collections.abc import Callable
 
 
 def available_cores() -> int:
-    """The CPUs this process may run on (its affinity mask, else the CPU count)."""
+    """The CPUs this process may use: its affinity mask (else the CPU count), shared among the
+    processes torchrun started on this machine (``LOCAL_WORLD_SIZE``), at least 1."""
     try:
-        return len(os.sched_getaffinity(0))
+        cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        return os.cpu_count() or 1
+        cores = os.cpu_count() or 1
+    try:
+        local = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    except ValueError:
+        local = 1
+    return max(1, cores // local)
 
 
 class ThreadTuner:

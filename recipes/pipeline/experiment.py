@@ -86,10 +86,10 @@ def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, e
 def rl_settings(cfg: dict, style: str, objective: str = "grpo") -> dict:
     """The finetune settings every run of a style shares: ``rl``, then, for DPGRPO rows, the target
     style file's ``finetune`` section (the DPGRPO settings measured for that style), as recipe keys."""
-    from trajhf_rl.data.profiles import style_finetune
+    from trajhf_rl.data.profiles import style_settings
     from trajhf_rl.training.recipes import finetune_keys
 
-    own = finetune_keys(style_finetune(style_entry(cfg, style)[1])) if objective == "grpo" else {}
+    own = finetune_keys(style_settings(style_entry(cfg, style)[1], "finetune")) if objective == "grpo" else {}
     return {**flatten(cfg.get("rl") or {}), **own}
 
 

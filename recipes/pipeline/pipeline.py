@@ -21,7 +21,7 @@ import torch
 
 from trajhf_rl import jsonio, stages
 from trajhf_rl.data.dataset import SceneDataset, write_dataset
-from trajhf_rl.data.profiles import StyleProfile, style_finetune
+from trajhf_rl.data.profiles import STYLE_SECTIONS, StyleProfile, style_settings
 from trajhf_rl.evaluation.comparison import compare_planners
 from trajhf_rl.evaluation.plots import save_learning_curves, save_scene_grid
 from trajhf_rl.keys import SCENE
@@ -114,14 +114,15 @@ def finetune_overrides(fc: dict, normal_data: Path | None = None) -> list[str]:
     return out
 
 
-def with_style_finetune(cfg: dict, argv: list[str]) -> dict:
-    """``cfg`` with the target style file's ``finetune`` section (the settings measured for that style)
-    applied to the pipeline's ``finetune`` section, except for keys given on the command line."""
-    given = {a.split("=", 1)[0][len("finetune.") :] for a in argv if a.startswith("finetune.") and "=" in a}
-    style = style_finetune(cfg["style"])
-    keep = {k: v for k, v in style.items() if k not in given}
-    if keep:
-        cfg = {**cfg, "finetune": {**cfg["finetune"], **keep}, "style_finetune": keep}
+def with_style_settings(cfg: dict, argv: list[str]) -> dict:
+    """``cfg`` with the target style file's ``finetune`` and ``reward_model`` sections (the settings
+    measured for that style) applied to the pipeline's sections of those names, except for keys
+    given on the command line. What was applied is recorded as ``style_<section>``."""
+    for section in STYLE_SECTIONS:
+        given = {a.split("=", 1)[0][len(section) + 1 :] for a in argv if a.startswith(f"{section}.") and "=" in a}
+        keep = {k: v for k, v in style_settings(cfg["style"], section).items() if k not in given}
+        if keep:
+            cfg = {**cfg, section: {**cfg[section], **keep}, f"style_{section}": keep}
     return cfg
 
 
@@ -153,7 +154,7 @@ STAGE_SECTIONS = ("pretrain", "reward_model", "judge_model", "finetune")  # forw
 def resolve_config(argv: list[str]) -> dict:
     """The pipeline config after the command line and the style file's finetune settings, with every
     stage section checked against its recipe (what ``--print-config`` prints and the run uses)."""
-    cfg = with_style_finetune(load_config(DEFAULT_CONFIG, argv, open_sections=STAGE_SECTIONS), argv)
+    cfg = with_style_settings(load_config(DEFAULT_CONFIG, argv, open_sections=STAGE_SECTIONS), argv)
     check_stage_sections(cfg)
     return cfg
 

@@ -27,6 +27,8 @@ reward_model:
   mirror: true                      # add the lateral mirror of every training pair (trajhf_rl.data.augment)
   hard_negatives: true              # also rank x_c above over-styled, off-lane and overlapping versions of itself
                                     # (trajhf_rl.preferences.hard_negatives; not in the paper, docs/reward_model.md)
+  raw_negatives: false              # also rank x_c above the raw planner samples x_raw, not only above f_eta(x_raw)
+                                    # (the samples RL scores are raw; not in the paper, docs/reward_model.md)
 device: cpu                         # cpu | cuda | cuda:N | auto (planner sampling and reward-model training)
 amp: none                           # none | bf16 (autocast of the forwards; the Bradley-Terry loss in float32)
 cv_folds: 0                         # > 1: also a k-fold cross-validated accuracy by recording (for small D_p)

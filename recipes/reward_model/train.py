@@ -76,18 +76,25 @@ def make_pairs(planner, splits: dict, cfg: dict, seed: int) -> tuple[dict, list]
     if cfg["reward_model"].get("hard_negatives", False):  # x_c against perturbations of itself (hard_negatives.py)
         for i, s in enumerate(splits):
             pairs[f"hard_{s}"] = hard_negative_pairs(splits[s], seed=seed + 50 + i)
+    if cfg["reward_model"].get("raw_negatives", False):  # x_c also against the raw samples themselves
+        for s in splits:
+            rows = pairs[s].clone()
+            pairs[f"raw_{s}"] = rows.set(PREF.rejected, rows.get(PREF.raw).clone())
     if cfg["reward_model"].get("mirror", False):  # the lateral mirror of every training pair, as more pairs
-        for s in ("train", "hard_train"):
+        for s in ("train", "hard_train", "raw_train"):
             if s in pairs:
                 pairs[s] = torch.cat([pairs[s], mirror_scenes(pairs[s])])
     return pairs, ae_hist
 
 
 def _with_hard(pairs: dict, split: str):
-    """The split's pairs plus its hard negatives (when built)."""
+    """The split's pairs plus its raw-sample and hard negatives (when built)."""
+    parts = [pairs[split]]
+    if f"raw_{split}" in pairs:
+        parts.append(pairs[f"raw_{split}"])
     if f"hard_{split}" in pairs:
-        return torch.cat([pairs[split], pairs[f"hard_{split}"].exclude(HARD_KIND)])
-    return pairs[split]
+        parts.append(pairs[f"hard_{split}"].exclude(HARD_KIND))
+    return torch.cat(parts) if len(parts) > 1 else parts[0]
 
 
 def fit(

@@ -227,21 +227,28 @@ def test_finetune_section_is_forwarded_whole():
         pipe.finetune_overrides({"bogus": 1})
 
 
-def test_style_file_finetune_settings_apply_under_the_command_line(tmp_path, monkeypatch):
-    """A style file's ``finetune`` section sets the pipeline's finetune keys, except those given on
+def test_style_file_settings_apply_under_the_command_line(tmp_path, monkeypatch):
+    """A style file's ``finetune`` and ``reward_model`` sections set the pipeline's keys, except those given on
     the command line; a style without one changes nothing; a malformed section names the file."""
     pipe = _recipe()
     styles = tmp_path / "styles"
     styles.mkdir()
     base = (Path(__file__).resolve().parents[2] / "envs" / "styles" / "aggressive.yaml").read_text()
     base = "\n".join(line for line in base.splitlines() if not line.startswith(("finetune:", "  alpha:")))
-    (styles / "mine.yaml").write_text(base.replace("name: aggressive", "name: mine") + "\nfinetune:\n  alpha: 0.7\n")
+    (styles / "mine.yaml").write_text(
+        base.replace("name: aggressive", "name: mine")
+        + "\nfinetune:\n  alpha: 0.7\nreward_model:\n  raw_negatives: true\n"
+    )
     (styles / "plain.yaml").write_text(base.replace("name: aggressive", "name: plain"))
     (styles / "bad.yaml").write_text(base + "\nfinetune: [1, 2]\n")
     monkeypatch.setenv("TRAJHF_ENVS_DIR", str(tmp_path))
-    cfg = {"style": "mine", "finetune": {"alpha": 0.1, "lr": 1e-4}}
-    assert pipe.with_style_finetune(cfg, [])["finetune"] == {"alpha": 0.7, "lr": 1e-4}
-    assert pipe.with_style_finetune(cfg, ["finetune.alpha=0.2"])["finetune"]["alpha"] == 0.1  # the user's wins
-    assert pipe.with_style_finetune({**cfg, "style": "plain"}, [])["finetune"]["alpha"] == 0.1
+    cfg = {"style": "mine", "finetune": {"alpha": 0.1, "lr": 1e-4}, "reward_model": {"q": 3}}
+    got = pipe.with_style_settings(cfg, [])
+    assert got["finetune"] == {"alpha": 0.7, "lr": 1e-4}
+    assert got["reward_model"] == {"q": 3, "raw_negatives": True}
+    assert got["style_reward_model"] == {"raw_negatives": True}
+    assert pipe.with_style_settings(cfg, ["reward_model.raw_negatives=false"])["reward_model"] == {"q": 3}
+    assert pipe.with_style_settings(cfg, ["finetune.alpha=0.2"])["finetune"]["alpha"] == 0.1  # the user's wins
+    assert pipe.with_style_settings({**cfg, "style": "plain"}, [])["finetune"]["alpha"] == 0.1
     with pytest.raises(ValueError, match=r"bad.yaml: field 'finetune' must be a mapping"):
-        pipe.with_style_finetune({**cfg, "style": "bad"}, [])
+        pipe.with_style_settings({**cfg, "style": "bad"}, [])

@@ -64,6 +64,35 @@ def test_reward_model_recipe(tmp_path, highway_scenes):
     assert json.loads((tmp_path / "rm" / "results.json").read_text())["epochs_run"] <= 3
 
 
+def test_reward_model_raw_negatives(tmp_path, highway_scenes):
+    """raw_negatives: every scene's x_c is also ranked against its raw planner samples (mirrored too)."""
+    _dp_and_planner(tmp_path, highway_scenes)
+    args = [
+        f"planner={tmp_path / 'pre'}",
+        f"dp={tmp_path / 'dp'}",
+        "reward_model.dim=16",
+        "reward_model.heads=2",
+        "reward_model.epochs=2",
+        "reward_model.hard_negatives=false",
+        "autoencoder.epochs=2",
+        "threads=1",
+        "progress=false",
+    ]
+    res = _recipe().main([*args, f"out={tmp_path / 'rm'}", "reward_model.raw_negatives=true"])
+    card = json.loads((tmp_path / "dp" / "card.json").read_text())["splits"]
+    assert res["pairs"]["raw_train"] == res["pairs"]["train"] == 2 * 3 * card["train"]
+    assert res["pairs"]["raw_test"] == 3 * card["test"]
+    from tensordict import TensorDict
+
+    ae = TensorDict.load_memmap(tmp_path / "rm" / "pairs" / "train")
+    raw = TensorDict.load_memmap(tmp_path / "rm" / "pairs" / "raw_train")
+    torch.testing.assert_close(raw["pref", "rejected"], ae["pref", "raw"])  # x_raw itself, not f_eta(x_raw)
+    torch.testing.assert_close(raw["pref", "chosen"], ae["pref", "chosen"])
+    assert not torch.allclose(ae["pref", "rejected"], ae["pref", "raw"])
+    off = _recipe().main([*args, f"out={tmp_path / 'rm0'}"])
+    assert "raw_train" not in off["pairs"]
+
+
 def test_reward_model_cross_validation(tmp_path, highway_scenes):
     scenes = _dp_and_planner(tmp_path, highway_scenes)
     base = [

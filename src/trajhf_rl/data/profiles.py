@@ -56,22 +56,28 @@ def _load_yaml(path: Path) -> dict:
     return data
 
 
-def style_finetune(name: str) -> dict:
-    """A style file's optional ``finetune:`` section: the RL settings measured for that style (keys
-    of the pipeline's ``finetune`` section, e.g. ``alpha: 0.5``), applied under the user's overrides
-    by the pipeline and the experiment script. Empty when the file has none (a user style).
+STYLE_SECTIONS = ("finetune", "reward_model")  # the stage settings a style file may carry
+
+
+def style_settings(name: str, section: str = "finetune") -> dict:
+    """A style file's optional ``finetune:`` or ``reward_model:`` section: the settings measured for
+    that style (keys of the pipeline's section of that name, e.g. ``alpha: 0.5``), applied under the
+    user's overrides by the pipeline and the experiment script. Empty when the file has none (a user
+    style).
 
     Example:
-        >>> style_finetune("aggressive")["alpha"] > 0
+        >>> style_settings("aggressive", "finetune")["alpha"] > 0
         True
     """
+    if section not in STYLE_SECTIONS:
+        raise ValueError(f"section must be one of {', '.join(STYLE_SECTIONS)}, got {section!r}")
     path = _resolve(name, "styles")
-    sec = _load_yaml(path).get("finetune") or {}
+    sec = _load_yaml(path).get(section) or {}
     if not isinstance(sec, dict):
-        raise ProfileError(f"{path}: field 'finetune' must be a mapping of finetune keys, got {sec!r}")
+        raise ProfileError(f"{path}: field '{section}' must be a mapping of {section} keys, got {sec!r}")
     for k, v in sec.items():
         if isinstance(v, dict | list):
-            raise ProfileError(f"{path}: finetune.{k} must be a single value, got {v!r}")
+            raise ProfileError(f"{path}: {section}.{k} must be a single value, got {v!r}")
     return dict(sec)
 
 

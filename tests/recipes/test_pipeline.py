@@ -155,8 +155,9 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path):
     again = exp.main(args)  # finished runs and evaluations are reused
     assert all(v == 0.0 for v in again["finetune_seconds"].values())
     assert again["styles"]["aggressive"]["style"]["SL"]["min_ade"] == rows["SL"]["min_ade"]
-    changed = exp.main([*args, "rl.grpo.lr=3.0e-4"])  # every RL job's arguments changed: they run again
-    assert all(v > 0 for k, v in changed["finetune_seconds"].items() if "/sl/" not in k and "beta" not in k)
+    changed = exp.main([*args, "dpo_beta_sweep={style: aggressive, values: [6.0]}"])  # one job's arguments changed
+    ran = {k for k, v in changed["finetune_seconds"].items() if v > 0}
+    assert len(ran) == 1 and "6.0" in next(iter(ran))  # that job runs again, the others are kept
 
 
 def test_pipeline_source_errors(tmp_path):

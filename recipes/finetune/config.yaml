@@ -24,6 +24,8 @@ grpo:
                                     # the reference on the visited states (no sampling noise; docs/dpgrpo.md)
   regularizer_data: null            # a dataset (e.g. normal driving) whose train scenes join the regulariser's batch
   regularizer_scenes: 0             # scenes of regularizer_data per iteration (0: the regulariser sees D_p only)
+  regularizer_extra_weight: null    # null: every regulariser transition counts once (an extra scene has 1 chain, a
+                                    # batch scene K); w: the batch's mean + w x the extra scenes' mean
   reward_on: mean                   # mean: reward of the noise-free last-step mean | sample: of the sampled x_0 (paper)
   reward_form: raw                  # raw | sigmoid | peak: the reward against the scene's ground-truth reward (envs/rewards.py)
   reward_temperature: 1.0           # temperature of the sigmoid / peak form (reward units)

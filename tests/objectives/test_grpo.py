@@ -320,3 +320,44 @@ def test_kl_diagnostic_on_a_subset_leaves_the_loss_unchanged(scenes):
     assert a["kl_ref"] > 0 and abs(b["kl_ref"].item() - a["kl_ref"].item()) < 0.5 * a["kl_ref"].item()
     with pytest.raises(ValueError, match="kl_diagnostic_rows must be >= 1"):
         DPGRPOLoss(policy, kl_diagnostic_rows=0)
+
+
+def test_regularizer_extra_weight_is_the_batch_mean_plus_w_times_the_extra_mean(scenes, highway_scenes):
+    """regularizer_extra_weight=w: loss_kl = alpha (mean_batch + w mean_extra), so it is linear in w
+    with the extra scenes' mean as the slope; null keeps the mean over all transitions."""
+    extra = stack_scenes(highway_scenes[0], SceneSchema())[4:12]
+    planner, env, policy, _ = setup(scenes, alpha=1.0, regularizer="kl")
+
+    def make(w, scenes_=4):
+        return DPGRPOLoss(
+            policy,
+            alpha=0.5,
+            regularizer="kl",
+            regularizer_source=extra if scenes_ else None,
+            regularizer_scenes=scenes_,
+            regularizer_extra_weight=w,
+        )
+
+    losses = {w: make(w) for w in (0.0, 1.0, 3.0, None)}  # references frozen before the policy moves
+    losses["own"] = make(None, scenes_=0)
+    torch.manual_seed(2)
+    _perturb(planner)
+    batch = next(collect(env, policy, 1))
+    GroupRelativeAdvantage()(batch)
+
+    def reg(w):  # each loss draws the same extra scenes and chains: its source and generator are seeded alike
+        return losses[w](batch)["loss_kl"].item()
+
+    r0, r1, r3 = reg(0.0), reg(1.0), reg(3.0)
+    own = reg("own")  # no extra scenes: the batch's mean
+    assert r0 == pytest.approx(own, rel=1e-5)  # w = 0: the extra scenes do not count
+    slope = r1 - r0
+    assert slope > 0 and r3 - r0 == pytest.approx(3 * slope, rel=1e-4)
+    mixed = reg(None)  # every transition once: between the batch's mean and the extra scenes' mean
+    n_own = batch.numel()
+    n_extra = 4 * batch.batch_size[-1]  # one chain of T steps per extra scene
+    assert mixed == pytest.approx((n_own * r0 + n_extra * slope) / (n_own + n_extra), rel=1e-4)
+    with pytest.raises(ValueError, match="regularizer_extra_weight must be >= 0"):
+        DPGRPOLoss(
+            policy, regularizer="kl", regularizer_source=extra, regularizer_scenes=2, regularizer_extra_weight=-1
+        )

@@ -110,6 +110,7 @@ def _grpo(ctx: ObjectiveContext) -> Objective:
         regularizer=str(gc.get("regularizer", "bc")),
         regularizer_source=src,
         regularizer_scenes=int(gc.get("regularizer_scenes", 0)) if src is not None else 0,
+        regularizer_extra_weight=None if (w := gc.get("regularizer_extra_weight")) is None else float(w),
     )
     loss.make_value_estimator(gamma=float(gc["gamma"]), std_floor=float(gc.get("adv_std_floor", 0.0)))
     return Objective(

@@ -160,6 +160,9 @@ class DPGRPOLoss(LossModule):
         regularizer_source: optional scene source (a TensorDict of scenes, e.g. normal driving, or a
             :class:`~trajhf_rl.data.source.SceneSource`) mixed into the regulariser's batch.
         regularizer_scenes: scenes drawn from ``regularizer_source`` per call.
+        regularizer_extra_weight: None (default): the regulariser is the mean over every transition of
+            both sources (one chain per extra scene against K per batch scene, so the extra scenes weigh
+            about 1/(K+1)); a number w: the batch's mean plus w times the extra scenes' mean.
         clip_epsilon: ratio clip for several epochs per batch (None: plain log-prob weighting).
         bc_chains: reference chains per unique scene for the BC term.
         log_prob_reduction: ``"sum"`` (exact density) or ``"mean"`` over the L x 2 action entries.
@@ -200,6 +203,7 @@ class DPGRPOLoss(LossModule):
         regularizer: str = "bc",
         regularizer_source=None,
         regularizer_scenes: int = 0,
+        regularizer_extra_weight: float | None = None,
         kl_diagnostic_rows: int | None = 256,
     ):
         super().__init__()
@@ -222,6 +226,9 @@ class DPGRPOLoss(LossModule):
         if regularizer_source is not None and not isinstance(regularizer_source, SceneSource):
             regularizer_source = SceneSource(regularizer_source, torch.Generator().manual_seed(17))
         self.regularizer_source = regularizer_source
+        if regularizer_extra_weight is not None and regularizer_extra_weight < 0:
+            raise ValueError(f"regularizer_extra_weight must be >= 0 or None, got {regularizer_extra_weight}")
+        self.regularizer_extra_weight = regularizer_extra_weight
         if kl_diagnostic_rows is not None and kl_diagnostic_rows < 1:
             raise ValueError(f"kl_diagnostic_rows must be >= 1 or None, got {kl_diagnostic_rows}")
         self.kl_diagnostic_rows = kl_diagnostic_rows
@@ -306,19 +313,28 @@ class DPGRPOLoss(LossModule):
         k = self.tensor_keys
         extra = self.regularizer_uids()
         if self.regularizer == "bc":
-            bc = self.reference_chains(torch.unique(td.get(k.scene_uid)))
-            if extra is not None:  # chains per source: the two sources' scenes may carry different keys
-                bc = torch.cat([bc, self.reference_chains(extra).to(bc.device)])
-            bc_lp = self._dist(bc.select(k.x_t, k.t, k.scene_uid)).log_prob(bc.get(k.action))
-            return -self._scale(bc_lp).mean()
-        kl = self._kl(dist, ref_loc)
+
+            def nll(chains: TensorDict) -> torch.Tensor:
+                return -self._scale(self._dist(chains.select(k.x_t, k.t, k.scene_uid)).log_prob(chains.get(k.action)))
+
+            own = nll(self.reference_chains(torch.unique(td.get(k.scene_uid))))
+            # chains per source: the two sources' scenes may carry different keys
+            return self._combine(own, None if extra is None else nll(self.reference_chains(extra)).to(own.device))
+        kl = self._scale(self._kl(dist, ref_loc))
         if extra is None:
-            return self._scale(kl).mean()
-        own = self.reference_chains(extra, reference=False)  # the current policy's states on those scenes
-        obs = own.select(k.x_t, k.t, k.scene_uid)
+            return kl.mean()
+        chains = self.reference_chains(extra, reference=False)  # the current policy's states on those scenes
+        obs = chains.select(k.x_t, k.t, k.scene_uid)
         own_ref = reference_mean(self.actor_network, self.ref_params, obs)
-        kl_extra = self._kl(self._dist(obs.clone()), own_ref)
-        return self._scale(torch.cat([kl, kl_extra])).mean()
+        return self._combine(kl, self._scale(self._kl(self._dist(obs.clone()), own_ref)))
+
+    def _combine(self, own: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
+        """The regulariser from per-transition terms of the batch (``own``) and of the extra scenes."""
+        if extra is None:
+            return own.mean()
+        if self.regularizer_extra_weight is None:
+            return torch.cat([own, extra]).mean()
+        return own.mean() + self.regularizer_extra_weight * extra.mean()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys

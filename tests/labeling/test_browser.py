@@ -54,6 +54,8 @@ def _progress(page) -> str:
 
 
 def _answer_by(page, how: str, url: str) -> None:
+    if how in ("a", "t", "b"):
+        page.wait_for_selector('body[data-keys="ready"]')  # keys answer 300 ms after the page loads
     with page.expect_navigation(url=url):
         if how in ("a", "t", "b"):
             page.keyboard.press(how)
@@ -100,9 +102,10 @@ def test_double_key_press_counts_once(browser, study):
         page = browser.new_page()
         url = f"{server.url}/a/{tokens['ann2']}"
         page.goto(url)
+        page.wait_for_selector('body[data-keys="ready"]')
         with page.expect_navigation(url=url):
             page.keyboard.press("a")
-            page.keyboard.press("a")  # a second press before the next page: ignored
+            page.keyboard.press("a")  # a second press, on this page or within 300 ms of the next: ignored
         page.wait_for_load_state()
         assert Study(path).answer_count() == 1
         assert _progress(page).startswith(f"Pair 2 of {N_SCENES}")

@@ -56,11 +56,15 @@ button{font-size:1.1rem;padding:.6rem 1.2rem;margin-right:.8rem;cursor:pointer}
 KEYS_JS = """
 <script>
 (function(){
-  var sent=false, f=document.getElementById('answer');
+  // one answer per page; a held key (repeat) or a press within 300 ms of the page loading is the
+  // previous pair's double press, not an answer to this pair
+  // (body[data-keys="ready"] marks when the keys answer)
+  var sent=false, ready=false, f=document.getElementById('answer');
+  setTimeout(function(){ ready=true; document.body.setAttribute('data-keys', 'ready'); }, 300);
   f.addEventListener('submit', function(e){ if(sent){ e.preventDefault(); } sent=true; });
   document.addEventListener('keydown', function(e){
     var m={a:'A',t:'tie',b:'B'}[e.key.toLowerCase()];
-    if(m && !sent){ document.querySelector('button[value="'+m+'"]').click(); }
+    if(m && !sent && !e.repeat && ready){ document.querySelector('button[value="'+m+'"]').click(); }
   });
 })();
 </script>

@@ -152,7 +152,7 @@ STAGE_SECTIONS = ("pretrain", "reward_model", "judge_model", "finetune")  # forw
 
 
 def resolve_config(argv: list[str]) -> dict:
-    """The pipeline config after the command line and the style file's finetune settings, with every
+    """The pipeline config after the command line and the style file's settings, with every
     stage section checked against its recipe (what ``--print-config`` prints and the run uses)."""
     cfg = with_style_settings(load_config(DEFAULT_CONFIG, argv, open_sections=STAGE_SECTIONS), argv)
     check_stage_sections(cfg)

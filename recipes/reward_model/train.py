@@ -87,7 +87,7 @@ def make_pairs(planner, splits: dict, cfg: dict, seed: int) -> tuple[dict, list]
     return pairs, ae_hist
 
 
-def _with_hard(pairs: dict, split: str):
+def _with_negatives(pairs: dict, split: str):
     """The split's pairs plus its raw-sample and hard negatives (when built)."""
     parts = [pairs[split]]
     if f"raw_{split}" in pairs:
@@ -125,7 +125,7 @@ def fit(
         lr=float(rc["lr"]),
         weight_decay=float(rc.get("weight_decay", 0.0)),
     )
-    train, val_pairs = _with_hard(pairs, "train"), _with_hard(pairs, "val")
+    train, val_pairs = _with_negatives(pairs, "train"), _with_negatives(pairs, "val")
     if rc.get("freeze_encoder", False):  # a frozen encoder's output is fixed: encode the pairs' scenes once
         train, val_pairs = (
             with_conditions(model.encoder, train.to(device)),

@@ -21,7 +21,8 @@ grpo:
   gamma: 0.99                       # denoising discount
   alpha: 0.1                        # regulariser weight
   regularizer: bc                   # bc: the paper's sampled BC on reference chains | kl: analytic per-step KL to
-                                    # the reference on the visited states (no sampling noise; docs/dpgrpo.md)
+                                    # the reference on the visited states (no sampling noise; docs/dpgrpo.md) |
+                                    # fkl: the same closed form on reference chains (forward, mass-covering KL)
   regularizer_data: null            # a dataset (e.g. normal driving) whose train scenes join the regulariser's batch
   regularizer_scenes: 0             # scenes of regularizer_data per iteration (0: the regulariser sees D_p only)
   regularizer_extra_weight: null    # null: every regulariser transition counts once (an extra scene has 1 chain, a
@@ -30,6 +31,8 @@ grpo:
   reward_form: raw                  # raw | sigmoid | peak: the reward against the scene's ground-truth reward (envs/rewards.py)
   reward_temperature: 1.0           # temperature of the sigmoid / peak form (reward units)
   adv_std_floor: 0.0                # floor on the within-group reward std in the advantage (0: the paper's)
+  rl_steps: null                    # the first n denoising steps (high noise) carry the policy gradient, the later
+                                    # ones only the regulariser (null: all T, the paper's)
   clip_epsilon: null                # ratio clip (needed for epochs > 1)
   epochs: 1
   lr: 1.0e-4                        # the learning rate of every objective

@@ -48,6 +48,19 @@ def test_group_advantage_closed_form():
         GroupRelativeAdvantage()(td[:, 0])
 
 
+def test_group_advantage_on_the_first_steps_only():
+    """rl_steps = n: steps t < n carry gamma^(T-1-t) A, the later (low-noise) steps 0."""
+    r = torch.zeros(2, 4)
+    r[:, -1] = torch.tensor([0.0, 2.0])
+    td = TensorDict({"group_id": torch.zeros(2, 4, dtype=torch.long), "next": {"reward": r.unsqueeze(-1)}}, [2, 4])
+    adv = GroupRelativeAdvantage(gamma=0.5, rl_steps=2)(td)["advantage"][..., 0]
+    a = 1 / 2**0.5  # (2 - 1) / std(ddof=1) = 1 / sqrt(2)
+    expected = torch.tensor([[-a * 0.125, -a * 0.25, 0.0, 0.0], [a * 0.125, a * 0.25, 0.0, 0.0]])
+    torch.testing.assert_close(adv, expected, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="rl_steps"):
+        GroupRelativeAdvantage(rl_steps=0)
+
+
 def collect(env, policy, n=1):
     """Yield n on-policy batches (the scene cache keeps only the last few)."""
     col = Collector(
@@ -197,6 +210,44 @@ def test_kl_regulariser_closed_form_and_pulls_back_to_the_reference(scenes):
         o["loss_kl"].backward()
         opt.step()
     assert kls[-1] < 0.7 * kls[0]
+
+
+def test_forward_kl_regulariser_is_the_closed_form_on_reference_chains(scenes):
+    """loss_fkl = alpha * mean over reference-chain transitions of sum_{L,2} (mu_theta - mu_ref)^2 / (2 s^2):
+    the states are the frozen reference's chains (drawn with the loss's generator), not the batch's, and
+    its steps shrink the drift. Reading the batch's states, or a flipped sign, fails one of the checks."""
+    planner, env, policy, loss = setup(scenes, alpha=2.0, regularizer="fkl")
+    torch.manual_seed(3)
+    _perturb(planner)
+    batch = next(collect(env, policy, 1))
+    GroupRelativeAdvantage()(batch)
+    state = loss.generator.get_state()
+    out = loss(batch)
+    assert "loss_kl" not in out.keys() and "loss_bc" not in out.keys()
+    loss.generator.set_state(state)
+    chains = loss.reference_chains(torch.unique(batch["scene_uid"]))
+    obs = chains.select("x_t", "t", "scene_uid")
+    with torch.no_grad():
+        d = policy.get_dist(obs.clone())
+        with loss.ref_params.to_module(planner):
+            mu_ref = policy.get_dist(obs.clone()).mean
+    expected = 2.0 * ((d.mean - mu_ref) ** 2 / (2 * d.base_dist.scale**2)).sum((-1, -2)).mean()
+    torch.testing.assert_close(out["loss_fkl"].detach(), expected, rtol=1e-4, atol=1e-6)
+    # the batch's own states do not enter: moving them leaves the value unchanged
+    moved = batch.clone()
+    moved["x_t"] = moved["x_t"] + 3.0
+    loss.generator.set_state(state)
+    torch.testing.assert_close(loss(moved)["loss_fkl"], out["loss_fkl"], rtol=1e-5, atol=1e-7)
+    opt = torch.optim.SGD(planner.parameters(), lr=1e-3)
+    vals = []
+    for _ in range(15):
+        loss.generator.set_state(state)  # the same reference chains every step
+        o = loss(batch)
+        vals.append(o["loss_fkl"].item())
+        opt.zero_grad()
+        o["loss_fkl"].backward()
+        opt.step()
+    assert vals[-1] < 0.7 * vals[0]
 
 
 def test_kl_regulariser_on_mixed_scenes_holds_the_extra_scenes(scenes, highway_scenes):

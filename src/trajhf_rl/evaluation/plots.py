@@ -106,6 +106,7 @@ LEARNING_CURVES = (
     ("train/loss_objective", "policy loss (loss_objective)"),
     ("train/loss_kl", "regulariser (loss_kl)"),
     ("train/loss_bc", "regulariser (loss_bc)"),
+    ("train/loss_fkl", "regulariser (loss_fkl)"),
     ("train/loss_critic", "critic loss"),
     ("train/reward_group_std", "within-group reward std"),
 )

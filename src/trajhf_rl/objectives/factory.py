@@ -112,7 +112,11 @@ def _grpo(ctx: ObjectiveContext) -> Objective:
         regularizer_scenes=int(gc.get("regularizer_scenes", 0)) if src is not None else 0,
         regularizer_extra_weight=None if (w := gc.get("regularizer_extra_weight")) is None else float(w),
     )
-    loss.make_value_estimator(gamma=float(gc["gamma"]), std_floor=float(gc.get("adv_std_floor", 0.0)))
+    loss.make_value_estimator(
+        gamma=float(gc["gamma"]),
+        std_floor=float(gc.get("adv_std_floor", 0.0)),
+        rl_steps=None if (n := gc.get("rl_steps")) is None else int(n),
+    )
     return Objective(
         "grpo", loss, True, _trainable(ctx.planner), estimator=loss.value_estimator, generator=loss.generator
     )

@@ -8,7 +8,10 @@ Formulas (docs/method.md section 6; the paper's notation):
   fades as the reward saturates; a floor (in reward units) lets a group whose samples score alike
   get a small advantage. The within-group std itself is written as ``reward_group_std``;
 - broadcast to the T steps of a chain with the denoising discount ``gamma^(T-1-t)``, t = 0..T-1
-  the MDP step (the step that produces x_0 has weight 1);
+  the MDP step (the step that produces x_0 has weight 1); with ``rl_steps = n`` only the first n
+  steps (x_T -> x_{T-n}, the high-noise steps where a chain settles on a mode) carry the advantage,
+  the later ones none: the policy gradient then reweights the reference's modes, and the late,
+  refining steps stay with the regulariser (docs/dpgrpo.md);
 - ``L_RL = -(1/(K T)) sum_k sum_t log pi_theta(a_t^k | psi_t^k) gamma^(T-1-t) A_k`` (averaged
   over all groups of the batch as well); with ``clip_epsilon`` the log-prob is replaced by the
   clipped importance ratio to the collecting policy (PPO-style), which allows several epochs
@@ -17,8 +20,13 @@ Formulas (docs/method.md section 6; the paper's notation):
   over chains drawn from the *frozen reference* policy; ``regularizer="kl"``: the analytic per-step
   ``KL(pi_theta || pi_ref) = ||mu_theta - mu_ref||^2 / (2 s^2)`` (equal-std Gaussians) on the
   states the batch visited. BC's gradient is zero in expectation at theta = ref and noisy around
-  it; the KL has no sampling noise and pulls in proportion to the drift. Total
-  ``L = L_RL + alpha L_reg``.
+  it; the KL has no sampling noise and pulls in proportion to the drift. ``regularizer="fkl"``: the
+  same closed form on the states of *reference* chains, i.e. the forward, mass-covering
+  ``KL(pi_ref || pi_theta)`` of the path (the chain rule sums the per-step KLs along the reference's
+  chains): BC's expected value, without BC's action-sampling noise. The reverse KL lets the policy
+  drop a mode of the reference at a bounded cost (the states it no longer visits are not held);
+  the forward KL keeps holding every state the reference visits, so the normal mode the planner
+  learned stays where it was (docs/dpgrpo.md). Total ``L = L_RL + alpha L_reg``.
 - ``regularizer_source`` (optional): a scene source (e.g. normal driving) of which
   ``regularizer_scenes`` scenes are drawn per call and added to the regulariser's batch, so it
   also holds the planner where the style should *not* change. Their states come from chains of
@@ -54,6 +62,7 @@ from trajhf_rl.modules.policy import (
     step_kl,
 )
 
+REGULARIZERS = ("bc", "kl", "fkl")  # sampled BC | analytic KL on the policy's states | on the reference's states
 _REG_UID_BASE = 1 << 50  # scene ids of the regulariser's extra scenes (the env's ids are row indices or small)
 
 
@@ -61,7 +70,8 @@ class GroupRelativeAdvantage(nn.Module):
     """Writes ``advantage`` [..., N, T, 1] from a collected batch [..., N, T] of complete chains.
 
     Returns ``r`` [N] are the sums of ``("next", "reward")`` over T; groups come from
-    ``group_id``. The advantage of step t is ``gamma^(T-1-t) * A``.
+    ``group_id``. The advantage of step t is ``gamma^(T-1-t) * A`` for t < ``rl_steps`` (all T
+    steps when None) and 0 after.
 
     Example:
         >>> reward = torch.tensor([[0., 1.], [0., 3.], [0., 2.], [0., 2.]])[..., None]
@@ -92,6 +102,7 @@ class GroupRelativeAdvantage(nn.Module):
         gamma: float = 0.99,
         eps: float = 1e-6,
         std_floor: float = 0.0,
+        rl_steps: int | None = None,
         reward_key: NestedKey = ENV.reward,
         group_key: NestedKey = ENV.group_id,
         advantage_key: NestedKey = ENV.advantage,
@@ -99,7 +110,9 @@ class GroupRelativeAdvantage(nn.Module):
         super().__init__()
         if std_floor < 0:
             raise ValueError(f"std_floor must be >= 0, got {std_floor}")
-        self.gamma, self.eps, self.std_floor = gamma, eps, std_floor
+        if rl_steps is not None and rl_steps < 1:
+            raise ValueError(f"rl_steps must be >= 1 or None (all steps), got {rl_steps}")
+        self.gamma, self.eps, self.std_floor, self.rl_steps = gamma, eps, std_floor, rl_steps
         self.tensor_keys = self._AcceptedKeys(reward=reward_key, group=group_key, advantage=advantage_key)
 
     def set_keys(self, **kwargs) -> GroupRelativeAdvantage:
@@ -140,6 +153,8 @@ class GroupRelativeAdvantage(nn.Module):
         std = var.sqrt()[inv]
         a = (r - mean[inv]) / (std.clamp_min(self.std_floor) + self.eps)
         disc = self.gamma ** torch.arange(T - 1, -1, -1, dtype=torch.float32, device=dev)
+        if self.rl_steps is not None:
+            disc[self.rl_steps :] = 0.0  # the late steps: regulariser only
         k = self.tensor_keys
         td.set(k.advantage, (a[:, None] * disc[None]).reshape(*lead, T, 1))
         td.set(k.reward_group_std, std.unsqueeze(-1).expand(n, T).reshape(*lead, T, 1))
@@ -155,8 +170,9 @@ class DPGRPOLoss(LossModule):
 
     Keyword Args:
         alpha: regulariser weight (0.1; 0 disables the regulariser).
-        regularizer: ``"bc"`` (sampled BC on reference chains, the paper's) or ``"kl"`` (analytic KL to
-            the reference on the batch's states).
+        regularizer: ``"bc"`` (sampled BC on reference chains, the paper's), ``"kl"`` (analytic KL to
+            the reference on the batch's states, reverse) or ``"fkl"`` (the same closed form on reference
+            chains' states: the forward, mass-covering KL).
         regularizer_source: optional scene source (a TensorDict of scenes, e.g. normal driving, or a
             :class:`~trajhf_rl.data.source.SceneSource`) mixed into the regulariser's batch.
         regularizer_scenes: scenes drawn from ``regularizer_source`` per call.
@@ -211,8 +227,8 @@ class DPGRPOLoss(LossModule):
         step = planner_step(actor_network)
         if log_prob_reduction not in ("sum", "mean"):
             raise ValueError(f"log_prob_reduction must be 'sum' or 'mean', got {log_prob_reduction!r}")
-        if regularizer not in ("bc", "kl"):
-            raise ValueError(f"regularizer must be 'bc' or 'kl', got {regularizer!r}")
+        if regularizer not in REGULARIZERS:
+            raise ValueError(f"regularizer must be one of {', '.join(map(repr, REGULARIZERS))}, got {regularizer!r}")
         if regularizer_scenes and regularizer_source is None:
             raise ValueError("regularizer_scenes > 0 needs a regularizer_source (e.g. normal-driving scenes)")
         self.actor_network = actor_network
@@ -320,6 +336,15 @@ class DPGRPOLoss(LossModule):
             own = nll(self.reference_chains(torch.unique(td.get(k.scene_uid))))
             # chains per source: the two sources' scenes may carry different keys
             return self._combine(own, None if extra is None else nll(self.reference_chains(extra)).to(own.device))
+        if self.regularizer == "fkl":
+
+            def fkl(chains: TensorDict) -> torch.Tensor:
+                obs = chains.select(k.x_t, k.t, k.scene_uid)
+                ref = reference_mean(self.actor_network, self.ref_params, obs)
+                return self._scale(self._kl(self._dist(obs.clone()), ref))
+
+            own = fkl(self.reference_chains(torch.unique(td.get(k.scene_uid))))
+            return self._combine(own, None if extra is None else fkl(self.reference_chains(extra)).to(own.device))
         kl = self._scale(self._kl(dist, ref_loc))
         if extra is None:
             return kl.mean()

@@ -16,6 +16,6 @@ mobil:
   lane_change_max_braking_imposed: 3.0
   lane_change_delay: 0.5
 finetune:                         # the DPGRPO settings measured for this style (the pipeline's finetune keys; the
-                                  # command line wins): alpha 0.5 moves the style split's EM plan -43 % and keeps the
-                                  # normal split's minADE within 1.3x of the pretrained planner's (docs/results.md)
-  alpha: 0.5
+                                  # command line wins); with the policy gradient on the first 5 denoising steps,
+                                  # chosen on seed 0 (docs/dpgrpo.md) and measured over 3 seeds in docs/results.md
+  alpha: 0.3

@@ -65,6 +65,8 @@ finetune:                           # any key of recipes/finetune/config.yaml: b
   reward_form: sigmoid              # the reward model's score against the style ground truth's (raw: the paper's)
   reward_temperature: 1.0
   adv_std_floor: 0.05               # floor on the within-group reward std (0: the paper's)
+  rl_steps: 5                       # the policy gradient on the first 5 of the 10 denoising steps (the high-noise
+                                    # ones: which mode), the later ones held by the KL (null: all, the paper's)
   refresh_steps: 0                  # supervised eps-MSE refresh on D_p after RL (the paper's is on; 0: RL alone)
 evaluate:
   k: 8

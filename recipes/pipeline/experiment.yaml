@@ -28,6 +28,7 @@ rl:                                 # every finetune run (any recipes/finetune k
     reward_form: sigmoid
     reward_temperature: 1.0
     adv_std_floor: 0.05
+    rl_steps: 5                     # the policy gradient on the first 5 of the 10 denoising steps
   refresh: {steps: 0}
   ppo: {kl_coef: 0.1}
   dpo: {beta: 50.0}
@@ -47,43 +48,55 @@ ablations:                          # each point: the base row with these overri
     plot: alpha (KL weight)          # numeric points: a plot of the style split and the normal split against alpha
     logx: true
     seeds: 1
-    points: {"0.1": {grpo.alpha: 0.1}, "0.15": {grpo.alpha: 0.15}, "0.2": {grpo.alpha: 0.2}, "0.3": {grpo.alpha: 0.3},
-             "0.5": {grpo.alpha: 0.5}, "1.0": {grpo.alpha: 1.0}}
+    points: {"0.1": {grpo.alpha: 0.1}, "0.2": {grpo.alpha: 0.2}, "0.3": {grpo.alpha: 0.3}, "0.5": {grpo.alpha: 0.5},
+             "0.7": {grpo.alpha: 0.7}, "1.0": {grpo.alpha: 1.0}}
+  rl_steps:
+    title: steps with the policy gradient
+    base: rl_alone
+    seeds: 2
+    points: {"5": {grpo.rl_steps: 5}, "all 10": {grpo.rl_steps: null}, "3": {grpo.rl_steps: 3}}
   reward_form:
     title: reward form
     base: rl_alone
     styles: [aggressive]
+    seeds: 2
     points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
   reward_on:
     title: reward on
     base: rl_alone
     styles: [aggressive]
+    seeds: 2
     points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
   std_floor:
     title: group std floor
     base: rl_alone
     styles: [aggressive]
+    seeds: 2
     points: {"0.05": {grpo.adv_std_floor: 0.05}, "0": {grpo.adv_std_floor: 0.0}}
   regularizer:
     title: regulariser
     base: rl_alone
     styles: [aggressive]
+    seeds: 2
     points:
       kl: {grpo.regularizer: kl}
       bc: {grpo.regularizer: bc}
+      fkl: {grpo.regularizer: fkl}
   mixed_batch:
     title: regulariser batch
     base: rl_alone
     styles: [aggressive]
+    seeds: 2
     points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
   paper:
     title: the paper's DPGRPO
     base: rl_alone
     styles: [aggressive]
+    seeds: 2
     points:
       ours: {}
       paper: {grpo.regularizer: bc, grpo.alpha: 0.1, grpo.regularizer_scenes: 0, grpo.reward_on: sample,
-              grpo.reward_form: raw, grpo.adv_std_floor: 0.0}
+              grpo.reward_form: raw, grpo.adv_std_floor: 0.0, grpo.rl_steps: null}
 dpo_beta_sweep: null                # e.g. {style: aggressive, values: [5.0, 50.0, 500.0]}: Diffusion-DPO beta, one seed
 evaluate:
   k: 8

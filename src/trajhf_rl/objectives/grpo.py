@@ -336,22 +336,22 @@ class DPGRPOLoss(LossModule):
             own = nll(self.reference_chains(torch.unique(td.get(k.scene_uid))))
             # chains per source: the two sources' scenes may carry different keys
             return self._combine(own, None if extra is None else nll(self.reference_chains(extra)).to(own.device))
-        if self.regularizer == "fkl":
-
-            def fkl(chains: TensorDict) -> torch.Tensor:
-                obs = chains.select(k.x_t, k.t, k.scene_uid)
-                ref = reference_mean(self.actor_network, self.ref_params, obs)
-                return self._scale(self._kl(self._dist(obs.clone()), ref))
-
-            own = fkl(self.reference_chains(torch.unique(td.get(k.scene_uid))))
-            return self._combine(own, None if extra is None else fkl(self.reference_chains(extra)).to(own.device))
+        if self.regularizer == "fkl":  # on the reference's states, for the batch's scenes and the extra ones
+            own = self._kl_on(self.reference_chains(torch.unique(td.get(k.scene_uid))))
+            more = None if extra is None else self._kl_on(self.reference_chains(extra)).to(own.device)
+            return self._combine(own, more)
         kl = self._scale(self._kl(dist, ref_loc))
         if extra is None:
             return kl.mean()
-        chains = self.reference_chains(extra, reference=False)  # the current policy's states on those scenes
+        # the extra scenes: the current policy's states there
+        return self._combine(kl, self._kl_on(self.reference_chains(extra, reference=False)))
+
+    def _kl_on(self, chains: TensorDict) -> torch.Tensor:
+        """Per-transition KL(pi_theta || pi_ref) at the states of ``chains`` (from :meth:`reference_chains`)."""
+        k = self.tensor_keys
         obs = chains.select(k.x_t, k.t, k.scene_uid)
-        own_ref = reference_mean(self.actor_network, self.ref_params, obs)
-        return self._combine(kl, self._scale(self._kl(self._dist(obs.clone()), own_ref)))
+        ref = reference_mean(self.actor_network, self.ref_params, obs)
+        return self._scale(self._kl(self._dist(obs.clone()), ref))
 
     def _combine(self, own: torch.Tensor, extra: torch.Tensor | None) -> torch.Tensor:
         """The regulariser from per-transition terms of the batch (``own``) and of the extra scenes."""

@@ -182,6 +182,21 @@ def _perturb(planner, scale=0.05):
             p.add_(scale * torch.randn_like(p))
 
 
+def _descend(planner, loss, batch, key, *, track=None, before_each=None, steps=15):
+    """SGD steps (lr 1e-3) on ``loss(batch)[key]`` alone; the values of ``track`` (default: ``key``) per step."""
+    opt = torch.optim.SGD(planner.parameters(), lr=1e-3)
+    vals = []
+    for _ in range(steps):
+        if before_each is not None:
+            before_each()
+        o = loss(batch)
+        vals.append(o[track or key].item())
+        opt.zero_grad()
+        o[key].backward()
+        opt.step()
+    return vals
+
+
 def test_kl_regulariser_closed_form_and_pulls_back_to_the_reference(scenes):
     """loss_kl = alpha * mean_transitions sum_{L,2} (mu_theta - mu_ref)^2 / (2 s^2), and its steps shrink
     the drift: a flipped sign or inputs from the wrong parameters would grow it or not match."""
@@ -201,14 +216,7 @@ def test_kl_regulariser_closed_form_and_pulls_back_to_the_reference(scenes):
     expected = 2.0 * ((mu - mu_ref) ** 2 / (2 * s**2)).sum((-1, -2)).mean()
     torch.testing.assert_close(out["loss_kl"].detach(), expected, rtol=1e-4, atol=1e-6)
     assert "loss_bc" not in out.keys()
-    opt = torch.optim.SGD(planner.parameters(), lr=1e-3)
-    kls = []
-    for _ in range(15):
-        o = loss(batch)
-        kls.append(o["kl_ref"].item())
-        opt.zero_grad()
-        o["loss_kl"].backward()
-        opt.step()
+    kls = _descend(planner, loss, batch, "loss_kl", track="kl_ref")
     assert kls[-1] < 0.7 * kls[0]
 
 
@@ -238,15 +246,8 @@ def test_forward_kl_regulariser_is_the_closed_form_on_reference_chains(scenes):
     moved["x_t"] = moved["x_t"] + 3.0
     loss.generator.set_state(state)
     torch.testing.assert_close(loss(moved)["loss_fkl"], out["loss_fkl"], rtol=1e-5, atol=1e-7)
-    opt = torch.optim.SGD(planner.parameters(), lr=1e-3)
-    vals = []
-    for _ in range(15):
-        loss.generator.set_state(state)  # the same reference chains every step
-        o = loss(batch)
-        vals.append(o["loss_fkl"].item())
-        opt.zero_grad()
-        o["loss_fkl"].backward()
-        opt.step()
+    # the same reference chains every step
+    vals = _descend(planner, loss, batch, "loss_fkl", before_each=lambda: loss.generator.set_state(state))
     assert vals[-1] < 0.7 * vals[0]
 
 
@@ -278,12 +279,7 @@ def test_kl_regulariser_on_mixed_scenes_holds_the_extra_scenes(scenes, highway_s
     out = loss(batch)
     assert len(loss.step.cache) > n_cache  # the extra scenes were added under their own ids
     assert out["loss_kl"].item() > 0
-    opt = torch.optim.SGD(planner.parameters(), lr=1e-3)
-    for _ in range(15):
-        o = loss(batch)
-        opt.zero_grad()
-        o["loss_kl"].backward()
-        opt.step()
+    _descend(planner, loss, batch, "loss_kl")
     assert drift_on_extra() < 0.8 * before
     with pytest.raises(ValueError, match="regularizer_source"):
         DPGRPOLoss(policy, regularizer="kl", regularizer_scenes=2)

@@ -10,8 +10,9 @@ Formulas (docs/method.md section 6; the paper's notation):
 - broadcast to the T steps of a chain with the denoising discount ``gamma^(T-1-t)``, t = 0..T-1
   the MDP step (the step that produces x_0 has weight 1); with ``rl_steps = n`` only the first n
   steps (x_T -> x_{T-n}, the high-noise steps where a chain settles on a mode) carry the advantage,
-  the later ones none: the policy gradient then reweights the reference's modes, and the late,
-  refining steps stay with the regulariser (docs/dpgrpo.md);
+  the later ones none, meant to let the policy gradient reweight the reference's modes while the
+  late, refining steps stay with the regulariser (measured: about the same trade-off between the
+  style and the normal split as all steps, docs/dpgrpo.md);
 - ``L_RL = -(1/(K T)) sum_k sum_t log pi_theta(a_t^k | psi_t^k) gamma^(T-1-t) A_k`` (averaged
   over all groups of the batch as well); with ``clip_epsilon`` the log-prob is replaced by the
   clipped importance ratio to the collecting policy (PPO-style), which allows several epochs
@@ -25,8 +26,8 @@ Formulas (docs/method.md section 6; the paper's notation):
   ``KL(pi_ref || pi_theta)`` of the path (the chain rule sums the per-step KLs along the reference's
   chains): BC's expected value, without BC's action-sampling noise. The reverse KL lets the policy
   drop a mode of the reference at a bounded cost (the states it no longer visits are not held);
-  the forward KL keeps holding every state the reference visits, so the normal mode the planner
-  learned stays where it was (docs/dpgrpo.md). Total ``L = L_RL + alpha L_reg``.
+  the forward KL keeps holding every state the reference visits (measured, it did not hold the
+  normal split better than the reverse KL, docs/dpgrpo.md). Total ``L = L_RL + alpha L_reg``.
 - ``regularizer_source`` (optional): a scene source (e.g. normal driving) of which
   ``regularizer_scenes`` scenes are drawn per call and added to the regulariser's batch, so it
   also holds the planner where the style should *not* change. Their states come from chains of

@@ -61,6 +61,16 @@ eval:
   k: 8
   max_scenes: 100                   # validation scenes for the periodic evaluation
   test_max_scenes: 1000             # test scenes for the before/after evaluation
+select:                             # checkpoint selection on validation splits (trajhf_rl.training.selection)
+  every: 0                          # check every n iterations (or offline steps) and export the best checked
+                                    # weights (0: off, the last ones)
+  max_ratio: 1.2                    # eligible: the normal figure at most this multiple of the pretrained planner's
+  metric: em_ade                    # the style figure to minimise among the eligible (em_ade | mean_ade | min_ade),
+                                    # on eval_data's val split (data's without eval_data)
+  normal_data: null                 # normal-driving dataset (null: grpo.regularizer_data); its futures are never
+  normal_splits: [val, train]       # trained on (the regulariser reads the train split's observations only)
+  clip: 0.5                         # normal figure: mean minADE with every scene clipped at this many metres
+  max_scenes: 256                   # scenes per set and check
 checkpoint:
   every: 10
 device: cpu                         # cpu | cuda | cuda:N | auto: planner, env, reward model and losses

@@ -26,8 +26,10 @@ from tqdm.auto import tqdm
 from trajhf_rl import jsonio
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.envs.rewards import AnchoredReward, NegativeADEReward, RewardModelReward, StyleRuleReward
+from trajhf_rl.evaluation.metrics import displacement_metrics
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.evaluation.rewards_eval import mean_reward_of_samples
+from trajhf_rl.keys import SCENE
 from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.objectives.factory import ObjectiveContext, make_objective, objective_spec
@@ -36,6 +38,7 @@ from trajhf_rl.training.config import load_config
 from trajhf_rl.training.device import autocast, check_amp, resolve_device
 from trajhf_rl.training.distributed import cleanup, init_distributed, shard_batch
 from trajhf_rl.training.loop import optimizer_step
+from trajhf_rl.training.selection import CheckpointSelector
 from trajhf_rl.training.state import (
     epoch_batches,
     load_state,
@@ -51,8 +54,10 @@ from trajhf_rl.training.threads import apply_threads, threads_summary, tick
 DEFAULT_CONFIG = Path(__file__).with_name("config.yaml")
 
 
-def offline_stage(cfg, obj, opt, planner, info, logger, it, steps, seed, checkpoint, evaluate_fn) -> int:
-    """An offline objective (SL: eps-MSE on D_p; DPO: pairs) for ``steps`` steps over ``obj.data``."""
+def offline_stage(cfg, obj, opt, planner, info, logger, it, steps, seed, checkpoint, evaluate_fn, select_fn) -> int:
+    """An offline objective (SL: eps-MSE on D_p; DPO: pairs) for ``steps`` steps over ``obj.data``;
+    ``select_fn(step)`` is the checkpoint selection's check (every ``select.every`` steps and at the end)."""
+    every_select = int((cfg.get("select") or {}).get("every", 0) or 0)
     data, device = obj.data, next(planner.parameters()).device
     n = data.batch_size[0]
     bs = min(int(cfg["offline"]["batch_size"]), n)
@@ -67,6 +72,8 @@ def offline_stage(cfg, obj, opt, planner, info, logger, it, steps, seed, checkpo
         m = {f"train/{k}": v.item() for k, v in out.items()}
         if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == steps):
             m.update(evaluate_fn())
+        if every_select > 0 and (it % every_select == 0 or it == steps):
+            m.update(select_fn(it))
         logger.log_metrics(m, step=it)
         if it % int(cfg["checkpoint"]["every"]) == 0:
             checkpoint()
@@ -129,6 +136,56 @@ def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int
     return {f"{prefix}/{k}": v for k, v in res.items() if k != "scenes"}
 
 
+def make_selection(cfg: dict, planner, style_val):
+    """The checkpoint selector and its check, or (None, None) with ``select.every`` 0.
+
+    The check samples K plans per scene with a fixed seed (the same noise at every check) and returns
+    the style-val ``select.metric`` and the normal figure: the mean over normal-driving scenes of the
+    minADE clipped at ``select.clip`` metres (a scene whose normal mode is lost counts ``clip``, however
+    far its samples went, so a few scenes the pretrained planner already misses do not hide it).
+    """
+    sc = cfg.get("select") or {}
+    every = int(sc.get("every", 0) or 0)
+    if every <= 0:
+        return None, None
+    metric = str(sc.get("metric", "em_ade"))
+    if metric not in ("em_ade", "mean_ade", "min_ade"):
+        raise ValueError(f"select.metric must be em_ade, mean_ade or min_ade, got {metric!r}")
+    path = sc.get("normal_data") or cfg["grpo"].get("regularizer_data")
+    if not path:
+        raise ValueError(
+            "select.every > 0 needs select.normal_data= (or grpo.regularizer_data=): a normal-driving dataset"
+        )
+    nds = SceneDataset(path)
+    if nds.schema != planner.schema:
+        raise ValueError(f"select.normal_data={path}: scene schema differs from the planner's")
+    splits = [str(x) for x in (sc.get("normal_splits") or ["val", "train"])]
+    n, clip, k = int(sc.get("max_scenes", 256)), float(sc.get("clip", 0.5)), int(cfg["eval"]["k"])
+    normal = torch.cat([nds.split(x) for x in splits])[:n]
+    style = style_val[: min(n, style_val.batch_size[0])]
+
+    @torch.no_grad()
+    def per_scene(scenes) -> dict:
+        planner.eval()
+        g = torch.Generator(device=next(planner.parameters()).device).manual_seed(0)
+        rows = []
+        for i in range(0, scenes.batch_size[0], 64):
+            b = scenes[i : i + 64].to(g.device)
+            out = planner.plan(b, k, generator=g)
+            m = displacement_metrics(out.get("samples"), b.get(SCENE.future))
+            m.set("em_ade", displacement_metrics(out.get("plan").unsqueeze(1), b.get(SCENE.future)).get("mean_ade"))
+            rows.append(m)
+        return torch.cat(rows)
+
+    def figures() -> dict:
+        return {
+            "style": per_scene(style).get(metric).mean().item(),
+            "normal": per_scene(normal).get("min_ade").clamp(max=clip).mean().item(),
+        }
+
+    return CheckpointSelector(float(sc.get("max_ratio", 1.2))), figures
+
+
 def resolve_inputs(cfg: dict) -> dict:
     """Fill ``pretrained``, ``data``, ``reward_model`` (for reward=rm) and ``eval_data`` left null from
     the style's pipeline folder (``pipeline`` formatted with ``style``), so ``style=`` selects them.
@@ -186,11 +243,12 @@ def main(argv: list[str] | None = None) -> dict:
     if ds.schema != planner.schema:
         raise ValueError(f"{cfg['data']}: scene schema differs from the planner's")
     train, val, test = ds.split("train"), ds.split("val"), ds.split("test")
+    style_val = val
     if cfg.get("eval_data"):  # e.g. the style's full test split rather than D_p's
         eds = SceneDataset(cfg["eval_data"])
         if eds.schema != planner.schema:
             raise ValueError(f"{cfg['eval_data']}: scene schema differs from the planner's")
-        test = eds.split("test")
+        test, style_val = eds.split("test"), eds.split("val")
     frac = float(cfg.get("data_fraction", 1.0))
     if not 0.0 < frac <= 1.0:
         raise ValueError(f"data_fraction must be in (0, 1], got {frac}")
@@ -214,6 +272,17 @@ def main(argv: list[str] | None = None) -> dict:
     obj = make_objective(cfg["objective"], ctx)
     opt = make_optimizer(obj.params, lr=float(gc["lr"]))
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
+    selector, select_figures = make_selection(cfg, planner, style_val)
+
+    def select_check(iteration: int) -> dict:
+        """Score the current weights on the selection splits and let the selector keep them (on every rank:
+        the weights and the evaluation noise are the same, so every rank keeps the same checkpoint)."""
+        if selector is None:
+            return {}
+        f = select_figures()
+        kept = selector.consider(iteration, style=f["style"], normal=f["normal"], module=planner)
+        return {"select/style": f["style"], "select/normal_min_ade": f["normal"], "select/kept": float(kept)}
+
     if info.is_main:
         record_config(out, cfg, force=bool(cfg.get("force_resume", False)))
 
@@ -228,6 +297,8 @@ def main(argv: list[str] | None = None) -> dict:
             env.rng.set_state(state["env_rng"])
             env.source.generator.set_state(state["source_rng"])
         obj.load_state_dict(state.get("objective") or {})
+        if selector is not None and state.get("selector") is not None:
+            selector.load_state_dict(state["selector"])
         if reg_source is not None and state.get("reg_rng") is not None:
             reg_source.generator.set_state(state["reg_rng"])
         it, stage, refresh_step, before = state["iteration"], state["stage"], state["refresh_step"], state["before"]
@@ -237,6 +308,8 @@ def main(argv: list[str] | None = None) -> dict:
         before = evaluate(planner, val, reward, cfg)
         logger.log_metrics(before, step=0)
         before.update(evaluate(planner, test, reward, cfg, "test", cfg["eval"]["test_max_scenes"]))
+    if state is None and selector is not None:  # the pretrained weights: the first candidate and the normal bound
+        logger.log_metrics(select_check(0), step=0)
 
     def checkpoint() -> None:
         if not info.is_main:
@@ -250,6 +323,7 @@ def main(argv: list[str] | None = None) -> dict:
                 "source_rng": env.source.generator.get_state() if env is not None else None,
                 "objective": obj.state_dict(),
                 "reg_rng": reg_source.generator.get_state() if reg_source is not None else None,
+                "selector": selector.state_dict() if selector is not None else None,
                 "iteration": it,
                 "stage": stage,
                 "refresh_step": refresh_step,
@@ -271,6 +345,7 @@ def main(argv: list[str] | None = None) -> dict:
             seed,
             checkpoint,
             lambda: evaluate(planner, val, reward, cfg),
+            select_check,
         )
     if stage == "rl" and it < iterations and spec.online:
         collector = make_collector(env, policy, iterations - it)
@@ -298,6 +373,8 @@ def main(argv: list[str] | None = None) -> dict:
                 m["train/reward_group_std"] = batch.get("reward_group_std")[..., -1, 0].mean().item()
             if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == iterations):
                 m.update(evaluate(planner, val, reward, cfg))
+            if selector is not None and (it % int(cfg["select"]["every"]) == 0 or it == iterations):
+                m.update(select_check(it))
             logger.log_metrics(m, step=it)
             if info.is_main:
                 with open(tail_file, "a") as f:
@@ -310,6 +387,8 @@ def main(argv: list[str] | None = None) -> dict:
         collector.shutdown()
         bar.close()
     if stage == "rl":
+        if selector is not None:  # the selected weights go on to the refresh and the export
+            selector.restore(planner)
         stage = "refresh"
         checkpoint()
 
@@ -356,6 +435,8 @@ def main(argv: list[str] | None = None) -> dict:
         "train_final": train_tail(out / "train_tail.jsonl", iterations),
         "threads": threads_summary(tuner),
     }
+    if selector is not None:
+        summary["selection"] = selector.summary()
     (out / "summary.json").write_text(jsonio.dumps(summary, indent=2))
     cleanup(info)
     return summary

@@ -68,6 +68,9 @@ finetune:                           # any key of recipes/finetune/config.yaml: b
   rl_steps: 5                       # the policy gradient on the first 5 of the 10 denoising steps (the high-noise
                                     # ones: which mode), the later ones held by the KL (null: all, the paper's)
   refresh_steps: 0                  # supervised eps-MSE refresh on D_p after RL (the paper's is on; 0: RL alone)
+  select:                           # checkpoint selection on validation splits (docs/dpgrpo.md): every 10 iterations,
+    every: 10                       # the best style-val EM ADE among the checks whose normal-driving minADE (the
+                                    # normal dataset's val + train scenes) is within 1.2x of the pretrained planner's
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split

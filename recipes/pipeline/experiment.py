@@ -5,7 +5,7 @@
 Top to bottom: config -> the job list (per style: the Table 2 rows SL / RL / PPO / DPO x seeds;
 on one style: the BC-weight ablation, the data-scale ablation, the DPO beta sweep) -> finetune
 jobs in worker processes (each one `recipes/finetune/finetune.py` run; finished jobs are skipped)
--> evaluation of every model and of w/o FT on the style and the normal test splits, with the
+-> evaluation of every model and of w/o FT on the style, normal-future and normal-episode test splits, with the
 same sampling seed per seed -> mean and 95 % t-interval over seeds -> velocity distributions ->
 results.json, results.md and plots. Every number in the report is computed here.
 """
@@ -239,9 +239,16 @@ def _take_lock(path: Path) -> bool:
 # ----------------------------------------------------------------------------- evaluation
 
 
+SPLITS = (
+    "style",
+    "counterfactual",
+    "normal",
+)  # the style test split, its scenes with the normal future, normal driving
+
+
 def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
-    """Metrics of one model (``tag`` "wo_ft" = the pretrained planner) on both test splits; cached."""
-    from trajhf_rl.data.dataset import SceneDataset
+    """Metrics of one model (``tag`` "wo_ft" = the pretrained planner) on the test splits (``SPLITS``); cached."""
+    from trajhf_rl.data.dataset import SceneDataset, counterfactual_scenes
     from trajhf_rl.evaluation.boe import boe, reward_model_judge, style_oracle_judge
     from trajhf_rl.evaluation.comparison import compare_planners
     from trajhf_rl.modules.planner import load_planner
@@ -251,7 +258,7 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     base, target = style_entry(cfg, style)
     cache = Path(cfg["out"]) / "eval" / style / tag / f"seed{seed}.json"
     jd = job_dir(cfg, {"style": style, "tag": tag, "seed": seed})
-    key = ((jd / "args.json").read_text() if tag != "wo_ft" else str(base)) + json.dumps(cfg["evaluate"])
+    key = ((jd / "args.json").read_text() if tag != "wo_ft" else str(base)) + json.dumps([cfg["evaluate"], SPLITS])
     ref_files = [
         Path(cfg["out"]) / "eval" / style / "wo_ft" / f"plans_seed{seed}_{sp}.pt" for sp in ("style", "normal")
     ]
@@ -268,10 +275,19 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     ec = cfg["evaluate"]
     res: dict = {"style": style, "tag": tag, "seed": seed, "splits": {}, "key": key}
     if tag != "wo_ft":
-        res["train_final"] = json.loads((jd / "summary.json").read_text()).get("train_final", {})
-    for split, ds in (("style", base / "data" / target), ("normal", base / "data" / "normal")):
+        summary = json.loads((jd / "summary.json").read_text())
+        res["train_final"] = summary.get("train_final", {})
+        if summary.get("selection"):  # the checkpoint the validation selection kept (docs/dpgrpo.md)
+            res["train_final"]["selected_iteration"] = summary["selection"]["selected_iteration"]
+    for split in SPLITS:
+        ds = base / "data" / ("normal" if split == "normal" else target)
         test = SceneDataset(ds).split("test")[: int(ec["max_scenes"])]
+        if split == "counterfactual":  # the style split's scenes with their normal future
+            test = counterfactual_scenes(test, str(ds / "test"))
         rows, plans = compare_planners({name: model}, test, k=int(ec["k"]), seed=seed)
+        if split == "counterfactual":  # no BOE: the judges score the target style, which this future is not
+            res["splits"][split] = {k: v for k, v in rows[name].items() if k != "scenes"}
+            continue
         ref_file = Path(cfg["out"]) / "eval" / style / "wo_ft" / f"plans_seed{seed}_{split}.pt"
         if tag == "wo_ft":  # the reference plans, sampled once per style, seed and split
             ref_file.parent.mkdir(parents=True, exist_ok=True)
@@ -325,7 +341,7 @@ AGG_KEYS = (
     "boe_rm_judge_wins",
     "speed_mean",
 )
-TRAIN_KEYS = ("kl_ref", "reward_group_std", "reward_mean")
+TRAIN_KEYS = ("kl_ref", "reward_group_std", "reward_mean", "selected_iteration")
 
 
 def aggregate(evals: list[dict], split: str) -> dict:
@@ -364,6 +380,7 @@ COLUMNS = (
     ("mean speed", "speed_mean", 2),
     ("KL to ref", "kl_ref", 2),
     ("group reward std", "reward_group_std", 3),
+    ("selected iteration", "selected_iteration", 0),
 )
 
 
@@ -430,7 +447,11 @@ def ablation_plot(points: list[tuple[float, dict]], xlabel: str, path: Path, log
     panels = (
         (axes[0], (("style", "em_ade", "EM ADE"), ("style", "mean_ade", "meanADE")), "style split (m)"),
         (axes[1], (("style", "boe_oracle", "BOE"), ("style", "boe_oracle_wins", "wins")), "oracle BOE vs w/o FT"),
-        (axes[2], (("normal", "min_ade", "minADE"),), "normal split minADE (m)"),
+        (
+            axes[2],
+            (("counterfactual", "min_ade", "style scenes, normal future"), ("normal", "min_ade", "normal episodes")),
+            "normal-future minADE (m)",
+        ),
     )
     for ax, series, ylabel in panels:
         for split, key, label in series:
@@ -509,7 +530,11 @@ def main(argv: list[str] | None = None) -> dict:
         folder, target = style_entry(cfg, style)
         tags = ["wo_ft", *[t for t in cfg["rows"] if style in row_spec(cfg, t)["styles"]]]
         names = {"wo_ft": WO_FT, **{t: row_spec(cfg, t)["name"] for t in tags if t != "wo_ft"}}
-        splits = (("style", f"{target} (style)"), ("normal", "normal"))
+        splits = (
+            ("style", f"{target} (style)"),
+            ("counterfactual", "normal-future (the style split's scenes, the normal counterfactual future)"),
+            ("normal", "normal-episode"),
+        )
         st: dict = {}
         for split, _ in splits:
             st[split] = {names[t]: aggregate(group(style, t), split) for t in tags}
@@ -527,8 +552,11 @@ def main(argv: list[str] | None = None) -> dict:
                 f"- {name} vs w/o FT on the {target} split: EM ADE {change(a, base, 'em_ade')}, meanADE "
                 f"{change(a, base, 'mean_ade')}, minADE {change(a, base, 'min_ade')}; "
                 f"oracle BOE {fmt(a.get('boe_oracle'))} "
-                f"(wins {fmt(a.get('boe_oracle_wins'))}); normal-split minADE {fmt(st['normal'][name].get('min_ade'))} "
-                f"against w/o FT's {fmt(st['normal'][WO_FT].get('min_ade'))} "
+                f"(wins {fmt(a.get('boe_oracle_wins'))}); normal-future minADE "
+                f"{fmt(st['counterfactual'][name].get('min_ade'))} against w/o FT's "
+                f"{fmt(st['counterfactual'][WO_FT].get('min_ade'))} "
+                f"({ratio(st['counterfactual'][name], st['counterfactual'][WO_FT], 'min_ade')}), normal-episode "
+                f"minADE {fmt(st['normal'][name].get('min_ade'))} against {fmt(st['normal'][WO_FT].get('min_ade'))} "
                 f"({ratio(st['normal'][name], st['normal'][WO_FT], 'min_ade')})."
             )
         md.append("")
@@ -547,7 +575,7 @@ def main(argv: list[str] | None = None) -> dict:
                 tag = point_tag(cfg, ab_name, ab, label, style)
                 shown = f"{label} ({row_spec(cfg, tag)['name']})" if tag in cfg["rows"] else label
                 n = int(ab.get("seeds", cfg["seeds"]))  # every point on the same seeds, the base row's too
-                rows[shown] = {sp: aggregate(group(style, tag, n), sp) for sp in ("style", "normal")}
+                rows[shown] = {sp: aggregate(group(style, tag, n), sp) for sp in SPLITS}
                 if ab.get("plot"):
                     numeric.append((float(label), rows[shown]))
             results["ablations"][ab_name][style] = rows
@@ -556,15 +584,17 @@ def main(argv: list[str] | None = None) -> dict:
                 "",
                 f"Each point is the `{base_name}` row with: "
                 + "; ".join(f"{lb}: `{ov}`" for lb, ov in ab["points"].items())
-                + f". Seeds: {int(ab.get('seeds', cfg['seeds']))}. Style split, then the normal split's minADE "
-                "and meanADE.",
+                + f". Seeds: {int(ab.get('seeds', cfg['seeds']))}. Style split, then minADE and meanADE on the "
+                "normal-future split (the style split's scenes) and the normal-episode split.",
                 "",
                 *table({k: v["style"] for k, v in rows.items()}, ab.get("title", ab_name)),
                 "",
-                "| point | normal minADE | normal meanADE |",
-                "|---|---|---|",
+                "| point | normal-future minADE | normal-future meanADE | normal-episode minADE | "
+                "normal-episode meanADE |",
+                "|---|---|---|---|---|",
                 *[
-                    f"| {k} | {fmt(v['normal'].get('min_ade'))} | {fmt(v['normal'].get('mean_ade'))} |"
+                    f"| {k} | {fmt(v['counterfactual'].get('min_ade'))} | {fmt(v['counterfactual'].get('mean_ade'))} "
+                    f"| {fmt(v['normal'].get('min_ade'))} | {fmt(v['normal'].get('mean_ade'))} |"
                     for k, v in rows.items()
                 ],
                 "",

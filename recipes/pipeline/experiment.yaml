@@ -30,6 +30,7 @@ rl:                                 # every finetune run (any recipes/finetune k
     adv_std_floor: 0.05
     rl_steps: 5                     # the policy gradient on the first 5 of the 10 denoising steps
   refresh: {steps: 0}
+  select: {every: 10}               # checkpoint selection on validation splits, every objective (docs/dpgrpo.md)
   ppo: {kl_coef: 0.1}
   dpo: {beta: 50.0}
 rows:                               # the comparison rows besides w/o FT: name, objective, overrides of `rl`

@@ -20,11 +20,11 @@ from pathlib import Path
 import torch
 
 from trajhf_rl import jsonio, stages
-from trajhf_rl.data.dataset import SceneDataset, write_dataset
+from trajhf_rl.data.dataset import SceneDataset, counterfactual_scenes, write_dataset
 from trajhf_rl.data.profiles import STYLE_SECTIONS, StyleProfile, style_settings
 from trajhf_rl.evaluation.comparison import compare_planners
 from trajhf_rl.evaluation.plots import save_learning_curves, save_scene_grid
-from trajhf_rl.keys import SCENE
+from trajhf_rl.keys import PREF, SCENE
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.stages import MIXTURE
@@ -415,7 +415,8 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
         _stage("judge_model", rmj / "results.json", judge, log)
     curves = save_learning_curves(ft / "logs", out / "report" / "learning_curves.png")
 
-    # evaluation: pretrained (w/o FT) vs DPGRPO on the style and the normal test splits
+    # evaluation: pretrained (w/o FT) vs DPGRPO on the style test split, its scenes with the normal
+    # counterfactual future (switch setting) and the normal-episode test split
     ec = cfg["evaluate"]
     ft_summary = json.loads((ft / "summary.json").read_text())
     name = finetuned_name(ft_summary)
@@ -423,10 +424,21 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
     judge_model = load_reward_model(rmj / "model")
     log.pop("_until", None)
     results: dict = {"style": style, "stages": log, "splits": {}}
-    for split_name, ds_dir in ((style, d / style), ("normal", d / "normal")):
+    style_test = SceneDataset(d / style).split("test")
+    splits = [(style, d / style, False), ("normal", d / "normal", False)]
+    if PREF.counterfactual in style_test.keys(include_nested=True):  # the style scenes with the normal future
+        splits.insert(1, ("normal_future", d / style, True))
+    for split_name, ds_dir, normal_future in splits:
         test = SceneDataset(ds_dir).split("test")[: int(ec["max_scenes"])]
-        row, plans = compare_planners(
-            models, test, reference="w/o FT", judge_model=judge_model, k=int(ec["k"]), seed=seed
+        if normal_future:
+            test = counterfactual_scenes(test, str(ds_dir / "test"))
+        row, plans = compare_planners(  # no BOE on the normal future: the judges score the target style
+            models,
+            test,
+            reference=None if normal_future else "w/o FT",
+            judge_model=None if normal_future else judge_model,
+            k=int(ec["k"]),
+            seed=seed,
         )
         save_scene_grid(
             test[:12],
@@ -466,9 +478,10 @@ def finetuned_name(summary: dict) -> str:
 
 def report_markdown(res: dict) -> str:
     lines = [f"# TrajHF pipeline: style `{res['style']}`", ""]
+    labels = {"normal_future": f"normal-future (the {res['style']} split's scenes, the normal counterfactual future)"}
     for split, row in res["splits"].items():
         lines += [
-            f"## {split} test split",
+            f"## {labels.get(split, split)} test split",
             "",
             "| model | minADE | meanADE | minFDE | meanFDE | Diversity | EM ADE | EM FDE | mean speed (GT "
             f"{row['speed_gt_mean']:.2f}) | BOE vs w/o FT (oracle) | BOE (reward-model judge) |",

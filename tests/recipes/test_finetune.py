@@ -173,3 +173,48 @@ def test_swap_objectives_example_runs(setup, objective):
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.count("loss_objective") == 2
+
+
+def test_checkpoint_selection_exports_the_selected_check(setup, tmp_path):
+    """With select.every the exported weights are those of the check the selector kept (here the
+    pretrained ones: max_ratio 1.0 and a normal figure that any move of the weights changes)."""
+    import json as _json
+
+    out = tmp_path / "sel"
+    a = [*args(setup, out, iters=4), "refresh.steps=0", "select.every=2", f"select.normal_data={setup / 'ds'}"]
+    summary = _recipe().main(a)
+    sel = summary["selection"]
+    assert [c["iteration"] for c in sel["checks"]] == [0, 2, 4]
+    assert sel["selected_iteration"] in (0, 2, 4)
+    kept = [c for c in sel["checks"] if c["kept"]][-1]
+    assert kept["iteration"] == sel["selected_iteration"] and kept["eligible"]
+    assert all(c["normal"] <= sel["normal_bound"] + 1e-9 for c in sel["checks"] if c["eligible"])
+    # the export is the selected check's weights: the same check run again on them gives its figures
+    out2 = tmp_path / "sel0"
+    summary0 = _recipe().main(
+        [
+            *args(setup, out2, iters=0),
+            "refresh.steps=0",
+            "select.every=2",
+            f"select.normal_data={setup / 'ds'}",
+            f"pretrained={out / 'model'}",
+        ]
+    )
+    first = summary0["selection"]["checks"][0]
+    assert first["style"] == pytest.approx(kept["style"], rel=1e-5)
+    assert first["normal"] == pytest.approx(kept["normal"], rel=1e-5)
+    assert _json.loads((out / "summary.json").read_text())["selection"]["selected_iteration"] == kept["iteration"]
+
+
+def test_checkpoint_selection_needs_normal_data(setup, tmp_path):
+    with pytest.raises(ValueError, match="select.normal_data"):
+        _recipe().main([*args(setup, tmp_path / "x", iters=2), "select.every=1"])
+    with pytest.raises(ValueError, match="select.metric"):
+        _recipe().main(
+            [
+                *args(setup, tmp_path / "y", iters=2),
+                "select.every=1",
+                f"select.normal_data={setup / 'ds'}",
+                "select.metric=fde",
+            ]
+        )

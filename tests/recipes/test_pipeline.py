@@ -41,11 +41,17 @@ def tiny_run(tmp_path_factory) -> tuple[Path, dict]:
 def test_pipeline_end_to_end_and_resume(tiny_run):
     """The whole pipeline with tiny settings, then a rerun that redoes nothing."""
     out, res = tiny_run
-    assert set(res["splits"]) == {"aggressive", "normal"}
+    assert set(res["splits"]) == {"aggressive", "normal_future", "normal"}
     name = "DPGRPO + refresh"  # the row says what produced it (TINY has one refresh step)
-    for split in res["splits"].values():
+    for key in ("aggressive", "normal"):
+        split = res["splits"][key]
         assert {"w/o FT", name} <= set(split) and 0 <= split[name]["boe_oracle"] <= 1
         assert 0 <= split[name]["boe_rm_judge"] <= 1
+    # the style scenes scored against their normal counterfactual future: other figures, no BOE (the judges
+    # score the target style, which this future is not)
+    nf, st = res["splits"]["normal_future"], res["splits"]["aggressive"]
+    assert "boe_oracle" not in nf[name] and nf["w/o FT"]["min_ade"] != st["w/o FT"]["min_ade"]
+    assert "normal-future" in (out / "report" / "results.md").read_text()
     assert (out / "report" / "results.md").read_text().startswith("# TrajHF pipeline")
     assert (out / "report" / "learning_curves.png").is_file() and "learning_curves.png" in (
         out / "report" / "results.md"
@@ -145,6 +151,12 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path):
     b = rows["RL alone"]
     assert b["boe_oracle"]["mean"] == pytest.approx(b["boe_oracle_wins"]["mean"] + b["boe_oracle_ties"]["mean"])
     assert rows["RL alone"]["kl_ref"]["n"] == 2 and "kl_ref" not in rows["SL"]  # RL diagnostics, RL rows only
+    # the checkpoint selection (experiment.yaml: every 10, here at 0 and the last of 2 iterations or steps)
+    for r in ("RL alone", "SL"):
+        assert rows[r]["selected_iteration"]["n"] == 2 and rows[r]["selected_iteration"]["mean"] in (0, 1, 2)
+    cf = res["styles"]["aggressive"]["counterfactual"]  # the style scenes with the normal future
+    assert cf["RL alone"]["min_ade"]["n"] == 2 and "boe_oracle" not in cf["RL alone"]
+    assert cf["w/o FT"]["min_ade"]["mean"] != rows["w/o FT"]["min_ade"]["mean"]
     points = res["ablations"]["floor"]["aggressive"]
     assert set(points) == {"0.05 (RL alone)", "0 (RL no floor)"}  # a point equal to a row is that row's job
     assert (out / "figures" / "ablation_floor_aggressive.png").is_file()  # a numeric ablation is plotted

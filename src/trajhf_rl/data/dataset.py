@@ -25,7 +25,7 @@ import torch
 from tensordict import TensorDict
 
 from trajhf_rl.data.schema import SCHEMA_VERSION, SceneSchema, validate
-from trajhf_rl.keys import SCENE
+from trajhf_rl.keys import PREF, SCENE
 
 SPLITS = ("train", "val", "test")
 CARD = "card.json"
@@ -33,6 +33,33 @@ CARD = "card.json"
 
 class DatasetError(ValueError):
     """A dataset folder is missing, incomplete, or of another schema version."""
+
+
+def counterfactual_scenes(scenes: TensorDict, where: str = "scenes") -> TensorDict:
+    """The same scenes with the normal counterfactual as their future: in the switch setting, a style
+    split's normal history followed by what the normal profile does from the fork (``pref.counterfactual_future``)
+    instead of the styled continuation. The normal-driving check on exactly the style split's scenes.
+
+    Example:
+        >>> cf = {"counterfactual_future": torch.zeros(2, 8, 3)}
+        >>> td = TensorDict({"future": torch.ones(2, 8, 3), "pref": cf}, [2])
+        >>> counterfactual_scenes(td).get("future").sum().item(), td.get("future").sum().item()
+        (0.0, 48.0)
+    """
+    if PREF.counterfactual not in scenes.keys(include_nested=True):
+        raise DatasetError(
+            f"{where}: no field {'.'.join(PREF.counterfactual)} (generate the style split with a normal "
+            "counterfactual, as the pipeline's switch setting does)"
+        )
+    cf = scenes.get(PREF.counterfactual)
+    if cf.shape != scenes.get(SCENE.future).shape:
+        raise DatasetError(
+            f"{where}: {'.'.join(PREF.counterfactual)} has shape {tuple(cf.shape)}, expected the future's "
+            f"{tuple(scenes.get(SCENE.future).shape)}"
+        )
+    out = scenes.clone(False)  # a shallow copy: the original keeps its future
+    out.set(SCENE.future, cf)
+    return out
 
 
 def stack_scenes(scenes: list[dict], schema: SceneSchema) -> TensorDict:

@@ -70,7 +70,7 @@ select:                             # checkpoint selection on validation splits 
   normal_data: null                 # normal-driving dataset (null: grpo.regularizer_data); its futures are never
   normal_splits: [val, train]       # trained on (the regulariser reads the train split's observations only)
   clip: 0.5                         # normal figure: mean minADE with every scene clipped at this many metres
-  max_scenes: 256                   # scenes per set and check
+  max_scenes: 128                   # scenes per set and check (a check: 2 x 128 scenes x K plans, ~4 s on one thread)
 checkpoint:
   every: 10
 device: cpu                         # cpu | cuda | cuda:N | auto: planner, env, reward model and losses

@@ -80,6 +80,8 @@ def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, e
     }
     if int(args.get("grpo.regularizer_scenes", 0) or 0) > 0 and not args.get("grpo.regularizer_data"):
         args["grpo.regularizer_data"] = base / "data" / "normal"  # the style's normal-driving train scenes
+    elif int(args.get("select.every", 0) or 0) > 0 and not args.get("grpo.regularizer_data"):
+        args["select.normal_data"] = base / "data" / "normal"  # the checkpoint selection's normal driving
     return [f"{k}={'null' if v is None else v}" for k, v in args.items()]
 
 

@@ -104,13 +104,26 @@ class _Beside:
 def finetune_overrides(fc: dict, normal_data: Path | None = None) -> list[str]:
     """The pipeline's ``finetune`` section as overrides of recipes/finetune/config.yaml
     (:func:`~trajhf_rl.training.recipes.finetune_keys`). ``grpo.regularizer_data`` left null, with
-    ``regularizer_scenes`` > 0, is the pipeline's normal-driving dataset."""
+    ``regularizer_scenes`` > 0, is the pipeline's normal-driving dataset; so is ``select.normal_data``,
+    the checkpoint selection's normal-driving check, when the selection is on and has no other.
+
+    Example:
+        >>> finetune_overrides({"regularizer_scenes": 0, "select": {"every": 10}}, Path("n"))
+        ['grpo.regularizer_scenes=0', 'select.every=10', 'select.normal_data=n']
+    """
     keys = finetune_keys(fc)
-    if keys.get("grpo.regularizer_data", "") is None:
-        del keys["grpo.regularizer_data"]
+    for k in ("grpo.regularizer_data", "select.normal_data"):
+        if keys.get(k, "") is None:
+            del keys[k]
     out = [f"{k}={'null' if v is None else v}" for k, v in keys.items()]
-    if normal_data is not None and "grpo.regularizer_data" not in keys and int(fc.get("regularizer_scenes", 0)) > 0:
+    if normal_data is None:
+        return out
+    if "grpo.regularizer_data" not in keys and int(fc.get("regularizer_scenes", 0)) > 0:
         out.append(f"grpo.regularizer_data={normal_data}")
+    elif (
+        "grpo.regularizer_data" not in keys and "select.normal_data" not in keys and int(keys.get("select.every") or 0)
+    ):
+        out.append(f"select.normal_data={normal_data}")
     return out
 
 

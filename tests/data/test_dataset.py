@@ -142,3 +142,28 @@ def test_bad_cards_are_named(small_ds, card, message):
     (small_ds / "card.json").write_text(card)
     with pytest.raises(DatasetError, match=message):
         SceneDataset(small_ds)
+
+
+def test_counterfactual_scenes_swap_only_the_future():
+    from trajhf_rl.data.dataset import counterfactual_scenes
+    from trajhf_rl.keys import PREF
+
+    td = empty_scenes(3, SceneSchema())
+    td.set(SCENE.future, torch.ones(3, 8, 3))
+    td.set(PREF.counterfactual, torch.full((3, 8, 3), 2.0))
+    cf = counterfactual_scenes(td)
+    assert torch.equal(cf.get(SCENE.future), td.get(PREF.counterfactual))
+    assert torch.equal(td.get(SCENE.future), torch.ones(3, 8, 3))  # the original keeps its styled future
+    assert torch.equal(cf.get(SCENE.ego_history), td.get(SCENE.ego_history))  # the same scenes otherwise
+
+
+def test_counterfactual_scenes_name_what_is_missing_or_misshapen():
+    from trajhf_rl.data.dataset import counterfactual_scenes
+    from trajhf_rl.keys import PREF
+
+    td = empty_scenes(2, SceneSchema())
+    with pytest.raises(DatasetError, match=r"data/x/test: no field pref\.counterfactual_future"):
+        counterfactual_scenes(td, "data/x/test")
+    td.set(PREF.counterfactual, torch.zeros(2, 4, 3))
+    with pytest.raises(DatasetError, match=r"shape \(2, 4, 3\), expected the future's \(2, 8, 3\)"):
+        counterfactual_scenes(td, "data/x/test")

@@ -49,13 +49,7 @@ ablations:                          # each point: the base row with these overri
     plot: alpha (KL weight)          # numeric points: a plot of the style split and the normal split against alpha
     logx: true
     seeds: 1
-    points: {"0.1": {grpo.alpha: 0.1}, "0.2": {grpo.alpha: 0.2}, "0.3": {grpo.alpha: 0.3}, "0.5": {grpo.alpha: 0.5},
-             "0.7": {grpo.alpha: 0.7}, "1.0": {grpo.alpha: 1.0}}
-  rl_steps:
-    title: steps with the policy gradient
-    base: rl_alone
-    seeds: 2
-    points: {"5": {grpo.rl_steps: 5}, "all 10": {grpo.rl_steps: null}, "3": {grpo.rl_steps: 3}}
+    points: {"0.1": {grpo.alpha: 0.1}, "0.3": {grpo.alpha: 0.3}, "0.5": {grpo.alpha: 0.5}, "1.0": {grpo.alpha: 1.0}}
   reward_form:
     title: reward form
     base: rl_alone

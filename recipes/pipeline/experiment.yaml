@@ -39,6 +39,8 @@ rows:                               # the comparison rows besides w/o FT: name, 
   rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}}
   refresh_only: {name: refresh only, objective: grpo, set: {grpo.iterations: 0, refresh.steps: 50}}
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
+  rl_last: {name: RL alone (last iterate), objective: grpo, set: {select.every: 0}}   # without the selection
+  sl_last: {name: SL (last step), objective: sl, set: {offline.steps: 80, select.every: 0}}
   ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
 ablations:                          # each point: the base row with these overrides (a point equal to the base, or to
@@ -76,7 +78,6 @@ ablations:                          # each point: the base row with these overri
     points:
       kl: {grpo.regularizer: kl}
       bc: {grpo.regularizer: bc}
-      fkl: {grpo.regularizer: fkl}
   mixed_batch:
     title: regulariser batch
     base: rl_alone

@@ -13,6 +13,11 @@ objective: grpo                     # grpo | ppo | dpo | sl: the only change bet
 reward: ade                         # ade: -ADE to the style ground truth | style_rule: rule-based style reward | rm: a reward model
 reward_model: null                  # for reward=rm: reward-model checkpoint folder (recipes/reward_model)
 style: aggressive                   # the target style: picks the pipeline folder; reward=style_rule knows aggressive | defensive
+safety:                             # weights of the plan-level safety terms: r = r_style + sum_i w_i (s_i - 1), 0 leaves
+  collision: 0.0                    # a term out (docs/safety.md): at-fault overlap with the agents at constant velocity,
+  drivable_area: 0.0                # a corner of the ego off every lane, time to collision under 0.3/0.6/0.9 s,
+  ttc: 0.0                          # NAVSIM comfort bounds on the plan
+  comfort: 0.0
 grpo:
   iterations: 60                    # collector batches
   num_scenes: 16                    # B scenes per batch

@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 from trajhf_rl import jsonio
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.envs.rewards import AnchoredReward, NegativeADEReward, RewardModelReward, StyleRuleReward
+from trajhf_rl.envs.safety import SafetyReward
 from trajhf_rl.evaluation.metrics import displacement_metrics
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.evaluation.rewards_eval import mean_reward_of_samples
@@ -103,7 +104,8 @@ class _NullLogger:
 
 
 def make_reward(cfg: dict, device: torch.device | None = None):
-    """The base reward (``reward``), in the form ``grpo.reward_form`` against the scene's ground truth."""
+    """The base reward (``reward``), in the form ``grpo.reward_form`` against the scene's ground truth,
+    with the ``safety`` terms' penalties added when any weight is set."""
     if cfg["reward"] == "ade":
         base = NegativeADEReward()
     elif cfg["reward"] == "style_rule":
@@ -115,9 +117,12 @@ def make_reward(cfg: dict, device: torch.device | None = None):
     else:
         raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade', 'style_rule' or 'rm')")
     form = str(cfg["grpo"].get("reward_form", "raw"))
-    if form == "raw":
-        return base
-    return AnchoredReward(base, form=form, temperature=float(cfg["grpo"].get("reward_temperature", 1.0)))
+    if form != "raw":
+        base = AnchoredReward(base, form=form, temperature=float(cfg["grpo"].get("reward_temperature", 1.0)))
+    weights = {k: float(w) for k, w in (cfg.get("safety") or {}).items() if w}
+    if weights:  # r = r_style + sum_i w_i (s_i - 1) (docs/safety.md)
+        return SafetyReward(base, weights)
+    return base
 
 
 def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int | None = None) -> dict:
@@ -369,6 +374,8 @@ def main(argv: list[str] | None = None) -> dict:
             it += 1
             m.update({f"train/{k}": v.item() for k, v in losses.items()})
             m["train/reward_mean"] = batch.get(("next", "reward"))[..., -1, 0].mean().item()
+            if isinstance(reward, SafetyReward):  # the batch's pass rate of each term and its style reward
+                m.update({f"train/safety_{k}": v for k, v in reward.last.items()})
             if "reward_group_std" in batch.keys():
                 m["train/reward_group_std"] = batch.get("reward_group_std")[..., -1, 0].mean().item()
             if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == iterations):

@@ -218,3 +218,29 @@ def test_checkpoint_selection_needs_normal_data(setup, tmp_path):
                 "select.metric=fde",
             ]
         )
+
+
+def test_safety_weights_wrap_the_reward_and_log_the_terms(setup, tmp_path):
+    from trajhf_rl.data.schema import empty_scenes
+    from trajhf_rl.envs.safety import SafetyReward
+    from trajhf_rl.training.config import load_config
+
+    recipe = _recipe()
+    cfg = load_config(recipe.DEFAULT_CONFIG, ["reward=ade", "safety.collision=2.0", "safety.ttc=0"])
+    reward = recipe.make_reward(cfg)
+    assert isinstance(reward, SafetyReward) and set(reward.terms) == {"collision"}
+    td = empty_scenes(2)
+    t = torch.arange(1, 9.0) * 0.5
+    td["trajectory"] = torch.stack([torch.stack([20 * t, 0 * t, 0 * t], -1)] * 2)
+    td["future"] = td["trajectory"].clone()
+    td["agents", "mask"][1, 0] = True  # a stopped car in the plan's path of scene 1
+    td["agents", "pose"][1, 0] = torch.tensor([40.0, 0.0, 0.0])
+    td["agents", "size"][1, 0] = torch.tensor([5.0, 2.0])
+    assert torch.allclose(reward(td), torch.tensor([0.0, -2.0]))  # -ADE 0, minus the collision weight
+    assert not isinstance(recipe.make_reward(load_config(recipe.DEFAULT_CONFIG, ["reward=ade"])), SafetyReward)
+
+    out = tmp_path / "run"
+    recipe.main([*args(setup, out), "safety.collision=1.0", "safety.comfort=0.5"])
+    logs = out / "logs" / "scalars"
+    for name in ("train/safety_style", "train/safety_collision", "train/safety_comfort"):
+        assert (logs / f"{name}.csv").is_file(), name

@@ -26,34 +26,27 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from trajhf_rl import geometry
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.highway import install_ego, lane_geometry, make_env, prune_vehicles
 from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
 from trajhf_rl.data.recording import Recording, extract_scene, wrap_angle
 from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.geometry import TTC_HORIZONS  # s, constant-velocity projections (NAVSIM)
 from trajhf_rl.keys import SCENE
-
-TTC_HORIZONS = (0.3, 0.6, 0.9)  # s, constant-velocity projections (NAVSIM)
-
 
 # ----------------------------------------------------------------------------- geometry
 
 
 def box_corners(x, y, heading, length, width) -> np.ndarray:
-    """Corners [..., 4, 2] of oriented boxes centred at (x, y)."""
-    x, y, h = np.asarray(x, float), np.asarray(y, float), np.asarray(heading, float)
-    length, width = np.asarray(length, float), np.asarray(width, float)
-    c, s = np.cos(h), np.sin(h)
-    dx = np.stack([length / 2, length / 2, -length / 2, -length / 2], -1)
-    dy = np.stack([width / 2, -width / 2, -width / 2, width / 2], -1)
-    dx, dy = np.broadcast_to(dx, (*h.shape, 4)), np.broadcast_to(dy, (*h.shape, 4))
-    px = x[..., None] + dx * c[..., None] - dy * s[..., None]
-    py = y[..., None] + dx * s[..., None] + dy * c[..., None]
-    return np.stack([px, py], -1)
+    """Corners [..., 4, 2] of oriented boxes centred at (x, y) (numpy; :func:`trajhf_rl.geometry.box_corners`)."""
+    args = (np.asarray(v, float) for v in (x, y, heading, length, width))
+    return geometry.box_corners(*(torch.from_numpy(a) for a in args)).numpy()
 
 
 def boxes_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Separating-axis test between oriented rectangles a [4, 2] and b [N, 4, 2] -> [N] bool.
+    """Separating-axis test between oriented rectangles a [4, 2] and b [N, 4, 2] -> [N] bool
+    (numpy; :func:`trajhf_rl.geometry.boxes_intersect`).
 
     Example:
         >>> a = box_corners(0.0, 0.0, 0.0, 4.0, 2.0)
@@ -64,16 +57,7 @@ def boxes_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     b = np.asarray(b, float).reshape(-1, 4, 2)
     if len(b) == 0:
         return np.zeros(0, bool)
-    a = np.broadcast_to(np.asarray(a, float), b.shape)
-    hit = np.ones(len(b), bool)
-    for poly in (a, b):
-        for i in range(2):  # two edge normals per rectangle
-            edge = poly[:, i + 1] - poly[:, i]
-            axis = np.stack([-edge[:, 1], edge[:, 0]], -1)
-            pa = np.einsum("nkd,nd->nk", a, axis)
-            pb = np.einsum("nkd,nd->nk", b, axis)
-            hit &= (pa.max(1) >= pb.min(1)) & (pb.max(1) >= pa.min(1))
-    return hit
+    return geometry.boxes_intersect(torch.from_numpy(np.asarray(a, float))[None], torch.from_numpy(b)).numpy()
 
 
 # ----------------------------------------------------------------------------- controller

@@ -25,22 +25,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-# NAVSIM v1.1 comfort bounds (docs/method.md section 8)
-COMFORT_BOUNDS = {
-    "lon_acc": (-4.05, 2.40),
-    "lat_acc": 4.89,
-    "jerk": 8.37,
-    "lon_jerk": 4.13,
-    "yaw_acc": 1.93,
-    "yaw_rate": 0.95,
-}
+from trajhf_rl import geometry
+from trajhf_rl.geometry import COMFORT_BOUNDS
+
 WINDOW_S = 4.0
 EP_MIN_PROGRESS = 5.0  # m
 
 
 def motion_signals(ego: np.ndarray, dt: float) -> dict[str, np.ndarray]:
-    """Kinematic signals [F] of an ego track [F, >=4] (x, y, heading, speed) by finite differences.
+    """Kinematic signals [F] of an ego track [F, >=4] (x, y, heading, speed) by finite differences
+    (numpy; :func:`trajhf_rl.geometry.motion_signals`, the plan-level comfort term uses the same).
 
     Example:
         >>> f = np.arange(20) * 0.1
@@ -48,31 +44,13 @@ def motion_signals(ego: np.ndarray, dt: float) -> dict[str, np.ndarray]:
         >>> round(float(motion_signals(ego, 0.1)["lon_acc"][5]), 6)
         1.0
     """
-    v = ego[:, 3]
-    h = np.unwrap(ego[:, 2])
-    lon_acc = np.gradient(v, dt) if len(v) > 1 else np.zeros_like(v)
-    yaw_rate = np.gradient(h, dt) if len(h) > 1 else np.zeros_like(h)
-    lat_acc = v * yaw_rate
-    yaw_acc = np.gradient(yaw_rate, dt) if len(h) > 1 else np.zeros_like(h)
-    lon_jerk = np.gradient(lon_acc, dt) if len(v) > 1 else np.zeros_like(v)
-    jerk = np.hypot(lon_jerk, np.gradient(lat_acc, dt) if len(v) > 1 else np.zeros_like(v))
-    return {
-        "lon_acc": lon_acc,
-        "lat_acc": lat_acc,
-        "jerk": jerk,
-        "lon_jerk": lon_jerk,
-        "yaw_acc": yaw_acc,
-        "yaw_rate": yaw_rate,
-    }
+    e = torch.from_numpy(np.asarray(ego, float))
+    return {k: v.numpy() for k, v in geometry.motion_signals(e[:, 2], e[:, 3], dt).items()}
 
 
 def comfortable(sig: dict[str, np.ndarray], bounds: dict = COMFORT_BOUNDS) -> bool:
-    """Whether every signal stays inside its comfort bound."""
-    lo, hi = bounds["lon_acc"]
-    ok = bool(np.all((sig["lon_acc"] > lo) & (sig["lon_acc"] < hi)))
-    for key in ("lat_acc", "jerk", "lon_jerk", "yaw_acc", "yaw_rate"):
-        ok &= bool(np.all(np.abs(sig[key]) < bounds[key]))
-    return ok
+    """Whether every signal stays inside its comfort bound (:func:`trajhf_rl.geometry.comfortable`)."""
+    return bool(geometry.comfortable({k: torch.as_tensor(np.asarray(v)) for k, v in sig.items()}, bounds))
 
 
 def ego_progress(x_ego_delta: float, x_ref_delta: float, min_progress: float = EP_MIN_PROGRESS) -> float:

@@ -1,0 +1,276 @@
+"""Safety and feasibility terms on a planned trajectory, and their weighted sum with a style reward.
+
+Each term is a reward module (TensorDict in: the scene keys plus ``trajectory`` [N, L, 3], the plan in
+metres in the ego frame at ``dt`` spacing; [N] out) that scores one PDMS sub-score of the plan,
+open loop, against the scene as observed at t = 0: 1.0 when the plan passes, 0.0 when it fails.
+The checks are the closed-loop score's (:mod:`trajhf_rl.evaluation.pdms`), from the same functions
+(:mod:`trajhf_rl.geometry`); what differs is what they run on, a 4 s plan and the scene's agents and
+lanes instead of an executed episode (docs/safety.md):
+
+- :class:`NoCollisionTerm` (NC): at no waypoint does the ego's box overlap an agent's box, the agents
+  moved at their observed velocity (constant velocity); an agent whose first overlap is from behind
+  the ego in its lane (it rear-ends the ego) is not the ego's fault and does not count;
+- :class:`DrivableAreaTerm` (DAC): every corner of the ego's box at every waypoint lies on a lane of
+  the scene (its centreline polylines and widths);
+- :class:`TTCTerm` (TTC): at no waypoint does the ego, projected 0.3 / 0.6 / 0.9 s further at its
+  planned velocity, overlap an agent ahead of it (within 60 m) projected the same way;
+- :class:`ComfortTerm` (C): the plan's speed and heading profile (from the current speed and the
+  waypoints, by finite differences) stays inside NAVSIM's comfort bounds.
+
+:class:`SafetyReward` composes them with any reward: ``r = r_style + sum_i w_i (s_i - 1)``, so a plan
+that passes every check keeps its style reward and one that fails term i loses ``w_i``. Every term
+can be used alone; :attr:`SafetyReward.last` holds the batch mean of each term for logging.
+
+Example:
+    >>> import torch
+    >>> from trajhf_rl.data.schema import empty_scenes
+    >>> td = empty_scenes(2)
+    >>> td["ego", "size"][:] = torch.tensor([5.0, 2.0])
+    >>> t = torch.arange(1, 9.0) * 0.5
+    >>> plan = torch.stack([20 * t, 0 * t, 0 * t], -1)
+    >>> td["trajectory"] = torch.stack([plan, plan])
+    >>> td["agents", "mask"][1, 0] = True                       # scene 1: a stopped car 40 m ahead
+    >>> td["agents", "pose"][1, 0] = torch.tensor([40.0, 0.0, 0.0])
+    >>> td["agents", "size"][1, 0] = torch.tensor([5.0, 2.0])
+    >>> NoCollisionTerm()(td).tolist()
+    [1.0, 0.0]
+    >>> SafetyReward(lambda td: torch.ones(2), {"collision": 0.5})(td).tolist()
+    [1.0, 0.5]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from trajhf_rl import geometry
+from trajhf_rl.keys import SCENE, TRAJECTORY_KEY
+
+PLAN_DT = 0.5  # s between the plan's waypoints (the dataset's future spacing)
+
+
+def _check_plan(td: TensorDict, key) -> torch.Tensor:
+    plan = td.get(key)
+    if plan.dim() != 3 or plan.shape[-1] != 3:
+        raise ValueError(f"{key!r} must be [N, L, 3] (x, y, heading in metres / rad), got {tuple(plan.shape)}")
+    return plan
+
+
+def _ego_size(td: TensorDict, plan: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    size = td.get(SCENE.ego_size).to(plan.dtype)
+    return size[:, None, 0].expand(plan.shape[:2]), size[:, None, 1].expand(plan.shape[:2])
+
+
+def _agents_at(td: TensorDict, times: torch.Tensor, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Agents' poses [N, A, L', 3] at ``times`` [L'] (s from now) at constant velocity, and their mask [N, A]."""
+    pose = td.get(SCENE.agents_pose).to(dtype)  # [N, A, 3]
+    vel = td.get(SCENE.agents_velocity).to(dtype)  # [N, A, 2]
+    xy = pose[:, :, None, :2] + vel[:, :, None, :] * times.to(dtype)[None, None, :, None]
+    h = pose[:, :, None, 2].expand(xy.shape[:-1])
+    return torch.cat([xy, h[..., None]], -1), td.get(SCENE.agents_mask)
+
+
+def _plan_velocity(td: TensorDict, plan: torch.Tensor, dt: float) -> torch.Tensor:
+    """The plan's velocity [N, L, 2] at its waypoints: central differences of (origin, waypoints)."""
+    origin = torch.zeros_like(plan[:, :1, :2])
+    pos = torch.cat([origin, plan[..., :2]], 1)
+    return torch.gradient(pos, spacing=dt, dim=1)[0][:, 1:]
+
+
+class NoCollisionTerm(nn.Module):
+    """1.0 if the plan overlaps no agent (constant velocity) at any waypoint, except agents that rear-end the ego.
+
+    Args:
+        dt: seconds between waypoints (the first waypoint is ``dt`` from now).
+        trajectory_key: where the plan is.
+    """
+
+    def __init__(self, dt: float = PLAN_DT, trajectory_key=TRAJECTORY_KEY) -> None:
+        super().__init__()
+        self.dt, self.trajectory_key = float(dt), trajectory_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        plan = _check_plan(td, self.trajectory_key)
+        n, length = plan.shape[:2]
+        times = torch.arange(1, length + 1, device=plan.device) * self.dt
+        agents, mask = _agents_at(td, times, plan.dtype)  # [N, A, L, 3]
+        asize = td.get(SCENE.agents_size).to(plan.dtype)
+        el, ew = _ego_size(td, plan)
+        ego = geometry.box_corners(plan[..., 0], plan[..., 1], plan[..., 2], el, ew)  # [N, L, 4, 2]
+        other = geometry.box_corners(
+            agents[..., 0], agents[..., 1], agents[..., 2], asize[:, :, None, 0], asize[:, :, None, 1]
+        )  # [N, A, L, 4, 2]
+        hit = geometry.boxes_intersect(ego[:, None], other) & mask[..., None]  # [N, A, L]
+        behind = geometry.rear_ended(plan[:, None], el[:, None], ew[:, None], agents[..., :2])
+        # an agent's first overlap decides (NAVSIM records a collided agent once): at constant velocity a
+        # car that rear-ends the ego would drive on through it at the next waypoints
+        first = hit.to(torch.uint8).argmax(-1, keepdim=True)  # [N, A, 1], 0 where it never overlaps
+        fault = hit.any(-1) & ~behind.gather(-1, first).squeeze(-1)
+        return (~fault.any(1)).float()
+
+
+class DrivableAreaTerm(nn.Module):
+    """1.0 if every corner of the ego's box at every waypoint lies on one of the scene's lanes.
+
+    Args:
+        end_margin: metres a lane's polyline is extended by at an end inside the scene.
+        open_x: lanes cut by the scene's crop box (first point at x <= open_x[0], last at x >= open_x[1])
+            go on without limit (:func:`trajhf_rl.geometry.on_any_lane`); the default fits the default
+            raster box (x from -20 to 80 m, lanes cropped 10 m beyond it).
+        trajectory_key: where the plan is.
+    """
+
+    def __init__(
+        self, end_margin: float = 5.0, open_x: tuple[float, float] | None = (-25.0, 85.0), trajectory_key=TRAJECTORY_KEY
+    ) -> None:
+        super().__init__()
+        self.end_margin, self.open_x, self.trajectory_key = float(end_margin), open_x, trajectory_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        plan = _check_plan(td, self.trajectory_key)
+        el, ew = _ego_size(td, plan)
+        corners = geometry.box_corners(plan[..., 0], plan[..., 1], plan[..., 2], el, ew).flatten(1, 2)
+        on = geometry.on_any_lane(
+            corners,
+            td.get(SCENE.lanes),
+            td.get(SCENE.lanes_mask),
+            td.get(SCENE.lane_width),
+            end_margin=self.end_margin,
+            open_x=self.open_x,
+        )
+        return on.all(1).float()
+
+
+class TTCTerm(nn.Module):
+    """1.0 if at no waypoint the ego, projected ``horizons`` seconds ahead at its planned velocity, overlaps
+    an agent ahead of it (within ``max_distance``) projected the same way (constant velocity).
+
+    Args:
+        horizons: the projection times (s), NAVSIM's 0.3 / 0.6 / 0.9.
+        max_distance: agents farther than this from the ego (m) are not checked (the closed-loop score's 60).
+        dt: seconds between waypoints.
+        trajectory_key: where the plan is.
+    """
+
+    def __init__(
+        self,
+        horizons: tuple[float, ...] = geometry.TTC_HORIZONS,
+        max_distance: float = 60.0,
+        dt: float = PLAN_DT,
+        trajectory_key=TRAJECTORY_KEY,
+    ) -> None:
+        super().__init__()
+        self.horizons, self.max_distance = tuple(float(h) for h in horizons), float(max_distance)
+        self.dt, self.trajectory_key = float(dt), trajectory_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        plan = _check_plan(td, self.trajectory_key)
+        length = plan.shape[1]
+        times = torch.arange(1, length + 1, device=plan.device) * self.dt
+        agents, mask = _agents_at(td, times, plan.dtype)  # [N, A, L, 3]
+        vel = td.get(SCENE.agents_velocity).to(plan.dtype)[:, :, None, :]  # [N, A, 1, 2]
+        asize = td.get(SCENE.agents_size).to(plan.dtype)
+        el, ew = _ego_size(td, plan)
+        c, s = torch.cos(plan[..., 2]), torch.sin(plan[..., 2])
+        rel = agents[..., :2] - plan[:, None, :, :2]
+        ahead = rel[..., 0] * c[:, None] + rel[..., 1] * s[:, None] > 0
+        near = rel.norm(dim=-1) < self.max_distance
+        sel = ahead & near & mask[..., None]  # [N, A, L]
+        v_ego = _plan_velocity(td, plan, self.dt)  # [N, L, 2]
+        violated = torch.zeros_like(sel)
+        for tau in self.horizons:
+            e_xy = plan[..., :2] + v_ego * tau
+            ego = geometry.box_corners(e_xy[..., 0], e_xy[..., 1], plan[..., 2], el, ew)
+            o_xy = agents[..., :2] + vel * tau
+            other = geometry.box_corners(
+                o_xy[..., 0], o_xy[..., 1], agents[..., 2], asize[:, :, None, 0], asize[:, :, None, 1]
+            )
+            violated |= geometry.boxes_intersect(ego[:, None], other) & sel
+        return (~violated.flatten(1).any(1)).float()
+
+
+class ComfortTerm(nn.Module):
+    """1.0 if the plan's motion (the current speed, then the waypoints) stays inside the comfort bounds.
+
+    The track is t = 0 (the ego at the origin, heading 0, its current speed) and the L waypoints; speed is
+    the norm of the central-difference velocity of the positions, heading the plan's; the signals are
+    :func:`trajhf_rl.geometry.motion_signals` at ``dt`` spacing (the closed-loop score uses the same at the
+    simulation's 0.1 s).
+
+    Args:
+        bounds: the comfort bounds (default NAVSIM's, :data:`trajhf_rl.geometry.COMFORT_BOUNDS`).
+        dt: seconds between waypoints.
+        trajectory_key: where the plan is.
+    """
+
+    def __init__(self, bounds: Mapping | None = None, dt: float = PLAN_DT, trajectory_key=TRAJECTORY_KEY) -> None:
+        super().__init__()
+        self.bounds = dict(bounds or geometry.COMFORT_BOUNDS)
+        self.dt, self.trajectory_key = float(dt), trajectory_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        plan = _check_plan(td, self.trajectory_key)
+        speed = _plan_velocity(td, plan, self.dt).norm(dim=-1)
+        v0 = td.get(SCENE.ego_state)[:, :1].to(plan.dtype)
+        heading = torch.cat([torch.zeros_like(plan[:, :1, 2]), plan[..., 2]], 1)
+        sig = geometry.motion_signals(heading, torch.cat([v0, speed], 1), self.dt)
+        return geometry.comfortable(sig, self.bounds).float()
+
+
+SAFETY_TERMS: dict[str, Callable[[], nn.Module]] = {
+    "collision": NoCollisionTerm,
+    "drivable_area": DrivableAreaTerm,
+    "ttc": TTCTerm,
+    "comfort": ComfortTerm,
+}
+
+
+class SafetyReward(nn.Module):
+    """``r = reward(td) + sum_i w_i (term_i(td) - 1)``: a reward with safety and feasibility penalties.
+
+    Args:
+        reward: the style reward (any reward module); ``None`` scores the terms alone (``r = 1 + ...``,
+            i.e. the weighted share of checks passed, up to a constant).
+        weights: term name -> weight (``collision``, ``drivable_area``, ``ttc``, ``comfort``); a weight 0
+            leaves the term out. A term module can be given instead of a name through ``terms``.
+        terms: optional name -> module overrides (e.g. a :class:`DrivableAreaTerm` with other ``open_x``).
+
+    ``last`` holds, after every call, the batch mean of each term and of the style reward.
+    """
+
+    def __init__(
+        self,
+        reward: Callable[[TensorDict], torch.Tensor] | None,
+        weights: Mapping[str, float],
+        terms: Mapping[str, nn.Module] | None = None,
+    ) -> None:
+        super().__init__()
+        terms = dict(terms or {})
+        unknown = sorted(set(weights) - set(SAFETY_TERMS) - set(terms))
+        if unknown:
+            raise ValueError(f"unknown safety term(s) {unknown}: expected any of {sorted(SAFETY_TERMS)}")
+        for name, w in weights.items():
+            if not (isinstance(w, (int, float)) and w >= 0):
+                raise ValueError(f"safety weight {name!r} must be a number >= 0, got {w!r}")
+        self.reward = reward
+        self.weights = {k: float(w) for k, w in weights.items() if w > 0}
+        self.terms = nn.ModuleDict({k: terms.get(k) or SAFETY_TERMS[k]() for k in self.weights})
+        self.last: dict[str, float] = {}
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        n = td.batch_size[0]
+        r = torch.ones(n, device=td.device) if self.reward is None else self.reward(td).float()
+        self.last = {"style": float(r.mean())}
+        for name, term in self.terms.items():
+            s = term(td).to(r.device)
+            self.last[name] = float(s.mean())
+            r = r + self.weights[name] * (s - 1.0)
+        return r

@@ -1,0 +1,215 @@
+"""Driving geometry shared by the closed-loop score and the plan-level safety rewards (torch, batched).
+
+One implementation of each check, used in two places: :mod:`trajhf_rl.evaluation.pdms` and
+:mod:`trajhf_rl.envs.closed_loop` score an executed episode with them (numpy in, numpy out through
+thin wrappers), and :mod:`trajhf_rl.envs.safety` scores a planned trajectory against a scene's
+agents and lanes with them (tensors, batched over plans). The definitions follow NAVSIM's PDMS
+(docs/method.md section 8, docs/closed_loop.md):
+
+- oriented boxes and their overlap by the separating-axis test (:func:`box_corners`,
+  :func:`boxes_intersect`);
+- a point is on a lane when its projection onto the lane's centreline polyline lies within half
+  the lane width (:func:`on_any_lane`), the polyline's ends extended by ``end_margin`` metres, as
+  highway-env's ``on_lane`` does with one vehicle length;
+- kinematic signals by finite differences (``torch.gradient``: central inside, one-sided at the ends,
+  the same as ``np.gradient``) and NAVSIM's comfort bounds (:func:`motion_signals`,
+  :func:`comfortable`).
+
+Example:
+    >>> import torch
+    >>> a = box_corners(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(0.0), 4.0, 2.0)
+    >>> b = box_corners(torch.tensor([3.0, 5.0]), torch.zeros(2), torch.zeros(2), 4.0, 2.0)
+    >>> boxes_intersect(a, b).tolist()
+    [True, False]
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+# NAVSIM v1.1 comfort bounds (docs/method.md section 8)
+COMFORT_BOUNDS = {
+    "lon_acc": (-4.05, 2.40),
+    "lat_acc": 4.89,
+    "jerk": 8.37,
+    "lon_jerk": 4.13,
+    "yaw_acc": 1.93,
+    "yaw_rate": 0.95,
+}
+TTC_HORIZONS = (0.3, 0.6, 0.9)  # s, constant-velocity projections (NAVSIM)
+
+
+def box_corners(x, y, heading, length, width) -> torch.Tensor:
+    """Corners [..., 4, 2] of oriented boxes centred at (x, y) (all arguments broadcast).
+
+    The corner order is front-left, front-right, rear-right, rear-left.
+    """
+    x, y, h = torch.as_tensor(x), torch.as_tensor(y), torch.as_tensor(heading)
+    dtype = torch.promote_types(torch.promote_types(x.dtype, y.dtype), h.dtype)
+    if not dtype.is_floating_point:
+        dtype = torch.get_default_dtype()
+    x, y, h = x.to(dtype), y.to(dtype), h.to(dtype)
+    length = torch.as_tensor(length, dtype=dtype, device=x.device)
+    width = torch.as_tensor(width, dtype=dtype, device=x.device)
+    x, y, h, length, width = torch.broadcast_tensors(x, y, h, length, width)
+    c, s = torch.cos(h)[..., None], torch.sin(h)[..., None]
+    sign_x = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=dtype, device=x.device)
+    sign_y = torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=dtype, device=x.device)
+    dx, dy = sign_x * length[..., None] / 2, sign_y * width[..., None] / 2
+    return torch.stack([x[..., None] + dx * c - dy * s, y[..., None] + dx * s + dy * c], -1)
+
+
+def boxes_intersect(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Separating-axis overlap test of oriented rectangles a [..., 4, 2] and b [..., 4, 2] -> [...] bool.
+
+    Touching boxes count as overlapping. ``a`` and ``b`` broadcast against each other.
+    """
+    a, b = torch.broadcast_tensors(torch.as_tensor(a), torch.as_tensor(b))
+    hit = torch.ones(a.shape[:-2], dtype=torch.bool, device=a.device)
+    for poly in (a, b):
+        for i in range(2):  # two edge normals per rectangle
+            edge = poly[..., i + 1, :] - poly[..., i, :]
+            axis = torch.stack([-edge[..., 1], edge[..., 0]], -1)
+            pa = (a * axis[..., None, :]).sum(-1)
+            pb = (b * axis[..., None, :]).sum(-1)
+            hit &= (pa.amax(-1) >= pb.amin(-1)) & (pb.amax(-1) >= pa.amin(-1))
+    return hit
+
+
+def on_any_lane(
+    points: torch.Tensor,
+    lanes: torch.Tensor,
+    lanes_mask: torch.Tensor,
+    lane_width: torch.Tensor,
+    *,
+    end_margin: float = 5.0,
+    open_x: tuple[float, float] | None = None,
+) -> torch.Tensor:
+    """Whether each point lies on at least one lane.
+
+    Args:
+        points: [B, M, 2] points (any M per batch row, e.g. all plan corners).
+        lanes: [B, P, S, 2] lane centreline polylines; ``lanes_mask`` [B, P, S] marks the valid points
+            (a lane's valid points are a prefix or any subset in order).
+        lane_width: [B, P] lane widths in metres.
+        end_margin: metres the first and last segment of every lane are extended by.
+        open_x: (x_lo, x_hi): a lane whose first valid point lies at x <= x_lo (last at x >= x_hi) is
+            extended without limit backward (forward): its polyline was cut at the scene's crop box, the
+            road goes on. A lane that ends inside the box ends there (a merge lane's end).
+
+    Returns:
+        [B, M] bool: on a lane when, for some valid segment of some lane, the point's projection falls
+        on the segment (the end segments extended by ``end_margin``) and lies within half the width.
+
+    Example:
+        >>> import torch
+        >>> lane = torch.stack([torch.linspace(0, 100, 11), torch.zeros(11)], -1)[None, None]   # y = 0
+        >>> pts = torch.tensor([[[50.0, 1.9], [50.0, 2.1], [103.0, 0.0], [106.0, 0.0]]])
+        >>> on_any_lane(pts, lane, torch.ones(1, 1, 11, dtype=torch.bool), torch.tensor([[4.0]])).tolist()
+        [[True, False, True, False]]
+    """
+    if points.dim() != 3 or points.shape[-1] != 2:
+        raise ValueError(f"points must be [B, M, 2], got {tuple(points.shape)}")
+    if lanes.dim() != 4 or lanes.shape[-1] != 2:
+        raise ValueError(f"lanes must be [B, P, S, 2], got {tuple(lanes.shape)}")
+    dtype = torch.promote_types(points.dtype, lanes.dtype)
+    points, lanes = points.to(dtype), lanes.to(dtype)
+    p0, p1 = lanes[:, :, :-1], lanes[:, :, 1:]  # [B, P, S-1, 2]
+    valid = lanes_mask[:, :, :-1] & lanes_mask[:, :, 1:]
+    seg = p1 - p0
+    length = seg.norm(dim=-1).clamp_min(1e-9)  # [B, P, S-1]
+    u = seg / length[..., None]
+    # which valid segment is a lane's first / last: extend those by end_margin
+    idx = torch.arange(valid.shape[-1], device=valid.device).expand_as(valid)
+    big = valid.shape[-1] + 1
+    first = torch.where(valid, idx, big).amin(-1, keepdim=True)
+    last = torch.where(valid, idx, -1).amax(-1, keepdim=True)
+    start_margin = torch.full_like(length, end_margin)
+    stop_margin = torch.full_like(length, end_margin)
+    if open_x is not None:
+        first_x = torch.where(idx == first, p0[..., 0], torch.nan).nan_to_num(nan=math.inf).amin(-1, keepdim=True)
+        last_x = torch.where(idx == last, p1[..., 0], torch.nan).nan_to_num(nan=-math.inf).amax(-1, keepdim=True)
+        start_margin = torch.where(first_x <= open_x[0], 1e9, start_margin)
+        stop_margin = torch.where(last_x >= open_x[1], 1e9, stop_margin)
+    lo = torch.where(idx == first, -start_margin, 0.0)
+    hi = length + torch.where(idx == last, stop_margin, 0.0)
+    rel = points[:, None, None, :, :] - p0[..., None, :]  # [B, P, S-1, M, 2]
+    along = (rel * u[..., None, :]).sum(-1)
+    across = (rel[..., 0] * u[..., None, 1] - rel[..., 1] * u[..., None, 0]).abs()
+    half = (lane_width.to(dtype) / 2)[:, :, None, None]
+    on = valid[..., None] & (along >= lo[..., None]) & (along <= hi[..., None]) & (across <= half)
+    return on.flatten(1, 2).any(1)
+
+
+def unwrap(angle: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Angles with the 2 pi jumps along ``dim`` removed (``np.unwrap`` with its default discontinuity pi).
+
+    Example:
+        >>> import math, torch
+        >>> unwrap(torch.tensor([3.0, -3.0, 3.1])).sub(torch.tensor([3.0, 2 * math.pi - 3.0, 3.1])).abs().max() < 1e-6
+        tensor(True)
+    """
+    d = torch.diff(angle, dim=dim)
+    dd = torch.remainder(d + math.pi, 2 * math.pi) - math.pi
+    dd = torch.where((dd == -math.pi) & (d > 0), torch.full_like(dd, math.pi), dd)
+    corr = torch.where(d.abs() < math.pi, torch.zeros_like(dd), dd - d)
+    zero = torch.zeros_like(angle.narrow(dim, 0, 1))
+    return angle + torch.cat([zero, corr.cumsum(dim)], dim)
+
+
+def _grad(v: torch.Tensor, dt: float) -> torch.Tensor:
+    if v.shape[-1] < 2:
+        return torch.zeros_like(v)
+    return torch.gradient(v, spacing=dt, dim=-1)[0]
+
+
+def motion_signals(heading: torch.Tensor, speed: torch.Tensor, dt: float) -> dict[str, torch.Tensor]:
+    """Kinematic signals [..., F] of a track by finite differences of its speed and heading [..., F].
+
+    ``lon_acc`` = dv/dt, ``yaw_rate`` = dh/dt (heading unwrapped), ``lat_acc`` = v x yaw_rate,
+    ``yaw_acc``, ``lon_jerk`` = d lon_acc / dt, ``jerk`` = |(lon_jerk, d lat_acc / dt)|.
+
+    Example:
+        >>> import torch
+        >>> f = torch.arange(20) * 0.1
+        >>> round(float(motion_signals(0 * f, 10 + 1.0 * f, 0.1)["lon_acc"][5]), 3)   # 1 m/s^2, straight
+        1.0
+    """
+    h = unwrap(torch.as_tensor(heading))
+    v = torch.as_tensor(speed)
+    lon_acc, yaw_rate = _grad(v, dt), _grad(h, dt)
+    lat_acc = v * yaw_rate
+    lon_jerk = _grad(lon_acc, dt)
+    return {
+        "lon_acc": lon_acc,
+        "lat_acc": lat_acc,
+        "jerk": torch.hypot(lon_jerk, _grad(lat_acc, dt)),
+        "lon_jerk": lon_jerk,
+        "yaw_acc": _grad(yaw_rate, dt),
+        "yaw_rate": yaw_rate,
+    }
+
+
+def comfortable(sig: dict[str, torch.Tensor], bounds: dict = COMFORT_BOUNDS) -> torch.Tensor:
+    """[...] bool: every signal of :func:`motion_signals` stays strictly inside its bound over the last dim."""
+    lo, hi = bounds["lon_acc"]
+    ok = ((sig["lon_acc"] > lo) & (sig["lon_acc"] < hi)).all(-1)
+    for key in ("lat_acc", "jerk", "lon_jerk", "yaw_acc", "yaw_rate"):
+        ok &= (sig[key].abs() < bounds[key]).all(-1)
+    return ok
+
+
+def rear_ended(ego_pose: torch.Tensor, ego_length, ego_width, other_xy: torch.Tensor) -> torch.Tensor:
+    """Whether an overlapping agent at ``other_xy`` [..., 2] sits behind the ego in its lane (not the ego's fault).
+
+    ``ego_pose`` [..., 3] is (x, y, heading); the agent is behind when its centre is more than half an
+    ego length behind the ego's centre along the ego's heading and within one ego width across it
+    (the closed-loop score's at-fault rule).
+    """
+    c, s = torch.cos(ego_pose[..., 2]), torch.sin(ego_pose[..., 2])
+    rel = other_xy - ego_pose[..., :2]
+    lon = rel[..., 0] * c + rel[..., 1] * s
+    lat = -rel[..., 0] * s + rel[..., 1] * c
+    return (lon < -torch.as_tensor(ego_length) / 2) & (lat.abs() < torch.as_tensor(ego_width))

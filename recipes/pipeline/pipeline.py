@@ -471,6 +471,7 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
         }
     results["objective"], results["finetuned"] = ft_summary.get("objective", "grpo"), name
     results["learning_curves"] = curves.name if curves is not None else None
+    results["selection"] = ft_summary.get("selection")
     (out / "report").mkdir(exist_ok=True)
     (out / "report" / "results.json").write_text(jsonio.dumps(results, indent=2))
     md = report_markdown(results)
@@ -483,10 +484,58 @@ OBJECTIVE_NAMES = {"grpo": "DPGRPO", "ppo": "PPO", "dpo": "DPO", "sl": "SL"}
 
 
 def finetuned_name(summary: dict) -> str:
-    """The finetuned model's row name: what produced it (``DPGRPO``, ``PPO + refresh``, ``SL``, ...)."""
+    """The finetuned model's row name: what produced it (``DPGRPO``, ``PPO + refresh``, ``SL``, ...).
+
+    When the checkpoint selection exported the pretrained weights (every check that moved the style
+    broke the normal-driving bound), the row says so: its figures are w/o FT's (or, with a refresh,
+    the refresh's alone).
+
+    Example:
+        >>> finetuned_name({"objective": "ppo"})
+        'PPO'
+        >>> finetuned_name({"objective": "ppo", "selection": {"selected_iteration": 0, "checks": [{}, {}]}})
+        'PPO (checkpoint selection kept the pretrained weights)'
+    """
     objective = summary.get("objective", "grpo")
     name = OBJECTIVE_NAMES.get(objective, objective)
-    return name + (" + refresh" if int(summary.get("refresh_steps", 0) or 0) > 0 else "")
+    refresh = int(summary.get("refresh_steps", 0) or 0) > 0
+    sel = summary.get("selection") or {}
+    if sel.get("selected_iteration") == 0 and len(sel.get("checks") or []) > 1:
+        if refresh:
+            return f"refresh only ({name}'s checkpoint selection kept the pretrained weights)"
+        return f"{name} (checkpoint selection kept the pretrained weights)"
+    return name + (" + refresh" if refresh else "")
+
+
+def selection_line(sel: dict | None) -> str | None:
+    """One sentence on the checkpoint selection of ``summary.json`` (None without one).
+
+    Example:
+        >>> checks = [{"iteration": 0, "style": 4.9, "normal": 0.1, "eligible": True},
+        ...           {"iteration": 10, "style": 4.1, "normal": 0.11, "eligible": True},
+        ...           {"iteration": 20, "style": 3.0, "normal": 0.3, "eligible": False}]
+        >>> line = selection_line({"selected_iteration": 10, "normal_bound": 0.12, "checks": checks})
+        >>> line.startswith("Checkpoint selection: exported iteration 10 of 20 (style-val EM ADE 4.900 -> 4.100")
+        True
+        >>> line.endswith("normal figure 0.110 within the bound 0.120); 2 of 3 checks within the bound.")
+        True
+    """
+    if not sel or not sel.get("checks"):
+        return None
+    checks = sel["checks"]
+    first = checks[0]
+    best = next(c for c in checks if c["iteration"] == sel["selected_iteration"])
+    eligible = sum(bool(c["eligible"]) for c in checks)
+    what = (
+        "the pretrained weights (no check within the bound improved the style figure)"
+        if sel["selected_iteration"] == 0
+        else f"iteration {sel['selected_iteration']} of {checks[-1]['iteration']}"
+    )
+    return (
+        f"Checkpoint selection: exported {what} (style-val EM ADE {first['style']:.3f} -> {best['style']:.3f}, "
+        f"normal figure {best['normal']:.3f} within the bound {sel['normal_bound']:.3f}); "
+        f"{eligible} of {len(checks)} checks within the bound."
+    )
 
 
 def report_markdown(res: dict) -> str:
@@ -530,6 +579,9 @@ def report_markdown(res: dict) -> str:
         "Stages: " + ", ".join(f"{k} {v}" for k, v in res["stages"].items()),
         "",
     ]
+    sel = selection_line(res.get("selection"))
+    if sel:
+        lines += [sel, ""]
     if res.get("learning_curves"):
         lines += [
             "Learning curves of the finetuning (reward, KL to the reference, losses): "

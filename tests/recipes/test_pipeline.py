@@ -42,7 +42,9 @@ def test_pipeline_end_to_end_and_resume(tiny_run):
     """The whole pipeline with tiny settings, then a rerun that redoes nothing."""
     out, res = tiny_run
     assert set(res["splits"]) == {"aggressive", "normal_future", "normal"}
-    name = "DPGRPO + refresh"  # the row says what produced it (TINY has one refresh step)
+    name = res["finetuned"]  # the row says what produced it (TINY has one refresh step; the selection
+    # checks its 2 iterations and may keep the pretrained weights, and then the refresh did all the work)
+    assert name in {"DPGRPO + refresh", "refresh only (DPGRPO's checkpoint selection kept the pretrained weights)"}
     for key in ("aggressive", "normal"):
         split = res["splits"][key]
         assert {"w/o FT", name} <= set(split) and 0 <= split[name]["boe_oracle"] <= 1
@@ -106,7 +108,8 @@ def test_pipeline_forwards_whole_stage_sections(tmp_path):
         "judge_model.lr=2.0e-3",
     ]
     res = _recipe().main(["style=aggressive", f"out={out}", *TINY, *extra])
-    assert "PPO" in res["splits"]["aggressive"] and res["objective"] == "ppo"
+    assert res["finetuned"].startswith("PPO") and res["finetuned"] in res["splits"]["aggressive"]
+    assert res["objective"] == "ppo"
     pre = json.loads((out / "pretrain" / "config.resolved.json").read_text())
     assert pre["train"]["lr"] == 5.0e-4 and pre["train"]["batch_size"] == 8 and pre["progress"] is False
     rm = json.loads((out / "reward_model" / "config.resolved.json").read_text())
@@ -265,3 +268,25 @@ def test_style_file_settings_apply_under_the_command_line(tmp_path, monkeypatch)
     assert pipe.with_style_settings({**cfg, "style": "plain"}, [])["finetune"]["alpha"] == 0.1
     with pytest.raises(ValueError, match=r"bad.yaml: field 'finetune' must be a mapping"):
         pipe.with_style_settings({**cfg, "style": "bad"}, [])
+
+
+def test_report_names_a_row_the_selection_left_at_the_pretrained_weights():
+    pipeline = load_recipe("pipeline/pipeline")
+    checks = [
+        {"iteration": 0, "style": 4.9, "normal": 0.10, "eligible": True},
+        {"iteration": 10, "style": 1.7, "normal": 0.34, "eligible": False},
+    ]
+    kept = {"selected_iteration": 0, "normal_bound": 0.12, "checks": checks}
+    moved = {"selected_iteration": 10, "normal_bound": 0.5, "checks": checks}
+    assert pipeline.finetuned_name({"objective": "ppo", "selection": moved}) == "PPO"
+    assert pipeline.finetuned_name({"objective": "ppo", "selection": kept}) == (
+        "PPO (checkpoint selection kept the pretrained weights)"
+    )
+    assert pipeline.finetuned_name({"objective": "grpo", "refresh_steps": 50, "selection": kept}).startswith(
+        "refresh only"
+    )
+    assert pipeline.finetuned_name({"objective": "grpo", "refresh_steps": 50, "selection": moved}) == "DPGRPO + refresh"
+    line = pipeline.selection_line(kept)
+    assert "exported the pretrained weights" in line and "1 of 2 checks within the bound" in line
+    assert pipeline.selection_line(moved).startswith("Checkpoint selection: exported iteration 10 of 10")
+    assert pipeline.selection_line(None) is None

@@ -517,7 +517,7 @@ def selection_line(sel: dict | None) -> str | None:
         >>> line = selection_line({"selected_iteration": 10, "normal_bound": 0.12, "checks": checks})
         >>> line.startswith("Checkpoint selection: exported iteration 10 of 20 (style-val EM ADE 4.900 -> 4.100")
         True
-        >>> line.endswith("normal figure 0.110 within the bound 0.120); 2 of 3 checks within the bound.")
+        >>> line.endswith("2 of 3 checks within the bound; the best outside it: iteration 20, EM ADE 3.000 at 0.300.")
         True
     """
     if not sel or not sel.get("checks"):
@@ -526,16 +526,23 @@ def selection_line(sel: dict | None) -> str | None:
     first = checks[0]
     best = next(c for c in checks if c["iteration"] == sel["selected_iteration"])
     eligible = sum(bool(c["eligible"]) for c in checks)
-    what = (
-        "the pretrained weights (no check within the bound improved the style figure)"
-        if sel["selected_iteration"] == 0
-        else f"iteration {sel['selected_iteration']} of {checks[-1]['iteration']}"
-    )
-    return (
-        f"Checkpoint selection: exported {what} (style-val EM ADE {first['style']:.3f} -> {best['style']:.3f}, "
-        f"normal figure {best['normal']:.3f} within the bound {sel['normal_bound']:.3f}); "
-        f"{eligible} of {len(checks)} checks within the bound."
-    )
+    if sel["selected_iteration"] == 0:
+        what = (
+            f"exported the pretrained weights, no check within the bound improved the style figure (style-val "
+            f"EM ADE {first['style']:.3f}, normal figure {first['normal']:.3f}, bound {sel['normal_bound']:.3f})"
+        )
+    else:
+        what = (
+            f"exported iteration {sel['selected_iteration']} of {checks[-1]['iteration']} (style-val EM ADE "
+            f"{first['style']:.3f} -> {best['style']:.3f}, normal figure {best['normal']:.3f} within the bound "
+            f"{sel['normal_bound']:.3f})"
+        )
+    out = f"Checkpoint selection: {what}; {eligible} of {len(checks)} checks within the bound"
+    outside = [c for c in checks if not c["eligible"]]
+    if outside:
+        c = min(outside, key=lambda c: c["style"])
+        out += f"; the best outside it: iteration {c['iteration']}, EM ADE {c['style']:.3f} at {c['normal']:.3f}"
+    return out + "."
 
 
 def report_markdown(res: dict) -> str:

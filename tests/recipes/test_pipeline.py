@@ -288,5 +288,6 @@ def test_report_names_a_row_the_selection_left_at_the_pretrained_weights():
     assert pipeline.finetuned_name({"objective": "grpo", "refresh_steps": 50, "selection": moved}) == "DPGRPO + refresh"
     line = pipeline.selection_line(kept)
     assert "exported the pretrained weights" in line and "1 of 2 checks within the bound" in line
+    assert line.endswith("the best outside it: iteration 10, EM ADE 1.700 at 0.340.")
     assert pipeline.selection_line(moved).startswith("Checkpoint selection: exported iteration 10 of 10")
     assert pipeline.selection_line(None) is None

@@ -73,7 +73,7 @@ def _agents_at(td: TensorDict, times: torch.Tensor, dtype) -> tuple[torch.Tensor
     return torch.cat([xy, h[..., None]], -1), td.get(SCENE.agents_mask)
 
 
-def _plan_velocity(td: TensorDict, plan: torch.Tensor, dt: float) -> torch.Tensor:
+def _plan_velocity(plan: torch.Tensor, dt: float) -> torch.Tensor:
     """The plan's velocity [N, L, 2] at its waypoints: central differences of (origin, waypoints)."""
     origin = torch.zeros_like(plan[:, :1, :2])
     pos = torch.cat([origin, plan[..., :2]], 1)
@@ -182,7 +182,7 @@ class TTCTerm(nn.Module):
         ahead = rel[..., 0] * c[:, None] + rel[..., 1] * s[:, None] > 0
         near = rel.norm(dim=-1) < self.max_distance
         sel = ahead & near & mask[..., None]  # [N, A, L]
-        v_ego = _plan_velocity(td, plan, self.dt)  # [N, L, 2]
+        v_ego = _plan_velocity(plan, self.dt)  # [N, L, 2]
         violated = torch.zeros_like(sel)
         for tau in self.horizons:
             e_xy = plan[..., :2] + v_ego * tau
@@ -217,7 +217,7 @@ class ComfortTerm(nn.Module):
     @torch.no_grad()
     def forward(self, td: TensorDict) -> torch.Tensor:
         plan = _check_plan(td, self.trajectory_key)
-        speed = _plan_velocity(td, plan, self.dt).norm(dim=-1)
+        speed = _plan_velocity(plan, self.dt).norm(dim=-1)
         v0 = td.get(SCENE.ego_state)[:, :1].to(plan.dtype)
         heading = torch.cat([torch.zeros_like(plan[:, :1, 2]), plan[..., 2]], 1)
         sig = geometry.motion_signals(heading, torch.cat([v0, speed], 1), self.dt)

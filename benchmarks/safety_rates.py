@@ -31,8 +31,9 @@ def pass_rates(scenes: TensorDict, plans: torch.Tensor) -> dict[str, float]:
     b, k = plans.shape[:2]
     rows = scenes[torch.arange(b).repeat_interleave(k)].clone(False)
     rows.set(TRAJECTORY_KEY, plans.reshape(b * k, *plans.shape[2:]).to(torch.float32))
-    out = {name: float(make()(rows).mean()) for name, make in SAFETY_TERMS.items()}
-    out["all"] = float(torch.stack([make()(rows) for make in SAFETY_TERMS.values()]).prod(0).mean())
+    passed = {name: make()(rows) for name, make in SAFETY_TERMS.items()}
+    out = {name: float(v.mean()) for name, v in passed.items()}
+    out["all"] = float(torch.stack(list(passed.values())).prod(0).mean())
     return out
 
 

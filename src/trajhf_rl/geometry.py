@@ -78,6 +78,49 @@ def boxes_intersect(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return hit
 
 
+def ttc_violation(
+    ego_xy: torch.Tensor,
+    ego_heading: torch.Tensor,
+    ego_velocity: torch.Tensor,
+    ego_size: torch.Tensor,
+    other_xy: torch.Tensor,
+    other_heading: torch.Tensor,
+    other_velocity: torch.Tensor,
+    other_size: torch.Tensor,
+    other_mask: torch.Tensor,
+    horizons: tuple[float, ...] = TTC_HORIZONS,
+    max_distance: float = 60.0,
+) -> torch.Tensor:
+    """NAVSIM's time-to-collision test: does the ego, projected ``horizons`` seconds ahead at constant
+    velocity, overlap an agent ahead of it (within ``max_distance``) projected the same way?
+
+    Shapes: the ego's ``xy`` / ``velocity`` / ``size`` [..., 2] and ``heading`` [...]; the agents' the same
+    with an agent dim before them ([..., A, 2], [..., A]; any of them broadcast). Returns [...] bool.
+
+    Example:
+        >>> import torch
+        >>> z, one = torch.zeros(2), torch.ones(1, dtype=torch.bool)
+        >>> size = torch.tensor([5.0, 2.0])
+        >>> v = torch.tensor([20.0, 0.0])
+        >>> ttc = lambda gap: ttc_violation(z, torch.tensor(0.0), v, size, torch.tensor([[gap, 0.0]]),
+        ...                                 torch.zeros(1), torch.zeros(1, 2), size[None], one)
+        >>> ttc(20.0).item(), ttc(30.0).item()    # a stopped car 20 m / 30 m ahead, the ego at 20 m/s
+        (True, False)
+    """
+    c, s = torch.cos(ego_heading)[..., None], torch.sin(ego_heading)[..., None]
+    rel = other_xy - ego_xy[..., None, :]
+    ahead = rel[..., 0] * c + rel[..., 1] * s > 0
+    sel = ahead & (rel.norm(dim=-1) < max_distance) & other_mask
+    hit = torch.zeros_like(sel)
+    for tau in horizons:
+        e = ego_xy + ego_velocity * tau
+        ego = box_corners(e[..., 0], e[..., 1], ego_heading, ego_size[..., 0], ego_size[..., 1])
+        o = other_xy + other_velocity * tau
+        other = box_corners(o[..., 0], o[..., 1], other_heading, other_size[..., 0], other_size[..., 1])
+        hit |= boxes_intersect(ego[..., None, :, :], other) & sel
+    return hit.any(-1)
+
+
 def on_any_lane(
     points: torch.Tensor,
     lanes: torch.Tensor,
@@ -129,8 +172,8 @@ def on_any_lane(
     start_margin = torch.full_like(length, end_margin)
     stop_margin = torch.full_like(length, end_margin)
     if open_x is not None:
-        first_x = torch.where(idx == first, p0[..., 0], torch.nan).nan_to_num(nan=math.inf).amin(-1, keepdim=True)
-        last_x = torch.where(idx == last, p1[..., 0], torch.nan).nan_to_num(nan=-math.inf).amax(-1, keepdim=True)
+        first_x = torch.where(idx == first, p0[..., 0], math.inf).amin(-1, keepdim=True)
+        last_x = torch.where(idx == last, p1[..., 0], -math.inf).amax(-1, keepdim=True)
         start_margin = torch.where(first_x <= open_x[0], 1e9, start_margin)
         stop_margin = torch.where(last_x >= open_x[1], 1e9, stop_margin)
     lo = torch.where(idx == first, -start_margin, 0.0)

@@ -32,7 +32,6 @@ from trajhf_rl.data.highway import install_ego, lane_geometry, make_env, prune_v
 from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
 from trajhf_rl.data.recording import Recording, extract_scene, wrap_angle
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.geometry import TTC_HORIZONS  # s, constant-velocity projections (NAVSIM)
 from trajhf_rl.keys import SCENE
 
 # ----------------------------------------------------------------------------- geometry
@@ -194,51 +193,38 @@ def _offroad(road, ego) -> bool:
 
 
 def _ttc_violation(road, ego) -> bool:
+    """:func:`trajhf_rl.geometry.ttc_violation` on the road's vehicles at their current velocity."""
     others = [v for v in road.vehicles if v is not ego]
     if not others:
         return False
-    pos = np.array([v.position for v in others])
+    t = lambda a: torch.as_tensor(np.asarray(a, float))  # noqa: E731
     hd = np.array([v.heading for v in others])
     sp = np.array([v.speed for v in others])
-    size = np.array([(v.LENGTH, v.WIDTH) for v in others])
-    c, s = np.cos(ego.heading), np.sin(ego.heading)
-    rel = pos - ego.position
-    ahead = rel[:, 0] * c + rel[:, 1] * s > 0  # agents in front of the ego
-    near = np.hypot(rel[:, 0], rel[:, 1]) < 60.0
-    sel = ahead & near
-    if not sel.any():
-        return False
-    for tau in TTC_HORIZONS:
-        e = box_corners(
-            ego.position[0] + ego.speed * c * tau,
-            ego.position[1] + ego.speed * s * tau,
-            ego.heading,
-            ego.LENGTH,
-            ego.WIDTH,
+    return bool(
+        geometry.ttc_violation(
+            t(ego.position),
+            t(ego.heading),
+            t(ego.speed * np.array([np.cos(ego.heading), np.sin(ego.heading)])),
+            t([ego.LENGTH, ego.WIDTH]),
+            t([v.position for v in others]),
+            t(hd),
+            t(np.stack([sp * np.cos(hd), sp * np.sin(hd)], -1)),
+            t([(v.LENGTH, v.WIDTH) for v in others]),
+            torch.ones(len(others), dtype=torch.bool),
         )
-        o = box_corners(
-            pos[sel, 0] + sp[sel] * np.cos(hd[sel]) * tau,
-            pos[sel, 1] + sp[sel] * np.sin(hd[sel]) * tau,
-            hd[sel],
-            size[sel, 0],
-            size[sel, 1],
-        )
-        if boxes_intersect(e, o).any():
-            return True
-    return False
+    )
 
 
 def _at_fault(road, ego) -> bool:
-    """A collision counts against the ego unless it was hit from behind in its own lane (rear-ended)."""
-    c, s = np.cos(ego.heading), np.sin(ego.heading)
+    """A collision counts against the ego unless it was hit from behind in its own lane
+    (:func:`trajhf_rl.geometry.rear_ended`)."""
+    pose = torch.tensor([*ego.position, ego.heading], dtype=torch.float64)
     for v in road.vehicles:
         if v is ego or not v.crashed:
             continue
-        rel = v.position - ego.position
-        lon, lat = rel[0] * c + rel[1] * s, -rel[0] * s + rel[1] * c
-        if np.hypot(*rel) > 2 * ego.LENGTH:
+        if np.hypot(*(v.position - ego.position)) > 2 * ego.LENGTH:
             continue
-        if not (lon < -ego.LENGTH / 2 and abs(lat) < ego.WIDTH):
+        if not geometry.rear_ended(pose, ego.LENGTH, ego.WIDTH, torch.as_tensor(np.asarray(v.position, float))):
             return True
     return False
 

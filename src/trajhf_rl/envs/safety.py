@@ -171,28 +171,23 @@ class TTCTerm(nn.Module):
     @torch.no_grad()
     def forward(self, td: TensorDict) -> torch.Tensor:
         plan = _check_plan(td, self.trajectory_key)
-        length = plan.shape[1]
-        times = torch.arange(1, length + 1, device=plan.device) * self.dt
+        times = torch.arange(1, plan.shape[1] + 1, device=plan.device) * self.dt
         agents, mask = _agents_at(td, times, plan.dtype)  # [N, A, L, 3]
-        vel = td.get(SCENE.agents_velocity).to(plan.dtype)[:, :, None, :]  # [N, A, 1, 2]
-        asize = td.get(SCENE.agents_size).to(plan.dtype)
-        el, ew = _ego_size(td, plan)
-        c, s = torch.cos(plan[..., 2]), torch.sin(plan[..., 2])
-        rel = agents[..., :2] - plan[:, None, :, :2]
-        ahead = rel[..., 0] * c[:, None] + rel[..., 1] * s[:, None] > 0
-        near = rel.norm(dim=-1) < self.max_distance
-        sel = ahead & near & mask[..., None]  # [N, A, L]
-        v_ego = _plan_velocity(plan, self.dt)  # [N, L, 2]
-        violated = torch.zeros_like(sel)
-        for tau in self.horizons:
-            e_xy = plan[..., :2] + v_ego * tau
-            ego = geometry.box_corners(e_xy[..., 0], e_xy[..., 1], plan[..., 2], el, ew)
-            o_xy = agents[..., :2] + vel * tau
-            other = geometry.box_corners(
-                o_xy[..., 0], o_xy[..., 1], agents[..., 2], asize[:, :, None, 0], asize[:, :, None, 1]
-            )
-            violated |= geometry.boxes_intersect(ego[:, None], other) & sel
-        return (~violated.flatten(1).any(1)).float()
+        agents = agents.transpose(1, 2)  # [N, L, A, 3]: the agents at each waypoint
+        violated = geometry.ttc_violation(
+            plan[..., :2],
+            plan[..., 2],
+            _plan_velocity(plan, self.dt),
+            td.get(SCENE.ego_size).to(plan.dtype)[:, None],
+            agents[..., :2],
+            agents[..., 2],
+            td.get(SCENE.agents_velocity).to(plan.dtype)[:, None],
+            td.get(SCENE.agents_size).to(plan.dtype)[:, None],
+            mask[:, None],
+            self.horizons,
+            self.max_distance,
+        )  # [N, L]
+        return (~violated.any(1)).float()
 
 
 class ComfortTerm(nn.Module):

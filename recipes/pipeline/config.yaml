@@ -74,3 +74,8 @@ finetune:                           # any key of recipes/finetune/config.yaml: b
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split
+closed_loop:                        # the report's closed-loop table (docs/closed_loop.md): w/o FT and the finetuned
+  episodes: 10                      # planner drive the same seeded highway-env episodes; PDMS and its parts, and the
+  duration_s: 20.0                  # closed-loop style oracle against w/o FT (the target style's IDM/MOBIL profile
+  suite: highway                    # on the same episodes). A short run by default (about a minute on 2 workers);
+  workers: 2                        # the full run: closed_loop.episodes=50; 0 skips it

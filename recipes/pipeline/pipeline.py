@@ -460,6 +460,9 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
             plans=plans[name][0][:12],
         )
         results["splits"][split_name] = row
+    cc = cfg["closed_loop"]
+    if int(cc["episodes"]) > 0:  # the planners in the loop, and whether the finetuned one drives in the style
+        results["closed_loop"] = closed_loop(cc, {"w/o FT": pre / "model", name: ft / "model"}, name, style, out, progress)
     results["reward_model"] = {
         k: v for k, v in json.loads((rm / "results.json").read_text()).items() if k != "calibration"
     }
@@ -478,6 +481,27 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
     (out / "report" / "results.md").write_text(md)
     print(md)
     return results
+
+
+def closed_loop(cc: dict, checkpoints: dict, finetuned: str, style: str, out: Path, progress: bool) -> dict:
+    """The report's closed-loop run: PDMS of both planners and the finetuned one's style oracle
+    against w/o FT; writes ``report/closed_loop.json`` and the speed/headway distributions plot."""
+    from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop, save_closed_loop_plot
+
+    res, runs, profiles = compare_closed_loop(
+        {k: str(v) for k, v in checkpoints.items()},
+        style={finetuned: style},
+        baseline="w/o FT",
+        episodes=int(cc["episodes"]),
+        suite=str(cc["suite"]),
+        duration_s=float(cc["duration_s"]),
+        workers=int(cc["workers"]),
+        progress=progress,
+    )
+    (out / "report").mkdir(exist_ok=True)
+    (out / "report" / "closed_loop.json").write_text(jsonio.dumps(res, indent=2))
+    res["plot"] = save_closed_loop_plot(runs, out / "report" / "closed_loop_distributions.png", profiles).name
+    return res
 
 
 OBJECTIVE_NAMES = {"grpo": "DPGRPO", "ppo": "PPO", "dpo": "DPO", "sl": "SL"}
@@ -586,6 +610,21 @@ def report_markdown(res: dict) -> str:
         "Stages: " + ", ".join(f"{k} {v}" for k, v in res["stages"].items()),
         "",
     ]
+    cl = res.get("closed_loop")
+    if cl:
+        from trajhf_rl.evaluation.closed_loop_eval import closed_loop_table, style_table
+
+        lines += [
+            f"## Closed loop ({cl['suite']}, {cl['episodes']} episodes of {cl['duration_s']:g} s, replanning at "
+            f"{cl['replan_hz']:g} Hz)",
+            "",
+            closed_loop_table({n: r["summary"] for n, r in cl["planners"].items()}),
+            "",
+            style_table(cl),
+            "",
+            f"Speed and headway distributions: ![closed loop]({cl['plot']})",
+            "",
+        ]
     sel = selection_line(res.get("selection"))
     if sel:
         lines += [sel, ""]

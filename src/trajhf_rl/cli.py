@@ -232,33 +232,54 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
 def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
     import torch
 
-    from trajhf_rl.evaluation.closed_loop_eval import closed_loop_table, evaluate_closed_loop, save_closed_loop_plot
+    from trajhf_rl.evaluation.closed_loop_eval import (
+        closed_loop_table,
+        compare_closed_loop,
+        save_closed_loop_plot,
+        style_table,
+    )
 
     torch.set_num_threads(args.threads)
     named = dict(_named_checkpoint(item, "--checkpoint") for item in args.checkpoint)
-    results, runs = {}, {}
-    for name, path in named.items():
-        r = evaluate_closed_loop(
-            path,
-            episodes=args.episodes,
-            suite=args.suite,
-            replan_hz=args.replan_hz,
-            duration_s=args.duration,
-            seed=args.seed,
-            k=args.k,
-            workers=args.workers,
-            progress=not args.quiet,
-            name=name,
-        )
-        runs[name] = r.pop("logs")
-        results[name] = r
-    out = {"suite": args.suite, "episodes": args.episodes, "replan_hz": args.replan_hz, "planners": results}
+    style: str | dict[str, str] | None = None
+    if args.style:
+        from trajhf_rl.data.profiles import StyleProfile
+
+        if len(args.style) == 1 and "=" not in args.style[0]:
+            style = args.style[0]
+        else:
+            style = {}
+            for item in args.style:
+                name, eq, target = item.partition("=")
+                if not eq or name not in named:
+                    raise ValueError(
+                        f"--style {item}: with several --style flags each is PLANNER=STYLE, PLANNER one of "
+                        f"{sorted(named)}"
+                    )
+                style[name] = target
+        for name in [style] if isinstance(style, str) else style.values():
+            StyleProfile.load(name)  # an unknown style fails before any episode runs
+    out, runs, profiles = compare_closed_loop(
+        named,
+        style=style,
+        baseline=args.baseline,
+        episodes=args.episodes,
+        suite=args.suite,
+        replan_hz=args.replan_hz,
+        duration_s=args.duration,
+        seed=args.seed,
+        k=args.k,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    table = closed_loop_table({n: r["summary"] for n, r in out["planners"].items()})
+    styled = style_table(out)
     if args.out:
         od = Path(args.out)
         od.mkdir(parents=True, exist_ok=True)
         (od / "closed_loop.json").write_text(jsonio.dumps(out, indent=2))
-        (od / "closed_loop.md").write_text(closed_loop_table({n: r["summary"] for n, r in results.items()}) + "\n")
-        out["plot"] = str(save_closed_loop_plot(runs, od / "closed_loop_distributions.png"))
+        (od / "closed_loop.md").write_text(table + "\n" + (f"\n{styled}\n" if styled else ""))
+        out["plot"] = str(save_closed_loop_plot(runs, od / "closed_loop_distributions.png", profiles))
     if args.json:
         print(jsonio.dumps(out))
         return 0
@@ -266,7 +287,10 @@ def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
         f"closed loop on {args.suite}: {args.episodes} episodes, replanning at {args.replan_hz} Hz, "
         f"{args.duration} s each"
     )
-    print(closed_loop_table({n: r["summary"] for n, r in results.items()}))
+    print(table)
+    if styled:
+        print()
+        print(styled)
     if "plot" in out:
         print(f"plot: {out['plot']}")
     return 0
@@ -563,6 +587,19 @@ def build_parser() -> argparse.ArgumentParser:
     cl.add_argument("--k", type=POS_INT, default=8, help="samples per plan (EM-aggregated)")
     cl.add_argument("--workers", type=POS_INT, default=1, help="episode worker processes")
     cl.add_argument("--threads", type=POS_INT, default=1)
+    cl.add_argument(
+        "--style",
+        action="append",
+        default=None,
+        help="target style (envs/styles) of every planner, or PLANNER=STYLE (repeat): the style's IDM/MOBIL "
+        "profile drives the same episodes and the closed-loop style oracle scores the planner (the share of "
+        "episodes whose mean speed and median headway move toward the profile's)",
+    )
+    cl.add_argument(
+        "--baseline",
+        default=None,
+        help="with --style: the planner NAME the oracle measures the move from (default: the normal profile)",
+    )
     cl.add_argument("--out", default=None, help="folder for closed_loop.json/.md and the distributions plot")
     cl.add_argument("--json", action="store_true")
     cl.add_argument("--quiet", action="store_true")

@@ -130,6 +130,8 @@ def test_cli_closed_loop(tiny_planner_dir, tmp_path):
             "1",
             "--k",
             "2",
+            "--style",
+            "aggressive",
             "--out",
             str(tmp_path / "cl"),
             "--json",
@@ -145,6 +147,13 @@ def test_cli_closed_loop(tiny_planner_dir, tmp_path):
     for k in ("pdms", "nc", "dac", "ep", "ttc", "c", "collision_rate", "mean_speed", "headway_median"):
         assert k in s
     assert s["episodes"] == 2
+    oracle = out["style"]["oracle"]["tiny"]
+    assert out["style"]["baseline"] == "the normal profile" and oracle["episodes"] == 2
+    assert oracle["target"] == "aggressive"
+    assert 0.0 <= oracle["toward_both"] <= 1.0
+    assert set(out["style"]["profiles"]) == {"normal", "aggressive"}
+    assert out["style"]["profiles"]["aggressive"]["mean_speed"] > out["style"]["profiles"]["normal"]["mean_speed"]
+    assert "Closed-loop style oracle" in (tmp_path / "cl" / "closed_loop.md").read_text()
     assert (tmp_path / "cl" / "closed_loop.md").is_file() and (
         tmp_path / "cl" / "closed_loop_distributions.png"
     ).is_file()
@@ -155,3 +164,28 @@ def test_cli_closed_loop(tiny_planner_dir, tmp_path):
         timeout=120,
     )
     assert bad.returncode != 0 and "no planner checkpoint" in bad.stderr
+
+
+def test_profile_rollout_forks_the_warmup_and_the_style_changes_the_driving():
+    from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+    from trajhf_rl.envs.closed_loop import profile_rollout, reference_rollout
+
+    suite = ScenarioSuite.load("highway")
+    normal = StyleProfile.load("normal")
+    start = int(round(suite.warmup_s * suite.simulation_frequency))
+    frames = start + 101  # 10 s after the warm-up
+    fast, slow = [], []
+    for seed in (0, 1, 2):
+        ref = profile_rollout(suite, seed, normal, frames)
+        np.testing.assert_array_equal(ref["x"], reference_rollout(suite, seed, normal, frames))
+        runs = {
+            name: profile_rollout(suite, seed, StyleProfile.load(name), frames, warmup=normal, switch_frame=start)
+            for name in ("aggressive", "defensive")
+        }
+        for r in runs.values():  # the same warm-up, frame for frame, up to the fork
+            np.testing.assert_array_equal(r["x"][: start + 1], ref["x"][: start + 1])
+            np.testing.assert_array_equal(r["speed"][: start + 1], ref["speed"][: start + 1])
+        drive = slice(start + 1, None)
+        fast.append(runs["aggressive"]["speed"][drive].mean() - ref["speed"][drive].mean())
+        slow.append(runs["defensive"]["speed"][drive].mean() - ref["speed"][drive].mean())
+    assert np.mean(fast) > 0.5 and np.mean(slow) < -0.5

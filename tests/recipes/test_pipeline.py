@@ -22,6 +22,9 @@ TINY = [
     "finetune.regularizer_scenes=2",
     "evaluate.k=2",
     "evaluate.max_scenes=4",
+    "closed_loop.episodes=2",
+    "closed_loop.duration_s=1.0",
+    "closed_loop.workers=1",
     "threads=1",
 ]
 
@@ -58,6 +61,13 @@ def test_pipeline_end_to_end_and_resume(tiny_run):
     assert (out / "report" / "learning_curves.png").is_file() and "learning_curves.png" in (
         out / "report" / "results.md"
     ).read_text()
+    # the closed loop: both planners on the same 2 episodes, the finetuned one's style oracle against w/o FT
+    cl = res["closed_loop"]
+    assert set(cl["planners"]) == {"w/o FT", name} and cl["style"]["baseline"] == "w/o FT"
+    assert cl["style"]["oracle"][name]["target"] == "aggressive" and cl["style"]["oracle"][name]["episodes"] == 2
+    md = (out / "report" / "results.md").read_text()
+    assert "## Closed loop (highway, 2 episodes of 1 s" in md and "Closed-loop style oracle" in md
+    assert (out / "report" / "closed_loop.json").is_file() and (out / "report" / cl["plot"]).is_file()
     again = _recipe().main(["style=aggressive", f"out={out}", *TINY])
     assert all(v == "kept" for v in again["stages"].values())
     assert json.loads((out / "report" / "results.json").read_text())["style"] == "aggressive"

@@ -422,18 +422,51 @@ def reference_rollout(suite: ScenarioSuite, seed: int, profile: StyleProfile, fr
 
     After a crash the position is held (the reference makes no more progress).
     """
+    return profile_rollout(suite, seed, profile, frames)["x"]
+
+
+def profile_rollout(
+    suite: ScenarioSuite,
+    seed: int,
+    profile: StyleProfile,
+    frames: int,
+    *,
+    warmup: StyleProfile | None = None,
+    switch_frame: int = 0,
+) -> dict[str, np.ndarray]:
+    """An IDM/MOBIL profile driving the seeded episode: per frame ``x``, ``speed`` and ``headway`` [frames].
+
+    With ``warmup``, that profile drives the first ``switch_frame`` frames and ``profile`` takes
+    over from there (the closed-loop episode's warm-up, then the style's driver in the planner's
+    place): the closed-loop style oracle compares a planner with it on the same traffic. After a
+    crash the ego is held (position, speed 0, headway NaN).
+
+    Example:
+        >>> suite = ScenarioSuite.load("highway")  # doctest: +SKIP
+        >>> r = profile_rollout(suite, 0, StyleProfile.load("aggressive"), 230,
+        ...                     warmup=StyleProfile.load("normal"), switch_frame=30)  # doctest: +SKIP
+        >>> r["speed"][30:].mean() > profile_rollout(suite, 0, StyleProfile.load("normal"), 230)["speed"][30:].mean()  # doctest: +SKIP
+        True
+    """
     env = make_env(suite, seed)
-    road, ego = install_ego(env, profile)
+    road, ego = install_ego(env, warmup if warmup is not None and switch_frame > 0 else profile)
     dt, freq = 1.0 / suite.simulation_frequency, int(suite.simulation_frequency)
     prune_vehicles(road, ego, suite.prune)  # the same pruning as the planner's episode: identical warm-ups
-    out = np.zeros(frames)
+    out = {k: np.full(frames, np.nan) for k in ("x", "speed", "headway")}
+    fork = warmup is not None and switch_frame > 0
     for f in range(frames):
         if f > 0 and not ego.crashed:
             road.act()
             road.step(dt)
             if f % freq == 0:
                 prune_vehicles(road, ego, suite.prune)
-        out[f] = ego.position[0]
+        out["x"][f] = ego.position[0]
+        out["speed"][f] = 0.0 if ego.crashed else ego.speed
+        if not ego.crashed:
+            out["headway"][f] = _leader_headway(road, ego)
+        if fork and f == switch_frame:  # from this frame's action on (the planner's first): the profile drives,
+            ego.__class__ = profile.vehicle_class()  # the same fork as the switch episodes' styled futures
+            ego.target_speed = profile.target_speed
     env.close()
     return out
 

@@ -1,8 +1,16 @@
 """Closed-loop evaluation of planners: seeded episodes, PDMS-style scores, a table and plots.
 
+Besides PDMS, the closed-loop *style oracle* (:func:`style_oracle`) says whether a planner drives
+in a target style: the style's IDM/MOBIL profile drives the same seeded episodes after the same
+warm-up (:func:`profile_episodes`), and an episode counts when the planner's mean speed and
+median time headway both move from a baseline's (the normal profile, or another planner on the
+same seeds) toward the profile's (docs/closed_loop.md).
+
 Example:
     >>> res = evaluate_closed_loop("runs/pretrain/model", episodes=50)  # doctest: +SKIP
     >>> res["summary"]["pdms"], res["summary"]["mean_speed"]  # doctest: +SKIP
+    >>> prof = profile_episodes("aggressive", episodes=50)  # doctest: +SKIP
+    >>> style_oracle(res["logs"], prof, profile_episodes("normal", episodes=50))["toward_both"]  # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -14,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from trajhf_rl.evaluation.pdms import summarize
+from trajhf_rl.evaluation.pdms import _ci, summarize
 
 _WORKER: dict = {}
 
@@ -83,6 +91,240 @@ def evaluate_closed_loop(
     }
 
 
+def _profile_task(args: tuple) -> dict:
+    from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+    from trajhf_rl.envs.closed_loop import profile_rollout
+
+    suite_name, seed, profile, warmup, duration_s = args
+    suite = ScenarioSuite.load(suite_name)
+    freq = int(suite.simulation_frequency)
+    start = int(round(suite.warmup_s * freq))
+    frames = start + int(round(duration_s * freq)) + 1
+    r = profile_rollout(
+        suite, seed, StyleProfile.load(profile), frames, warmup=StyleProfile.load(warmup), switch_frame=start
+    )
+    return {"seed": seed, "start_frame": start, "speed": r["speed"], "headway": r["headway"], "x": r["x"]}
+
+
+def profile_episodes(
+    profile: str,
+    *,
+    episodes: int = 50,
+    suite: str = "highway",
+    duration_s: float = 20.0,
+    seed: int = 0,
+    warmup: str = "normal",
+    workers: int = 1,
+) -> list[dict]:
+    """The IDM/MOBIL ``profile`` in the planner's seat on the closed-loop episodes' seeds.
+
+    ``warmup`` drives the suite's warm-up (as in :class:`~trajhf_rl.envs.closed_loop.ClosedLoopDriving`),
+    then ``profile`` drives ``duration_s`` seconds. Returns per episode ``{"seed", "start_frame",
+    "speed" [F], "headway" [F], "x" [F]}``, the input of :func:`style_oracle`.
+    """
+    tasks = [(suite, seed + i, profile, warmup, float(duration_s)) for i in range(episodes)]
+    if workers <= 1:
+        return [_profile_task(t) for t in tasks]
+    with ProcessPoolExecutor(workers) as ex:
+        return list(ex.map(_profile_task, tasks))
+
+
+def _episode_frames(run) -> dict:
+    """An :class:`~trajhf_rl.envs.closed_loop.EpisodeLog` or a :func:`profile_episodes` entry as arrays."""
+    if isinstance(run, dict):
+        return run
+    return {"seed": run.seed, "start_frame": run.start_frame, "speed": run.ego[:, 3], "headway": run.headway}
+
+
+def _speed_headway(run: dict, stop: int) -> tuple[float, float]:
+    drive = slice(run["start_frame"], stop)
+    hw = run["headway"][drive]
+    hw = hw[np.isfinite(hw)]
+    return float(np.mean(run["speed"][drive])), float(np.median(hw)) if len(hw) else float("nan")
+
+
+def style_oracle(planner: list, style: list, baseline: list, *, min_delta: float = 0.0) -> dict:
+    """The closed-loop style oracle: does a planner drive toward a style's profile, episode by episode?
+
+    ``planner``, ``style`` and ``baseline`` are runs on the same seeds (episode logs of a planner, or
+    :func:`profile_episodes`). Per episode, over the frames all three drove (a collision ends a
+    planner's episode early), the mean speed v and the median time headway h to the leader: the
+    episode moves toward the style in speed when v_planner - v_baseline has the sign of v_style -
+    v_baseline (and is larger than ``min_delta`` in size), in headway likewise; ``toward_both`` is the
+    share of episodes that move toward it in both (headway only counts where all three had a
+    leader within 100 m; an episode without one is judged on speed). Also the mean speed
+    difference and the median headway difference against the baseline, for the planner and for
+    the style's profile, with normal 95 % intervals of the mean.
+
+    Example:
+        >>> ep = lambda v, h: {"seed": 0, "start_frame": 0, "speed": np.full(5, v), "headway": np.full(5, h)}
+        >>> r = style_oracle([ep(24.0, 1.5)], [ep(28.0, 1.0)], [ep(22.0, 2.0)])
+        >>> r["toward_speed"], r["toward_headway"], r["toward_both"], r["delta_speed"]
+        (1.0, 1.0, 1.0, 2.0)
+    """
+    if not len(planner) == len(style) == len(baseline):
+        raise ValueError(
+            f"style_oracle: the runs must cover the same episodes, got {len(planner)} planner, {len(style)} style "
+            f"and {len(baseline)} baseline episodes"
+        )
+    sp, hw, both, dv, dh, sv, sh = [], [], [], [], [], [], []
+    for p, s, b in zip(planner, style, baseline):
+        p, s, b = _episode_frames(p), _episode_frames(s), _episode_frames(b)
+        if not p["seed"] == s["seed"] == b["seed"]:
+            raise ValueError(f"style_oracle: episode seeds differ ({p['seed']}, {s['seed']}, {b['seed']})")
+        stop = min(len(p["speed"]), len(s["speed"]), len(b["speed"]))
+        if stop <= p["start_frame"]:
+            continue
+        (vp, hp), (vs, hs), (vb, hb) = (_speed_headway(r, stop) for r in (p, s, b))
+        ok_v = (vp - vb) * np.sign(vs - vb) > min_delta
+        sp.append(ok_v)
+        dv.append(vp - vb)
+        sv.append(vs - vb)
+        if np.isfinite([hp, hs, hb]).all():
+            ok_h = (hp - hb) * np.sign(hs - hb) > min_delta
+            hw.append(ok_h)
+            dh.append(hp - hb)
+            sh.append(hs - hb)
+            both.append(ok_v and ok_h)
+        else:
+            both.append(ok_v)
+    if not sp:
+        raise ValueError("style_oracle: no episode was driven by the planner")
+    m = lambda v: float(np.mean(v)) if len(v) else float("nan")  # noqa: E731
+    return {
+        "episodes": len(sp),
+        "toward_speed": m(sp),
+        "toward_headway": m(hw),
+        "toward_both": m(both),
+        "delta_speed": m(dv),
+        "delta_speed_ci95": _ci(dv),
+        "delta_headway": m(dh),
+        "delta_headway_ci95": _ci(dh),
+        "style_delta_speed": m(sv),
+        "style_delta_headway": m(sh),
+    }
+
+
+def profile_summary(runs: list[dict]) -> dict:
+    """Mean speed and headway quantiles over a profile's driven frames (the planners' table columns)."""
+    sp = np.concatenate([r["speed"][r["start_frame"] :] for r in runs])
+    hw = np.concatenate([r["headway"][r["start_frame"] :] for r in runs])
+    hw = hw[np.isfinite(hw)]
+    q = np.percentile(hw, [25, 50, 75]) if len(hw) else [float("nan")] * 3
+    return {
+        "episodes": len(runs),
+        "mean_speed": float(sp.mean()),
+        "headway_median": float(q[1]),
+        "headway_q25": float(q[0]),
+        "headway_q75": float(q[2]),
+        "headway_share_under_1s": float((hw < 1.0).mean()) if len(hw) else float("nan"),
+    }
+
+
+def style_table(results: dict) -> str:
+    """A Markdown table of :func:`compare_closed_loop`'s style oracle ("" without one): per planner its
+    target style, the move from the baseline in mean speed and median headway (the target profile's
+    own move beside it) and the shares of episodes that move toward the target; then the profiles'
+    speed and headway on the same episodes."""
+    st = results.get("style")
+    if not st:
+        return ""
+    lines = [
+        f"Closed-loop style oracle, against {st['baseline']} on the same episodes (profile: the target style's "
+        "IDM/MOBIL driver after the same warm-up):",
+        "",
+        "| planner | target | episodes | mean speed - baseline (m/s) | profile's | median headway - baseline (s) "
+        "| profile's | toward the target: speed | headway | both |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, o in st["oracle"].items():
+        lines.append(
+            f"| {name} | {o['target']} | {o['episodes']} | {o['delta_speed']:+.2f} ± {o['delta_speed_ci95']:.2f} | "
+            f"{o['style_delta_speed']:+.2f} | {o['delta_headway']:+.2f} ± {o['delta_headway_ci95']:.2f} | "
+            f"{o['style_delta_headway']:+.2f} | {o['toward_speed']:.2f} | {o['toward_headway']:.2f} | "
+            f"{o['toward_both']:.2f} |"
+        )
+    lines += ["", "| profile | episodes | mean speed (m/s) | headway median [IQR] (s) | headway < 1 s |"]
+    lines.append("|---|---|---|---|---|")
+    for name, s in st["profiles"].items():
+        lines.append(
+            f"| {name} | {s['episodes']} | {s['mean_speed']:.2f} | {s['headway_median']:.2f} "
+            f"[{s['headway_q25']:.2f}, {s['headway_q75']:.2f}] | {s['headway_share_under_1s']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+def compare_closed_loop(
+    checkpoints: dict[str, str | os.PathLike],
+    *,
+    style: str | dict[str, str] | None = None,
+    baseline: str | None = None,
+    episodes: int = 50,
+    suite: str = "highway",
+    replan_hz: float = 2.0,
+    duration_s: float = 20.0,
+    seed: int = 0,
+    k: int = 8,
+    workers: int = 1,
+    progress: bool = True,
+) -> tuple[dict, dict[str, list], dict[str, list[dict]]]:
+    """Every planner on the same seeded episodes, and with ``style`` the closed-loop style oracle.
+
+    ``style``: one target style for every planner, or ``{planner: style}`` (planners left out get
+    no oracle). ``baseline``: the planner (a key of ``checkpoints``) the oracle measures the move
+    from; None: the ``normal`` profile, the warm-up's driver, continuing in the planner's place.
+    Returns ``(results, runs, profiles)``: the JSON-ready results (``planners``: each planner's
+    settings and :func:`~trajhf_rl.evaluation.pdms.summarize` summary; ``style``: the oracle per
+    planner and the profiles' summaries), the episode logs per planner and the profiles' runs (for
+    :func:`save_closed_loop_plot`).
+
+    Example:
+        >>> res, runs, prof = compare_closed_loop(  # doctest: +SKIP
+        ...     {"w/o FT": "runs/pipeline-aggressive/pretrain/model",
+        ...      "aggressive": "runs/pipeline-aggressive/finetune/model"},
+        ...     style={"aggressive": "aggressive"}, baseline="w/o FT", episodes=10)
+        >>> print(style_table(res))  # doctest: +SKIP
+    """
+    if baseline is not None and baseline not in checkpoints:
+        raise ValueError(f"baseline {baseline!r} is not one of the planners {sorted(checkpoints)}")
+    targets = {n: style for n in checkpoints} if isinstance(style, str) else dict(style or {})
+    unknown = sorted(set(targets) - set(checkpoints))
+    if unknown:
+        raise ValueError(f"style names planners {unknown} that are not among {sorted(checkpoints)}")
+    results: dict = {"suite": suite, "episodes": episodes, "replan_hz": replan_hz, "duration_s": duration_s}
+    planners, runs = {}, {}
+    for name, path in checkpoints.items():
+        r = evaluate_closed_loop(
+            path,
+            episodes=episodes,
+            suite=suite,
+            replan_hz=replan_hz,
+            duration_s=duration_s,
+            seed=seed,
+            k=k,
+            workers=workers,
+            progress=progress,
+            name=name,
+        )
+        runs[name] = r.pop("logs")
+        planners[name] = r
+    results["planners"] = planners
+    profiles: dict[str, list[dict]] = {}
+    targets.pop(baseline, None)
+    if targets:
+        kw = {"episodes": episodes, "suite": suite, "duration_s": duration_s, "seed": seed, "workers": workers}
+        for name in ["normal", *dict.fromkeys(targets.values())]:
+            if name not in profiles:
+                profiles[name] = profile_episodes(name, **kw)
+        base = runs[baseline] if baseline is not None else profiles["normal"]
+        results["style"] = {
+            "baseline": baseline or "the normal profile",
+            "oracle": {n: {"target": t, **style_oracle(runs[n], profiles[t], base)} for n, t in targets.items()},
+            "profiles": {n: profile_summary(p) for n, p in profiles.items()},
+        }
+    return results, runs, profiles
+
+
 COLUMNS = (
     ("PDMS", "pdms"),
     ("NC", "nc"),
@@ -116,25 +358,29 @@ def closed_loop_table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def save_closed_loop_plot(runs: dict[str, list], path: str | os.PathLike) -> Path:
-    """Speed and time-headway distributions of the planner-driven frames, one line per planner."""
+def save_closed_loop_plot(
+    runs: dict[str, list], path: str | os.PathLike, profiles: dict[str, list[dict]] | None = None
+) -> Path:
+    """Speed and time-headway distributions of the planner-driven frames, one line per planner, and
+    dashed lines for the IDM/MOBIL ``profiles`` (:func:`profile_episodes`) driving the same episodes."""
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for name, logs in runs.items():
-        sp = np.concatenate([lg.ego[lg.start_frame :, 3] for lg in logs])
-        hw = np.concatenate([lg.headway[lg.start_frame :] for lg in logs])
+    series = [(name, [_episode_frames(r) for r in logs], "-") for name, logs in runs.items()]
+    series += [(f"{name} profile", prof, "--") for name, prof in (profiles or {}).items()]
+    for name, eps, style in series:
+        sp = np.concatenate([r["speed"][r["start_frame"] :] for r in eps])
+        hw = np.concatenate([r["headway"][r["start_frame"] :] for r in eps])
         hw = hw[np.isfinite(hw)]
-        axes[0].hist(sp, bins=np.linspace(10, 35, 51), histtype="step", density=True, label=name, linewidth=1.5)
-        axes[1].hist(
-            hw.clip(max=8), bins=np.linspace(0, 8, 41), histtype="step", density=True, label=name, linewidth=1.5
-        )
+        kw = {"histtype": "step", "density": True, "label": name, "linewidth": 1.5, "linestyle": style}
+        axes[0].hist(sp, bins=np.linspace(10, 35, 51), **kw)
+        axes[1].hist(hw.clip(max=8), bins=np.linspace(0, 8, 41), **kw)
     axes[0].set_xlabel("ego speed (m/s)")
     axes[1].set_xlabel("time headway to the leader (s, clipped at 8)")
     for ax in axes:
         ax.set_ylabel("density")
         ax.legend(fontsize=8)
-    fig.suptitle("closed loop: planner-driven frames")
+    fig.suptitle("closed loop: planner-driven frames (dashed: IDM/MOBIL profiles on the same episodes)")
     from trajhf_rl.evaluation.plots import save_figure
 
     return save_figure(fig, path)

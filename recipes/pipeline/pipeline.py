@@ -462,7 +462,8 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
         results["splits"][split_name] = row
     cc = cfg["closed_loop"]
     if int(cc["episodes"]) > 0:  # the planners in the loop, and whether the finetuned one drives in the style
-        results["closed_loop"] = closed_loop(cc, {"w/o FT": pre / "model", name: ft / "model"}, name, style, out, progress)
+        planners = {"w/o FT": pre / "model", name: ft / "model"}
+        results["closed_loop"] = closed_loop(cc, planners, name, style, out, progress)
     results["reward_model"] = {
         k: v for k, v in json.loads((rm / "results.json").read_text()).items() if k != "calibration"
     }

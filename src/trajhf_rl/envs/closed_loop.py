@@ -443,9 +443,9 @@ def profile_rollout(
 
     Example:
         >>> suite = ScenarioSuite.load("highway")  # doctest: +SKIP
-        >>> r = profile_rollout(suite, 0, StyleProfile.load("aggressive"), 230,
-        ...                     warmup=StyleProfile.load("normal"), switch_frame=30)  # doctest: +SKIP
-        >>> r["speed"][30:].mean() > profile_rollout(suite, 0, StyleProfile.load("normal"), 230)["speed"][30:].mean()  # doctest: +SKIP
+        >>> normal = StyleProfile.load("normal")  # doctest: +SKIP
+        >>> r = profile_rollout(suite, 0, StyleProfile.load("aggressive"), 230, warmup=normal, switch_frame=30)  # doctest: +SKIP
+        >>> r["speed"][30:].mean() > profile_rollout(suite, 0, normal, 230)["speed"][30:].mean()  # doctest: +SKIP
         True
     """
     env = make_env(suite, seed)

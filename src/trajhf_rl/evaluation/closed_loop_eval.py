@@ -168,7 +168,7 @@ def style_oracle(planner: list, style: list, baseline: list, *, min_delta: float
             f"and {len(baseline)} baseline episodes"
         )
     sp, hw, both, dv, dh, sv, sh = [], [], [], [], [], [], []
-    for p, s, b in zip(planner, style, baseline):
+    for p, s, b in zip(planner, style, baseline, strict=True):
         p, s, b = _episode_frames(p), _episode_frames(s), _episode_frames(b)
         if not p["seed"] == s["seed"] == b["seed"]:
             raise ValueError(f"style_oracle: episode seeds differ ({p['seed']}, {s['seed']}, {b['seed']})")

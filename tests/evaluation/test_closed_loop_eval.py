@@ -56,8 +56,13 @@ def test_style_table_and_profile_summary():
     s = profile_summary(runs)
     assert s["mean_speed"] == pytest.approx(25.0) and s["headway_share_under_1s"] == pytest.approx(0.5)
     o = style_oracle(runs, [ep(0, [31, 31], [0.4, 0.4])], [ep(0, [25, 25], [1.0, 1.0])])
-    res = {"style": {"baseline": "the normal profile", "oracle": {"tiny": {"target": "aggressive", **o}},
-                     "profiles": {"aggressive": s}}}
+    res = {
+        "style": {
+            "baseline": "the normal profile",
+            "oracle": {"tiny": {"target": "aggressive", **o}},
+            "profiles": {"aggressive": s},
+        }
+    }
     md = style_table(res)
     assert "| tiny | aggressive | 1 | +0.00 ± nan | +6.00 |" in md and "| aggressive | 1 | 25.00 |" in md
     assert style_table({}) == ""

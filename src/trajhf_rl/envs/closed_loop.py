@@ -444,7 +444,8 @@ def profile_rollout(
     Example:
         >>> suite = ScenarioSuite.load("highway")  # doctest: +SKIP
         >>> normal = StyleProfile.load("normal")  # doctest: +SKIP
-        >>> r = profile_rollout(suite, 0, StyleProfile.load("aggressive"), 230, warmup=normal, switch_frame=30)  # doctest: +SKIP
+        >>> aggressive = StyleProfile.load("aggressive")  # doctest: +SKIP
+        >>> r = profile_rollout(suite, 0, aggressive, 230, warmup=normal, switch_frame=30)  # doctest: +SKIP
         >>> r["speed"][30:].mean() > profile_rollout(suite, 0, normal, 230)["speed"][30:].mean()  # doctest: +SKIP
         True
     """

@@ -12,6 +12,8 @@ results.json, results.md and plots. Every number in the report is computed here.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import math
 import subprocess
@@ -187,7 +189,9 @@ def run_finetune(cfg: dict, job: dict) -> dict:
     out = job_dir(cfg, job)
     args = finetune_args(cfg, job["style"], job["objective"], job["seed"], out, job["extra"])
     recorded = out / "args.json"
-    if recorded.is_file() and json.loads(recorded.read_text()) != args:  # the job changed: run it again
+    base, _ = style_entry(cfg, job["style"])
+    record = {"args": args, "code": code_key(), "inputs": inputs_fingerprint(str(base))}
+    if recorded.is_file() and json.loads(recorded.read_text()) != record:  # the job, code or inputs changed: rerun
         import shutil
 
         shutil.rmtree(out)
@@ -201,7 +205,7 @@ def run_finetune(cfg: dict, job: dict) -> dict:
             time.sleep(5)
         else:
             return {**job, "seconds": 0.0, "skipped": True}
-    recorded.write_text(json.dumps(args))
+    recorded.write_text(json.dumps(record))
     t0 = time.perf_counter()
     with open(out / "stdout.log", "w") as log:
         r = subprocess.run(
@@ -260,7 +264,12 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     base, target = style_entry(cfg, style)
     cache = Path(cfg["out"]) / "eval" / style / tag / f"seed{seed}.json"
     jd = job_dir(cfg, {"style": style, "tag": tag, "seed": seed})
-    key = ((jd / "args.json").read_text() if tag != "wo_ft" else str(base)) + json.dumps([cfg["evaluate"], SPLITS])
+    key = (
+        (jd / "args.json").read_text()
+        if tag != "wo_ft"
+        else json.dumps([str(base), code_key(), inputs_fingerprint(str(base))])
+    )
+    key += json.dumps([cfg["evaluate"], SPLITS])
     ref_files = [
         Path(cfg["out"]) / "eval" / style / "wo_ft" / f"plans_seed{seed}_{sp}.pt" for sp in ("style", "normal")
     ]
@@ -517,12 +526,16 @@ def main(argv: list[str] | None = None) -> dict:
         return [evals[(style, tag, sd)] for sd in seeds if (style, tag, sd) in evals and (n is None or sd < n)]
 
     results: dict = {"config": cfg, "code_version": code_version(), "styles": {}, "ablations": {}}
+    results["config_hash"] = config_hash(cfg)
     md = [
         "# Results: TrajHF comparisons and ablations on our data",
         "",
-        f"Code version `{results['code_version']}`. Written by `recipes/pipeline/experiment.py` from the runs in "
-        f"`{out}`; every figure is the mean over {len(seeds)} seeds with a 95 % Student-t interval "
-        "(± half-width). BOE is against w/o FT on the same scenes: BOE = wins + ties, with both shares "
+        f"Code version `{results['code_version']}`, config hash `{results['config_hash']}` (every run and "
+        "evaluation cache is keyed by the code, its arguments and a hash of the pipeline folder's planner, reward "
+        "models and data cards, so every figure below comes from this code). Written by "
+        f"`recipes/pipeline/experiment.py` from the runs in `{out}`; every figure is the mean over {len(seeds)} "
+        "seeds with a 95 % Student-t interval (± half-width). BOE is against w/o FT on the same scenes: "
+        "BOE = wins + ties, with both shares "
         "beside it. `KL to ref` and `group reward std` are the means over the last 10 RL iterations.",
         "",
         "Rows: " + "; ".join(f"`{row_spec(cfg, t)['name']}` ({row_doc(cfg, t)})" for t in cfg["rows"]) + ".",
@@ -687,6 +700,46 @@ def code_version() -> str:
         return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except OSError:
         return "unknown"
+
+
+@functools.cache
+def code_key() -> str:
+    """What the caches are keyed by: :func:`code_version`, and with uncommitted changes to the code a
+    hash of them (the diff and the untracked files), so that editing the code reruns every job."""
+    v = code_version()
+    if not v.endswith("+dirty"):
+        return v
+    h = hashlib.sha256()
+    for cmd in (
+        ["git", "diff", "HEAD", "--", "src", "recipes", "envs"],
+        ["git", "ls-files", "--others", "--exclude-standard", "src", "recipes", "envs"],
+    ):
+        h.update(subprocess.run(cmd, cwd=REPO, capture_output=True).stdout)
+    return f"{v}:{h.hexdigest()[:12]}"
+
+
+@functools.cache
+def inputs_fingerprint(base: str) -> str:
+    """A hash of what a pipeline folder gives every job: the pretrained planner, reward model and
+    judge weights and the cards of D_p and the data splits (a folder generated again reruns the jobs)."""
+    b = Path(base)
+    h = hashlib.sha256()
+    files = [*sorted(b.glob("pretrain/model/*")), *sorted(b.glob("reward_model/model/*"))]
+    files += [
+        *sorted(b.glob("judge_model/model/*")),
+        *sorted(b.glob("dp*/card.json")),
+        *sorted(b.glob("data/*/card.json")),
+    ]
+    for f in files:
+        if f.is_file():
+            h.update(str(f.relative_to(b)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def config_hash(cfg: dict) -> str:
+    """A short hash of the experiment's resolved config (the report's header names it)."""
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _rel(path: Path, cfg: dict) -> str:

@@ -132,7 +132,7 @@ def test_pipeline_forwards_whole_stage_sections(tmp_path):
         _recipe().main(["style=aggressive", f"out={tmp_path / 'b'}", *TINY, "pretrain.bogus=1"])
 
 
-def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path):
+def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monkeypatch):
     """Two seeds of SL and RL alone plus an ablation on a tiny pipeline folder; a changed job reruns."""
     base = tiny_run[0]
     out = tmp_path / "exp"
@@ -183,6 +183,20 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path):
     changed = exp.main([*args, "dpo_beta_sweep={style: aggressive, values: [6.0]}"])  # one job's arguments changed
     ran = {k for k, v in changed["finetune_seconds"].items() if v > 0}
     assert len(ran) == 1 and "6.0" in next(iter(ran))  # that job runs again, the others are kept
+    assert f"config hash `{changed['config_hash']}`" in (tmp_path / "results.md").read_text()
+    assert changed["config_hash"] != again["config_hash"]
+    monkeypatch.setattr(exp, "code_key", lambda: "another-code-version")  # the code changed: every job reruns
+    redone = exp.main([*args, "dpo_beta_sweep={style: aggressive, values: [6.0]}"])
+    assert all(v > 0 for v in redone["finetune_seconds"].values())
+
+
+def test_experiment_inputs_fingerprint_follows_the_pipeline_folder(tmp_path):
+    exp = load_recipe("pipeline/experiment")
+    (tmp_path / "pretrain" / "model").mkdir(parents=True)
+    (tmp_path / "pretrain" / "model" / "model.safetensors").write_bytes(b"weights a")
+    a = exp.inputs_fingerprint.__wrapped__(str(tmp_path))
+    (tmp_path / "pretrain" / "model" / "model.safetensors").write_bytes(b"weights b")  # generated again
+    assert exp.inputs_fingerprint.__wrapped__(str(tmp_path)) != a
 
 
 def test_pipeline_source_errors(tmp_path):

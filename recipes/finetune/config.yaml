@@ -41,6 +41,8 @@ grpo:
   clip_epsilon: null                # ratio clip (needed for epochs > 1)
   epochs: 1
   lr: 1.0e-4                        # the learning rate of every objective
+  lr_warmup: 0                      # RL iterations of linear lr warm-up (0: none): Adam's first updates move every
+                                    # parameter by about lr whatever the gradient's signal-to-noise (docs/dpgrpo.md)
   std_floor: 0.1                    # std floor of the policy (normalised units)
   bc_chains: 1
   train_encoder: false              # finetune the denoiser only (encoders frozen)
@@ -74,7 +76,8 @@ select:                             # checkpoint selection on validation splits 
                                     # on eval_data's val split (data's without eval_data)
   normal_data: null                 # normal-driving dataset (null: grpo.regularizer_data); its futures are never
   normal_splits: [val, train]       # trained on (the regulariser reads the train split's observations only)
-  clip: 0.5                         # normal figure: mean minADE with every scene clipped at this many metres
+  clip: 0.5                         # normal figure: mean minADE with every scene clipped at this many metres (null:
+                                    # unclipped, the normal test splits' figure)
   max_scenes: 128                   # scenes per set and check (a check: 2 x 128 scenes x K plans, ~4 s on one thread)
 checkpoint:
   every: 10

@@ -147,7 +147,8 @@ def make_selection(cfg: dict, planner, style_val):
     The check samples K plans per scene with a fixed seed (the same noise at every check) and returns
     the style-val ``select.metric`` and the normal figure: the mean over normal-driving scenes of the
     minADE clipped at ``select.clip`` metres (a scene whose normal mode is lost counts ``clip``, however
-    far its samples went, so a few scenes the pretrained planner already misses do not hide it).
+    far its samples went, so a few scenes the pretrained planner already misses do not hide it; null:
+    the plain mean minADE, the figure the normal test splits report).
     """
     sc = cfg.get("select") or {}
     every = int(sc.get("every", 0) or 0)
@@ -165,7 +166,8 @@ def make_selection(cfg: dict, planner, style_val):
     if nds.schema != planner.schema:
         raise ValueError(f"select.normal_data={path}: scene schema differs from the planner's")
     splits = [str(x) for x in (sc.get("normal_splits") or ["val", "train"])]
-    n, clip, k = int(sc.get("max_scenes", 256)), float(sc.get("clip", 0.5)), int(cfg["eval"]["k"])
+    n, k = int(sc.get("max_scenes", 256)), int(cfg["eval"]["k"])
+    clip = float("inf") if sc.get("clip", 0.5) is None else float(sc.get("clip", 0.5))  # null: the plain minADE
     normal = torch.cat([nds.split(x) for x in splits])[:n]
     style = style_val[: min(n, style_val.batch_size[0])]
 
@@ -354,6 +356,7 @@ def main(argv: list[str] | None = None) -> dict:
         )
     if stage == "rl" and it < iterations and spec.online:
         collector = make_collector(env, policy, iterations - it)
+        warmup = int(gc.get("lr_warmup", 0) or 0)
         bar = tqdm(total=iterations, initial=it, desc=obj.name, disable=not cfg["progress"] or not info.is_main)
         tail_file = out / "train_tail.jsonl"  # the last iterations' diagnostics, for summary.json
         t_collect = time.perf_counter()
@@ -363,6 +366,9 @@ def main(argv: list[str] | None = None) -> dict:
             t0 = time.perf_counter()
             obj.estimator(batch)
             m["time/advantage"] = time.perf_counter() - t0
+            if warmup > 0:  # linear warm-up: Adam's first updates are ~lr per parameter whatever the signal
+                for g in opt.param_groups:
+                    g["lr"] = float(gc["lr"]) * min(1.0, (it + 1) / warmup)
             for _ in range(int(gc["epochs"])):
                 t0 = time.perf_counter()
                 losses = obj.loss(batch)
@@ -372,6 +378,7 @@ def main(argv: list[str] | None = None) -> dict:
                 optimizer_step(total, opt, obj.params, info=info, grad_clip=float(gc["grad_clip"]))
                 m["time/backward"] = time.perf_counter() - t0
             it += 1
+            m["train/lr"] = float(opt.param_groups[0]["lr"])
             m.update({f"train/{k}": v.item() for k, v in losses.items()})
             m["train/reward_mean"] = batch.get(("next", "reward"))[..., -1, 0].mean().item()
             if isinstance(reward, SafetyReward):  # the batch's pass rate of each term and its style reward

@@ -244,3 +244,23 @@ def test_safety_weights_wrap_the_reward_and_log_the_terms(setup, tmp_path):
     logs = out / "logs" / "scalars"
     for name in ("train/safety_style", "train/safety_collision", "train/safety_comfort"):
         assert (logs / f"{name}.csv").is_file(), name
+
+
+def test_lr_warmup_ramps_the_learning_rate_linearly(setup, tmp_path):
+    import csv
+
+    out = tmp_path / "warm"
+    _recipe().main([*args(setup, out, iters=4), "refresh.steps=0", "grpo.lr=1e-4", "grpo.lr_warmup=3"])
+    with open(out / "logs" / "scalars" / "train" / "lr.csv") as f:
+        lrs = [float(row[1]) for row in csv.reader(f)]
+    assert lrs == pytest.approx([1e-4 / 3, 2e-4 / 3, 1e-4, 1e-4])  # (i + 1) / 3 of lr, then lr
+
+
+def test_checkpoint_selection_normal_figure_clipped_or_plain(setup, tmp_path):
+    """select.clip null scores the plain mean minADE on the normal scenes, which is at least the clipped one."""
+    common = [*args(setup, tmp_path / "c", iters=0), "refresh.steps=0", "select.every=1"]
+    common.append(f"select.normal_data={setup / 'ds'}")
+    clipped = _recipe().main([*common, "select.clip=0.01"])["selection"]["checks"][0]["normal"]
+    plain = _recipe().main([*common[:2], f"out={tmp_path / 'p'}", *common[3:], "select.clip=null"])
+    plain = plain["selection"]["checks"][0]["normal"]
+    assert clipped <= 0.01 + 1e-9 < plain

@@ -41,6 +41,8 @@ grpo:
   clip_epsilon: null                # ratio clip (needed for epochs > 1)
   epochs: 1
   lr: 1.0e-4                        # the learning rate of every objective
+  betas: [0.9, 0.999]               # Adam's (momentum, second moment); a lower momentum damps the oscillation of the
+                                    # policy between the reward's push and the KL's pull (docs/dpgrpo.md)
   lr_warmup: 0                      # RL iterations of linear lr warm-up (0: none): Adam's first updates move every
                                     # parameter by about lr whatever the gradient's signal-to-noise (docs/dpgrpo.md)
   std_floor: 0.1                    # std floor of the policy (normalised units)

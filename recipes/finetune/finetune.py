@@ -277,7 +277,7 @@ def main(argv: list[str] | None = None) -> dict:
         reg_source = make_regularizer_source(cfg, planner.schema, seed=seed, rank=info.rank)
     ctx = ObjectiveContext(cfg, planner, train, policy, device, seed, info.rank, reg_source)
     obj = make_objective(cfg["objective"], ctx)
-    opt = make_optimizer(obj.params, lr=float(gc["lr"]))
+    opt = make_optimizer(obj.params, lr=float(gc["lr"]), betas=tuple(gc.get("betas") or (0.9, 0.999)))
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
     selector, select_figures = make_selection(cfg, planner, style_val)
 

@@ -37,13 +37,18 @@ def unique_parameters(params) -> list[torch.nn.Parameter]:
     return out
 
 
-def make_optimizer(params, lr: float, kind: str = "adam") -> torch.optim.Optimizer:
+def make_optimizer(
+    params, lr: float, kind: str = "adam", betas: tuple[float, float] = (0.9, 0.999)
+) -> torch.optim.Optimizer:
     """Adam (or AdamW) over ``params``, each exactly once (see :func:`unique_parameters`)."""
     params = unique_parameters(params)
+    betas = (float(betas[0]), float(betas[1]))
+    if not (0.0 <= betas[0] < 1.0 and 0.0 <= betas[1] < 1.0):
+        raise ValueError(f"Adam betas must lie in [0, 1), got {betas}")
     if kind == "adam":
-        return torch.optim.Adam(params, lr=lr)
+        return torch.optim.Adam(params, lr=lr, betas=betas)
     if kind == "adamw":
-        return torch.optim.AdamW(params, lr=lr)
+        return torch.optim.AdamW(params, lr=lr, betas=betas)
     raise ValueError(f"optimiser kind must be 'adam' or 'adamw', got {kind!r}")
 
 

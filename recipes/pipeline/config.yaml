@@ -30,7 +30,9 @@ data:
                                     # the style from the history, and D_p barely differs from its samples)
   mixture_scenes: 3000              # pretraining set size
   style_scenes: 2000                # target-style scenes (with the normal counterfactual, for mining)
-  normal_scenes: 500                # the normal test split
+  normal_scenes: 1500               # normal driving: the regulariser's normal scenes (train), the checkpoint selection's
+                                    # normal figure (val) and the normal-episode test split (~150 scenes; with 500 its
+                                    # 52 test scenes let one lost scene move the minADE by 1.1x: docs/dpgrpo.md)
   workers: 2
 pretrain:                           # any key of recipes/pretrain/config.yaml: bare for its train section
   steps: 2500                       # (steps -> train.steps), with its section otherwise (model.dim), or top-level

@@ -16,6 +16,7 @@ mobil:
   lane_change_max_braking_imposed: 3.0
   lane_change_delay: 0.5
 finetune:                         # the DPGRPO settings measured for this style (the pipeline's finetune keys; the
-                                  # command line wins); with the policy gradient on the first 5 denoising steps,
-                                  # chosen on seed 0 (docs/dpgrpo.md) and measured over 3 seeds in docs/results.md
-  alpha: 0.3
+                                  # command line wins): with the lr warm-up and the selection on the normal minADE
+                                  # within 1.5x, alpha 0.2 moved the EM plan 33 % on 2 seeds (0.3: 17 %); measured
+                                  # over 3 seeds in docs/results.md (docs/dpgrpo.md)
+  alpha: 0.2

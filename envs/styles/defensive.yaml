@@ -15,11 +15,10 @@ mobil:
   lane_change_min_acc_gain: 0.5
   lane_change_max_braking_imposed: 1.0
   lane_change_delay: 2.0
-finetune:                         # the DPGRPO settings measured for this style (docs/results.md, the alpha
-                                  # sweep): with the policy gradient on the first 5 denoising steps, 0.5 moves the
-                                  # EM plan about 40 % (seed 0); no alpha both moves it by 20 % and holds the normal
-                                  # split within 1.5x (0.7: -20 %, 1.6x)
-  alpha: 0.5
+finetune:                         # the DPGRPO settings measured for this style (docs/dpgrpo.md): with the lr
+                                  # warm-up and the selection on the normal minADE within 1.5x, alpha 0.4 moved the
+                                  # EM plan 31 % on 2 seeds (0.5: 20 % on one); 3 seeds in docs/results.md
+  alpha: 0.4
 reward_model:                     # the reward-model settings measured for this style (docs/reward_model.md):
   raw_negatives: true             # without them its reward model ranks held-out x_c above the raw planner
                                   # samples at chance (0.47), and RL alone moved the EM plan 6 %

@@ -402,6 +402,11 @@ def main(argv: list[str] | None = None) -> dict:
         bar.close()
     if stage == "rl":
         if selector is not None:  # the selected weights go on to the refresh and the export
+            if info.is_main:  # the last iterate beside them (last_model/): what the run gives without the selection
+                planner.save_pretrained(
+                    out / "last_model",
+                    extra={"finetuned_from": str(cfg["pretrained"]), "objective": obj.name, "weights": "last iterate"},
+                )
             selector.restore(planner)
         stage = "refresh"
         checkpoint()

@@ -70,9 +70,11 @@ finetune:                           # any key of recipes/finetune/config.yaml: b
   rl_steps: 5                       # the policy gradient on the first 5 of the 10 denoising steps (the high-noise
                                     # ones: which mode), the later ones held by the KL (null: all, the paper's)
   refresh_steps: 0                  # supervised eps-MSE refresh on D_p after RL (the paper's is on; 0: RL alone)
-  select:                           # checkpoint selection on validation splits (docs/dpgrpo.md): every 10 iterations,
-    every: 10                       # the best style-val EM ADE among the checks whose normal-driving minADE (the
-                                    # normal dataset's val + train scenes) is within 1.2x of the pretrained planner's
+  lr_warmup: 20                     # linear lr warm-up: without it Adam's first steps jump the policy (docs/dpgrpo.md)
+  select:                           # checkpoint selection on validation splits (docs/dpgrpo.md): every 5 iterations
+    every: 5                        # (the policy swings with a ~10-iteration period), the best style-val EM ADE among
+    clip: null                      # the checks whose normal-driving minADE (the normal dataset's val scenes) is
+    max_ratio: 1.5                  # within 1.5x of the pretrained planner's: the normal test splits' goal
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split

@@ -113,7 +113,24 @@ def row_spec(cfg: dict, tag: str) -> dict:
         "set": dict(r.get("set") or {}),
         "seeds": int(r.get("seeds", cfg["seeds"])),
         "styles": ablation_styles(cfg, r),
+        "last_of": r.get("last_of"),
     }
+
+
+def last_of(cfg: dict, tag: str) -> str | None:
+    """The row whose runs a ``last_of`` row reads (their last iterate, ``last_model/``), checked: it
+    needs no run of its own, only that row run with the checkpoint selection on its styles and seeds."""
+    if tag not in cfg["rows"]:
+        return None
+    src = cfg["rows"][tag].get("last_of")
+    if src is None:
+        return None
+    if src not in cfg["rows"] or cfg["rows"][src].get("last_of"):
+        raise ValueError(f"rows.{tag}.last_of: {src!r} is not a row that runs (rows: {sorted(cfg['rows'])})")
+    a, b = row_spec(cfg, tag), row_spec(cfg, src)
+    if a["seeds"] > b["seeds"] or not set(a["styles"]) <= set(b["styles"]):
+        raise ValueError(f"rows.{tag}: its seeds and styles must be among those of rows.{src}, which it reads")
+    return src
 
 
 def ablation_styles(cfg: dict, ab: dict) -> list[str]:
@@ -138,7 +155,7 @@ def build_jobs(cfg: dict) -> list[dict]:
     for style in cfg["styles"]:
         for tag in cfg["rows"]:
             r = row_spec(cfg, tag)
-            if style not in r["styles"]:
+            if style not in r["styles"] or last_of(cfg, tag):  # a last_of row reads another row's runs
                 continue
             for s in range(r["seeds"]):
                 add(style, tag, r["objective"], r["set"], s)
@@ -257,15 +274,19 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     from trajhf_rl.data.dataset import SceneDataset, counterfactual_scenes
     from trajhf_rl.evaluation.boe import boe, reward_model_judge, style_oracle_judge
     from trajhf_rl.evaluation.comparison import compare_planners
+    from trajhf_rl.evaluation.metrics import displacement_metrics
+    from trajhf_rl.keys import SCENE
     from trajhf_rl.modules.planner import load_planner
     from trajhf_rl.modules.reward_model import load_reward_model
 
     torch.set_num_threads(1)
     base, target = style_entry(cfg, style)
     cache = Path(cfg["out"]) / "eval" / style / tag / f"seed{seed}.json"
-    jd = job_dir(cfg, {"style": style, "tag": tag, "seed": seed})
+    src = last_of(cfg, tag)  # a last_of row: the last iterate of another row's run
+    jd = job_dir(cfg, {"style": style, "tag": src or tag, "seed": seed})
+    weights = "last_model" if src else "model"
     key = (
-        (jd / "args.json").read_text()
+        (jd / "args.json").read_text() + weights
         if tag != "wo_ft"
         else json.dumps([str(base), code_key(), inputs_fingerprint(str(base))])
     )
@@ -281,14 +302,16 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     if tag == "wo_ft":
         model = load_planner(base / "pretrain" / "model")
     else:
-        model = load_planner(job_dir(cfg, {"style": style, "tag": tag, "seed": seed}) / "model")
+        if not (jd / weights).is_dir():
+            raise FileNotFoundError(f"rows.{tag}: {jd / weights} is missing (last_of needs the selection on)")
+        model = load_planner(jd / weights)
     judge = load_reward_model(base / "judge_model" / "model")
     ec = cfg["evaluate"]
     res: dict = {"style": style, "tag": tag, "seed": seed, "splits": {}, "key": key}
     if tag != "wo_ft":
         summary = json.loads((jd / "summary.json").read_text())
         res["train_final"] = summary.get("train_final", {})
-        if summary.get("selection"):  # the checkpoint the validation selection kept (docs/dpgrpo.md)
+        if summary.get("selection") and not src:  # the checkpoint the validation selection kept (docs/dpgrpo.md)
             res["train_final"]["selected_iteration"] = summary["selection"]["selected_iteration"]
     for split in SPLITS:
         ds = base / "data" / ("normal" if split == "normal" else target)
@@ -296,6 +319,9 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
         if split == "counterfactual":  # the style split's scenes with their normal future
             test = counterfactual_scenes(test, str(ds / "test"))
         rows, plans = compare_planners({name: model}, test, k=int(ec["k"]), seed=seed)
+        # the tail the mean hides: the share of scenes whose K samples all miss the ground truth by > MISSED_M
+        per_scene = displacement_metrics(plans[name][1], test.get(SCENE.future))["min_ade"]
+        rows[name]["missed"] = float((per_scene > MISSED_M).float().mean())
         if split == "counterfactual":  # no BOE: the judges score the target style, which this future is not
             res["splits"][split] = {k: v for k, v in rows[name].items() if k != "scenes"}
             continue
@@ -338,8 +364,10 @@ def _wait_for(path: Path, timeout_s: float = 3600.0) -> torch.Tensor:
 # ----------------------------------------------------------------------------- report
 
 
+MISSED_M = 1.0  # a scene counts as missed when its best sample's ADE exceeds this (m)
 AGG_KEYS = (
     "min_ade",
+    "missed",
     "em_ade",
     "mean_ade",
     "min_fde",
@@ -380,6 +408,7 @@ def fmt(cell: dict | None, digits: int = 3) -> str:
 
 COLUMNS = (
     ("minADE", "min_ade", 3),
+    ("missed (minADE > 1 m)", "missed", 3),
     ("EM ADE", "em_ade", 3),
     ("meanADE", "mean_ade", 3),
     ("minFDE", "min_fde", 3),
@@ -497,6 +526,7 @@ def main(argv: list[str] | None = None) -> dict:
                     f"run `trajhf-rl pipeline --style {style} --out {base}` first"
                 )
     figs = Path(cfg["figures"] or out / "figures")
+    code_version(), code_key()  # the code the runs start with (the report's header names it)
     t0 = time.perf_counter()
     jobs = build_jobs(cfg)
     workers = int(cfg["workers"])
@@ -514,6 +544,10 @@ def main(argv: list[str] | None = None) -> dict:
     seeds = range(int(cfg["seeds"]))
     ev_jobs = {(s, "wo_ft", sd) for s in cfg["styles"] for sd in seeds}
     ev_jobs |= {(j["style"], j["tag"], j["seed"]) for j in jobs}
+    for tag in cfg["rows"]:  # the last_of rows: the last iterate of their source rows' runs
+        if last_of(cfg, tag):
+            r = row_spec(cfg, tag)
+            ev_jobs |= {(s, tag, sd) for s in r["styles"] for sd in range(r["seeds"])}
     evals: dict = {}
     with ThreadPoolExecutor(workers) as ex:  # finetunes are subprocesses; evaluation releases the GIL in torch
         order = sorted(ev_jobs, key=lambda k: (k[1] != "wo_ft", k))  # the references first: the others wait on them
@@ -544,7 +578,7 @@ def main(argv: list[str] | None = None) -> dict:
     for style in cfg["styles"]:
         folder, target = style_entry(cfg, style)
         tags = ["wo_ft", *[t for t in cfg["rows"] if style in row_spec(cfg, t)["styles"]]]
-        names = {"wo_ft": WO_FT, **{t: row_spec(cfg, t)["name"] for t in tags if t != "wo_ft"}}
+        names = {"wo_ft": WO_FT, **{t: shown_name(row_spec(cfg, t)["name"], group(style, t)) for t in tags[1:]}}
         splits = (
             ("style", f"{target} (style)"),
             ("counterfactual", "normal-future (the style split's scenes, the normal counterfactual future)"),
@@ -572,7 +606,10 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{fmt(st['counterfactual'][WO_FT].get('min_ade'))} "
                 f"({ratio(st['counterfactual'][name], st['counterfactual'][WO_FT], 'min_ade')}), normal-episode "
                 f"minADE {fmt(st['normal'][name].get('min_ade'))} against {fmt(st['normal'][WO_FT].get('min_ade'))} "
-                f"({ratio(st['normal'][name], st['normal'][WO_FT], 'min_ade')})."
+                f"({ratio(st['normal'][name], st['normal'][WO_FT], 'min_ade')}); scenes missed by more than "
+                f"{MISSED_M:g} m: normal-future {fmt(st['counterfactual'][name].get('missed'))} (w/o FT "
+                f"{fmt(st['counterfactual'][WO_FT].get('missed'))}), normal-episode "
+                f"{fmt(st['normal'][name].get('missed'))} ({fmt(st['normal'][WO_FT].get('missed'))})."
             )
         md.append("")
         by_row = {names[t]: group(style, t) for t in tags}
@@ -604,12 +641,13 @@ def main(argv: list[str] | None = None) -> dict:
                 "",
                 *table({k: v["style"] for k, v in rows.items()}, ab.get("title", ab_name)),
                 "",
-                "| point | normal-future minADE | normal-future meanADE | normal-episode minADE | "
-                "normal-episode meanADE |",
-                "|---|---|---|---|---|",
+                "| point | normal-future minADE | normal-future missed | normal-future meanADE | normal-episode "
+                "minADE | normal-episode missed | normal-episode meanADE |",
+                "|---|---|---|---|---|---|---|",
                 *[
-                    f"| {k} | {fmt(v['counterfactual'].get('min_ade'))} | {fmt(v['counterfactual'].get('mean_ade'))} "
-                    f"| {fmt(v['normal'].get('min_ade'))} | {fmt(v['normal'].get('mean_ade'))} |"
+                    f"| {k} | {fmt(v['counterfactual'].get('min_ade'))} | {fmt(v['counterfactual'].get('missed'))} | "
+                    f"{fmt(v['counterfactual'].get('mean_ade'))} | {fmt(v['normal'].get('min_ade'))} | "
+                    f"{fmt(v['normal'].get('missed'))} | {fmt(v['normal'].get('mean_ade'))} |"
                     for k, v in rows.items()
                 ],
                 "",
@@ -673,16 +711,39 @@ def ratio(a: dict, b: dict, key: str) -> str:
     return f"{a[key]['mean'] / b[key]['mean']:.2f}x"
 
 
+def shown_name(name: str, runs: list[dict]) -> str:
+    """A row's name as the tables show it: with the seeds whose checkpoint selection exported the
+    pretrained weights (its figures there are w/o FT's), so a row never reads as what did not run.
+
+    Example:
+        >>> shown_name("SL", [{"train_final": {"selected_iteration": 0}}] * 3)
+        'SL (the selection kept the pretrained weights)'
+        >>> shown_name("PPO", [{"train_final": {"selected_iteration": i}} for i in (0, 40, 0)])
+        'PPO (pretrained weights kept in 2 of 3 seeds)'
+    """
+    sel = [r["train_final"]["selected_iteration"] for r in runs if "selected_iteration" in r.get("train_final", {})]
+    kept = sum(1 for i in sel if i == 0)
+    if sel and kept == len(sel):
+        return f"{name} (the selection kept the pretrained weights)"
+    if kept:
+        return f"{name} (pretrained weights kept in {kept} of {len(sel)} seeds)"
+    return name
+
+
 def row_doc(cfg: dict, tag: str) -> str:
     r = row_spec(cfg, tag)
+    if r["last_of"]:
+        return f"the last iterate of the `{row_spec(cfg, r['last_of'])['name']}` runs, without the selection"
     extra = ", ".join(f"{k}={v}" for k, v in flatten(r["set"]).items())
     return f"objective={r['objective']}" + (f", {extra}" if extra else "")
 
 
+@functools.cache
 def code_version() -> str:
     """The last git commit that changed the code (src, recipes, envs), with ``+dirty`` when the working
     tree has uncommitted changes there; commits of docs alone do not change it. Outside a git checkout
-    (an installed package): the package version."""
+    (an installed package): the package version. Read once per process: the report names the code
+    its runs started with."""
     if not (REPO / ".git").exists():
         from trajhf_rl import __version__
 

@@ -15,7 +15,8 @@ seeds: 3                            # rows and ablations may use fewer (their `s
 workers: 2                          # finetune/evaluation processes (one torch thread each)
 rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults;
                                     # a style file's `finetune` section (envs/styles) then sets what was measured for
-                                    # that style (aggressive: alpha 0.5), and a row's or point's `set` comes last
+                                    # that style (aggressive: alpha 0.2, defensive 0.4), and a row's or point's `set`
+                                    # comes last
   grpo:
     lr: 1.0e-4
     alpha: 0.1                      # the KL weight of a style without its own (the sweep below: style vs normal split)
@@ -29,20 +30,27 @@ rl:                                 # every finetune run (any recipes/finetune k
     reward_temperature: 1.0
     adv_std_floor: 0.05
     rl_steps: 5                     # the policy gradient on the first 5 of the 10 denoising steps
+    lr_warmup: 20                   # linear lr warm-up over the first 20 iterations (Adam's first steps: docs/dpgrpo.md)
   refresh: {steps: 0}
-  select: {every: 10}               # checkpoint selection on validation splits, every objective (docs/dpgrpo.md)
+  select: {every: 5, clip: null, max_ratio: 1.5}   # checkpoint selection on validation splits, every objective: the
+                                    # best style-val EM ADE among the checks whose normal-driving minADE is within
+                                    # 1.5x of the pretrained planner's (docs/dpgrpo.md)
   ppo: {kl_coef: 0.1}
   dpo: {beta: 50.0}
 rows:                               # the comparison rows besides w/o FT: name, objective, overrides of `rl`
-                                    # (optional `seeds: N` / `styles: [...]`: a row run on fewer)
+                                    # (optional `seeds: N` / `styles: [...]`: a row run on fewer; `last_of: ROW`:
+                                    # that row's runs, their last iterate instead of the selected weights)
   rl_alone: {name: RL alone, objective: grpo}
   rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}}
   refresh_only: {name: refresh only, objective: grpo, set: {grpo.iterations: 0, refresh.steps: 50}}
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
-  rl_last: {name: RL alone (last iterate), objective: grpo, set: {select.every: 0}}   # without the selection
-  sl_last: {name: SL (last step), objective: sl, set: {offline.steps: 80, select.every: 0}}
   ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
+  # without the selection: the last iterate of the same runs (their last_model/), no run of their own
+  rl_last: {name: RL alone (last iterate), last_of: rl_alone}
+  sl_last: {name: SL (last step), last_of: sl}
+  ppo_last: {name: PPO (last iterate), last_of: ppo}
+  dpo_last: {name: DPO (last step), last_of: dpo}
 ablations:                          # each point: the base row with these overrides (a point equal to the base, or to
                                     # another row, is that row's job); `seeds: N` runs it on the first N seeds only
   alpha:
@@ -51,7 +59,7 @@ ablations:                          # each point: the base row with these overri
     plot: alpha (KL weight)          # numeric points: a plot of the style split and the normal split against alpha
     logx: true
     seeds: 1
-    points: {"0.1": {grpo.alpha: 0.1}, "0.3": {grpo.alpha: 0.3}, "0.5": {grpo.alpha: 0.5}, "1.0": {grpo.alpha: 1.0}}
+    points: {"0.1": {grpo.alpha: 0.1}, "0.2": {grpo.alpha: 0.2}, "0.4": {grpo.alpha: 0.4}, "1.0": {grpo.alpha: 1.0}}
   reward_form:
     title: reward form
     base: rl_alone

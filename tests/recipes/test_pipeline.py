@@ -143,7 +143,7 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "seeds=2",
         "workers=2",
         "rows={rl_alone: {name: RL alone}, sl: {name: SL, objective: sl, set: {offline.steps: 2}}, "
-        "rl_nofloor: {name: RL no floor, set: {grpo.adv_std_floor: 0.0}}}",
+        "rl_nofloor: {name: RL no floor, set: {grpo.adv_std_floor: 0.0}}, rl_last: {name: RL last, last_of: rl_alone}}",
         "rl.grpo.iterations=2",
         "rl.grpo.num_scenes=2",
         "rl.grpo.group_size=2",
@@ -156,8 +156,11 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     ]
     exp = load_recipe("pipeline/experiment")
     res = exp.main(args)
-    rows = res["styles"]["aggressive"]["style"]
-    assert set(rows) == {"w/o FT", "SL", "RL alone", "RL no floor"}
+    rows = {k.split(" (")[0]: v for k, v in res["styles"]["aggressive"]["style"].items()}  # names: + the selection
+    assert set(rows) == {"w/o FT", "SL", "RL alone", "RL no floor", "RL last"}
+    assert not any("rl_last" in k for k in res["finetune_seconds"])  # the last iterate of rl_alone's runs: no run
+    assert rows["RL last"]["min_ade"]["n"] == 2 and "selected_iteration" not in rows["RL last"]
+    assert 0.0 <= rows["RL alone"]["missed"]["mean"] <= 1.0  # the share of scenes every sample misses by > 1 m
     cell = rows["RL alone"]["min_ade"]
     assert cell["n"] == 2 and cell["ci95"] >= 0  # a mean and an interval over the two seeds
     assert 0 <= rows["SL"]["boe_oracle"]["mean"] <= 1
@@ -167,7 +170,7 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     # the checkpoint selection (experiment.yaml: every 10, here at 0 and the last of 2 iterations or steps)
     for r in ("RL alone", "SL"):
         assert rows[r]["selected_iteration"]["n"] == 2 and rows[r]["selected_iteration"]["mean"] in (0, 1, 2)
-    cf = res["styles"]["aggressive"]["counterfactual"]  # the style scenes with the normal future
+    cf = {k.split(" (")[0]: v for k, v in res["styles"]["aggressive"]["counterfactual"].items()}  # normal future
     assert cf["RL alone"]["min_ade"]["n"] == 2 and "boe_oracle" not in cf["RL alone"]
     assert cf["w/o FT"]["min_ade"]["mean"] != rows["w/o FT"]["min_ade"]["mean"]
     points = res["ablations"]["floor"]["aggressive"]
@@ -179,7 +182,8 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     assert (out / "figures" / "velocity_aggressive.png").is_file()
     again = exp.main(args)  # finished runs and evaluations are reused
     assert all(v == 0.0 for v in again["finetune_seconds"].values())
-    assert again["styles"]["aggressive"]["style"]["SL"]["min_ade"] == rows["SL"]["min_ade"]
+    again_rows = {k.split(" (")[0]: v for k, v in again["styles"]["aggressive"]["style"].items()}
+    assert again_rows["SL"]["min_ade"] == rows["SL"]["min_ade"]
     changed = exp.main([*args, "dpo_beta_sweep={style: aggressive, values: [6.0]}"])  # one job's arguments changed
     ran = {k for k, v in changed["finetune_seconds"].items() if v > 0}
     assert len(ran) == 1 and "6.0" in next(iter(ran))  # that job runs again, the others are kept

@@ -1,0 +1,141 @@
+"""Closed-loop style figures over finetune seeds: does a style-finetuned planner drive, and in its style?
+
+Every planner (the pretrained one and, per style, the finetuned runs of several seeds) drives the
+same seeded highway-env episodes (docs/closed_loop.md). Per seed: PDMS and its parts, the at-fault
+collision and off-road rates, and the closed-loop style oracle against the pretrained planner
+(mean speed and median headway differences, the share of episodes that move toward the style's
+IDM/MOBIL profile). Then the mean over seeds with a 95 % Student-t interval, and each target of the
+closed-loop issue checked against it (aggressive: +1.0 m/s, headway -0.3 s, collisions and
+off-road <= 2 %, PDMS >= 0.95; defensive: slower, longer headways, no collision, PDMS >= 0.90).
+
+Usage:
+    python benchmarks/closed_loop_styles.py --pretrained runs/pipeline-aggressive/pretrain/model \
+        --runs runs/experiments/runs --tag rl_alone --styles aggressive defensive --seeds 3 \
+        --episodes 50 --workers 2 --out docs/figures/results/closed_loop_seeds.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from trajhf_rl import jsonio
+from trajhf_rl.evaluation.closed_loop_eval import closed_loop_table, compare_closed_loop, style_table
+from trajhf_rl.training.recipes import load_recipe
+
+WO_FT = "w/o FT"
+SUMMARY_KEYS = ("pdms", "nc", "dac", "ep", "ttc", "c", "collision_rate", "offroad_rate", "mean_speed", "headway_median")
+ORACLE_KEYS = ("delta_speed", "delta_headway", "toward_speed", "toward_headway", "toward_both")
+# (figure, test, threshold, what the closed-loop issue asks)
+TARGETS = {
+    "aggressive": [
+        ("delta_speed", ">=", 1.0, "mean speed at least +1.0 m/s over the pretrained planner"),
+        ("delta_headway", "<=", -0.3, "median headway at least 0.3 s shorter"),
+        ("collision_rate", "<=", 0.02, "at-fault collision rate <= 2 %"),
+        ("offroad_rate", "<=", 0.02, "off-road rate <= 2 %"),
+        ("pdms", ">=", 0.95, "PDMS >= 0.95"),
+    ],
+    "defensive": [
+        ("delta_speed", "<", 0.0, "slower than the pretrained planner"),
+        ("delta_headway", ">", 0.0, "longer headways"),
+        ("collision_rate", "<=", 0.0, "no at-fault collisions"),
+        ("pdms", ">=", 0.90, "PDMS >= 0.90"),
+    ],
+}
+
+
+def _met(value: float, op: str, threshold: float) -> bool:
+    return {">=": value >= threshold, "<=": value <= threshold, "<": value < threshold, ">": value > threshold}[op]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pretrained", required=True, help="the pretrained planner (the baseline)")
+    ap.add_argument("--runs", required=True, help="the experiment's runs folder: RUNS/STYLE/TAG/seedN/model")
+    ap.add_argument("--tag", default="rl_alone", help="the experiment row whose runs drive")
+    ap.add_argument("--styles", nargs="+", default=["aggressive", "defensive"])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--suite", default="highway")
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=None, help="JSON file for the results (a Markdown twin beside it)")
+    args = ap.parse_args(argv)
+    ci95 = load_recipe("pipeline/experiment").ci95
+
+    checkpoints, targets = {WO_FT: args.pretrained}, {}
+    for style in args.styles:
+        for s in range(args.seeds):
+            path = Path(args.runs) / style / args.tag / f"seed{s}" / "model"
+            if not (path / "config.json").is_file():
+                raise FileNotFoundError(f"{path}: no planner checkpoint (run recipes/pipeline/experiment.py first)")
+            checkpoints[f"{style} seed{s}"] = str(path)
+            targets[f"{style} seed{s}"] = style
+    res, _, _ = compare_closed_loop(
+        checkpoints,
+        style=targets,
+        baseline=WO_FT,
+        episodes=args.episodes,
+        suite=args.suite,
+        duration_s=args.duration,
+        workers=args.workers,
+    )
+    by_style: dict = {}
+    for style in args.styles:
+        names = [n for n, t in targets.items() if t == style]
+        figs = {}
+        for key in SUMMARY_KEYS:
+            vals = [res["planners"][n]["summary"][key] for n in names]
+            m, h = ci95(vals)
+            figs[key] = {"mean": m, "ci95": h, "per_seed": vals}
+        for key in ORACLE_KEYS:
+            vals = [res["style"]["oracle"][n][key] for n in names]
+            m, h = ci95(vals)
+            figs[key] = {"mean": m, "ci95": h, "per_seed": vals}
+        checks = [
+            {"target": text, "figure": key, "mean": figs[key]["mean"], "met": _met(figs[key]["mean"], op, thr)}
+            for key, op, thr, text in TARGETS.get(style, [])
+        ]
+        by_style[style] = {"figures": figs, "targets": checks}
+    res["by_style"] = by_style
+    res["tag"], res["seeds"] = args.tag, args.seeds
+
+    lines = [
+        f"Closed loop, {args.suite}, {args.episodes} episodes of {args.duration:g} s per planner; finetuned: the "
+        f"`{args.tag}` runs, seeds 0-{args.seeds - 1}; baseline: {WO_FT}.",
+        "",
+        closed_loop_table({n: r["summary"] for n, r in res["planners"].items()}),
+        "",
+        style_table(res),
+        "",
+        "| style | PDMS | collision rate | off-road rate | mean speed - w/o FT (m/s) | median headway - w/o FT (s) "
+        "| toward the style (both) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def cell(f: dict, key: str, d: int = 3) -> str:
+        return f"{f[key]['mean']:.{d}f} ± {f[key]['ci95']:.{d}f}"
+
+    for style, b in by_style.items():
+        f = b["figures"]
+        lines.append(
+            f"| {style} | {cell(f, 'pdms')} | {cell(f, 'collision_rate')} | {cell(f, 'offroad_rate')} | "
+            f"{cell(f, 'delta_speed', 2)} | {cell(f, 'delta_headway', 2)} | {cell(f, 'toward_both', 2)} |"
+        )
+    lines.append("")
+    for style, b in by_style.items():
+        for c in b["targets"]:
+            lines.append(f"- {style}: {c['target']}: {c['mean']:.3f} -> {'met' if c['met'] else 'not met'}")
+    md = "\n".join(lines)
+    print(md)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(jsonio.dumps(res, indent=2))
+        out.with_suffix(".md").write_text(md + "\n")
+    return json.loads(jsonio.dumps(res))
+
+
+if __name__ == "__main__":
+    main()

@@ -578,7 +578,10 @@ def main(argv: list[str] | None = None) -> dict:
     for style in cfg["styles"]:
         folder, target = style_entry(cfg, style)
         tags = ["wo_ft", *[t for t in cfg["rows"] if style in row_spec(cfg, t)["styles"]]]
-        names = {"wo_ft": WO_FT, **{t: shown_name(row_spec(cfg, t)["name"], group(style, t)) for t in tags[1:]}}
+        names = {"wo_ft": WO_FT}
+        for t in tags[1:]:
+            iters = flatten(row_spec(cfg, t)["set"]).get("grpo.iterations")
+            names[t] = shown_name(row_spec(cfg, t)["name"], group(style, t), None if iters is None else int(iters))
         splits = (
             ("style", f"{target} (style)"),
             ("counterfactual", "normal-future (the style split's scenes, the normal counterfactual future)"),
@@ -711,7 +714,7 @@ def ratio(a: dict, b: dict, key: str) -> str:
     return f"{a[key]['mean'] / b[key]['mean']:.2f}x"
 
 
-def shown_name(name: str, runs: list[dict]) -> str:
+def shown_name(name: str, runs: list[dict], rl_iterations: int | None = None) -> str:
     """A row's name as the tables show it: with the seeds whose checkpoint selection exported the
     pretrained weights (its figures there are w/o FT's), so a row never reads as what did not run.
 
@@ -720,7 +723,14 @@ def shown_name(name: str, runs: list[dict]) -> str:
         'SL (the selection kept the pretrained weights)'
         >>> shown_name("PPO", [{"train_final": {"selected_iteration": i}} for i in (0, 40, 0)])
         'PPO (pretrained weights kept in 2 of 3 seeds)'
+        >>> shown_name("refresh only", [{"train_final": {"selected_iteration": 0}}], rl_iterations=0)
+        'refresh only'
+
+    A row without RL iterations (``rl_iterations`` 0, e.g. the refresh alone) has the pretrained
+    weights as its only check: nothing was kept back, and its name stays.
     """
+    if rl_iterations == 0:
+        return name
     sel = [r["train_final"]["selected_iteration"] for r in runs if "selected_iteration" in r.get("train_final", {})]
     kept = sum(1 for i in sel if i == 0)
     if sel and kept == len(sel):

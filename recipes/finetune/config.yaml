@@ -30,6 +30,12 @@ grpo:
                                     # fkl: the same closed form on reference chains (forward, mass-covering KL)
   regularizer_data: null            # a dataset (e.g. normal driving) whose train scenes join the regulariser's batch
   regularizer_scenes: 0             # scenes of regularizer_data per iteration (0: the regulariser sees D_p only)
+  extra_data: null                  # RL scenes beyond D_p: a dataset of the same schema (normal driving, or the
+                                    # closed-loop states of `trajhf-rl data closed-loop-states`) whose scenes join
+                                    # every RL batch, scored by the safety terms only (the style reward is fitted on
+                                    # D_p and applies there; docs/safety.md)
+  extra_split: train                # the split of extra_data drawn from
+  extra_share: 0.25                 # share of the num_scenes per batch drawn from extra_data (with extra_data set)
   regularizer_extra_weight: null    # null: every regulariser transition counts once (an extra scene has 1 chain, a
                                     # batch scene K); w: the batch's mean + w x the extra scenes' mean
   reward_on: mean                   # mean: reward of the noise-free last-step mean | sample: of the sampled x_0 (paper)

@@ -25,7 +25,13 @@ from tqdm.auto import tqdm
 
 from trajhf_rl import jsonio
 from trajhf_rl.data.dataset import SceneDataset
-from trajhf_rl.envs.rewards import AnchoredReward, NegativeADEReward, RewardModelReward, StyleRuleReward
+from trajhf_rl.envs.rewards import (
+    AnchoredReward,
+    NegativeADEReward,
+    RewardModelReward,
+    SceneWeightedReward,
+    StyleRuleReward,
+)
 from trajhf_rl.envs.safety import SafetyReward
 from trajhf_rl.evaluation.metrics import displacement_metrics
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
@@ -34,7 +40,7 @@ from trajhf_rl.keys import SCENE
 from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.objectives.factory import ObjectiveContext, make_objective, objective_spec
-from trajhf_rl.training.builders import make_collector, make_env_and_policy, make_regularizer_source
+from trajhf_rl.training.builders import make_collector, make_env_and_policy, make_regularizer_source, make_rl_source
 from trajhf_rl.training.config import load_config
 from trajhf_rl.training.device import autocast, check_amp, resolve_device
 from trajhf_rl.training.distributed import cleanup, init_distributed, shard_batch
@@ -119,6 +125,8 @@ def make_reward(cfg: dict, device: torch.device | None = None):
     form = str(cfg["grpo"].get("reward_form", "raw"))
     if form != "raw":
         base = AnchoredReward(base, form=form, temperature=float(cfg["grpo"].get("reward_temperature", 1.0)))
+    if cfg["grpo"].get("extra_data"):  # extra RL scenes (weight 0): the style reward on D_p's scenes only
+        base = SceneWeightedReward(base)
     weights = {k: float(w) for k, w in (cfg.get("safety") or {}).items() if w}
     if weights:  # r = r_style + sum_i w_i (s_i - 1) (docs/safety.md)
         return SafetyReward(base, weights)
@@ -271,9 +279,9 @@ def main(argv: list[str] | None = None) -> dict:
     env = policy = reg_source = None
     if spec.online:
         # every rank collects its own scenes and noise
-        env, policy = make_env_and_policy(
-            cfg, planner, train, reward, device=device, seed=seed + 1000 * info.rank, amp=amp
-        )
+        env_seed = seed + 1000 * info.rank
+        rl_scenes = make_rl_source(cfg, train, planner.schema, seed=env_seed)
+        env, policy = make_env_and_policy(cfg, planner, rl_scenes, reward, device=device, seed=env_seed, amp=amp)
         reg_source = make_regularizer_source(cfg, planner.schema, seed=seed, rank=info.rank)
     ctx = ObjectiveContext(cfg, planner, train, policy, device, seed, info.rank, reg_source)
     obj = make_objective(cfg["objective"], ctx)

@@ -109,6 +109,23 @@ def cmd_data_highway(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_data_closed_loop_states(args: argparse.Namespace) -> int:
+    card = stages.closed_loop_states_dataset(
+        args.out,
+        args.checkpoint,
+        args.episodes,
+        seed=args.seed,
+        suite=args.suite,
+        duration_s=args.duration,
+        k=args.k,
+        workers=args.workers,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+    )
+    print(f"wrote {args.out}\n{_card_summary(card)}")
+    return 0
+
+
 def cmd_data_commonroad(args: argparse.Namespace) -> int:
     card = stages.commonroad_dataset(
         args.paths,
@@ -490,6 +507,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split")
     _add_schema_args(c)
     c.set_defaults(func=cmd_data_commonroad)
+
+    cs = data.add_parser(
+        "closed-loop-states",
+        help="the scenes a planner plans from when it drives closed loop (RL scenes beyond D_p, docs/safety.md)",
+    )
+    cs.add_argument("--checkpoint", required=True, help="planner checkpoint folder")
+    cs.add_argument("--out", required=True)
+    cs.add_argument("--episodes", type=POS_INT, default=60)
+    cs.add_argument("--seed", type=int, default=100_000, help="first episode seed (the evaluation uses 0 ..)")
+    cs.add_argument("--suite", default="highway", help="scenario suite in envs/suites (or a YAML path)")
+    cs.add_argument("--duration", type=POS_FLOAT, default=20.0, help="planner-driven seconds per episode")
+    cs.add_argument("--k", type=POS_INT, default=8, help="samples per plan (EM aggregation)")
+    cs.add_argument("--workers", type=POS_INT, default=1)
+    cs.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+    cs.add_argument("--quiet", action="store_true", help="no progress bars")
+    cs.set_defaults(func=cmd_data_closed_loop_states)
 
     i = data.add_parser("info", help="print a dataset's card")
     i.add_argument("path")

@@ -78,6 +78,8 @@ PREF = PreferenceKeys()
 SOURCES = ("highway", "commonroad")
 
 TRAJECTORY_KEY: NestedKey = "trajectory"  # [L, 3] the plan a reward scores (the DenoisingEnv's final x_0 in metres)
+STYLE_WEIGHT_KEY: NestedKey = "style_weight"  # [] float32: 1 where the style reward applies (an RL scene of D_p),
+# 0 on an extra RL scene (normal driving, closed-loop states) that only the safety terms score
 
 
 @dataclass(frozen=True)

@@ -96,6 +96,56 @@ def highway_dataset(
     return write_dataset(out, td, schema=schema, meta=meta, split_seed=seed, overwrite=overwrite)
 
 
+def closed_loop_states_dataset(
+    out: str | Path,
+    checkpoint: str | Path,
+    episodes: int,
+    *,
+    seed: int = 100_000,
+    suite: str = "highway",
+    duration_s: float = 20.0,
+    k: int = 8,
+    workers: int = 1,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> dict:
+    """The scenes a planner plans from in ``episodes`` closed-loop episodes, as a dataset in ``out``
+    (split by episode); the card, with the episodes' closed-loop summary under ``closed_loop``."""
+    from trajhf_rl.data.dataset import check_output_dir, write_dataset
+    from trajhf_rl.evaluation.closed_loop_eval import closed_loop_states
+    from trajhf_rl.modules.planner import load_planner
+
+    out = Path(out)
+    check_output_dir(out, overwrite=overwrite)
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    schema = load_planner(checkpoint).schema
+    t = time.perf_counter()
+    td, summary = closed_loop_states(
+        checkpoint,
+        episodes=episodes,
+        seed=seed,
+        suite=suite,
+        duration_s=duration_s,
+        k=k,
+        workers=workers,
+        progress=progress,
+    )
+    meta = {
+        "source": "closed-loop",
+        "style": "closed-loop",
+        "checkpoint": str(checkpoint),
+        "suite": suite,
+        "episodes": episodes,
+        "episode_seeds": [seed, seed + episodes - 1],
+        "duration_s": duration_s,
+        "k": k,
+        "seconds": time.perf_counter() - t,
+        "closed_loop": {key: summary[key] for key in summary if not isinstance(summary[key], (list, dict))},
+    }
+    return write_dataset(out, td, schema=schema, meta=meta, split_seed=seed, overwrite=overwrite)
+
+
 def commonroad_dataset(
     paths: list[str | Path],
     out: str | Path,

@@ -189,3 +189,49 @@ def test_profile_rollout_forks_the_warmup_and_the_style_changes_the_driving():
         fast.append(runs["aggressive"]["speed"][drive].mean() - ref["speed"][drive].mean())
         slow.append(runs["defensive"]["speed"][drive].mean() - ref["speed"][drive].mean())
     assert np.mean(fast) > 0.5 and np.mean(slow) < -0.5
+
+
+def test_closed_loop_states_are_the_scenes_the_planner_planned_from(tiny_planner_dir, tmp_path):
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.evaluation.closed_loop_eval import closed_loop_states
+    from trajhf_rl.keys import SCENE
+    from trajhf_rl.modules.planner import load_planner
+
+    scenes, summary = closed_loop_states(tiny_planner_dir, episodes=2, seed=7, duration_s=2.0, k=2, progress=False)
+    p = load_planner(tiny_planner_dir)
+    env = ClosedLoopDriving(p.schema, "highway", duration_s=2.0)
+    plans = sum(len(drive_episode(p, env, seed=s, k=2).plans) for s in (7, 8))
+    assert scenes.batch_size[0] == plans  # one scene per plan
+    assert set(scenes[SCENE.recording_id].tolist()) == {7, 8}
+    assert scenes[SCENE.scene_id].tolist() == list(range(plans))
+    validate(scenes, p.schema, where="closed-loop states")
+    assert summary["episodes"] == 2
+
+    out = tmp_path / "states"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "trajhf_rl.cli",
+            "data",
+            "closed-loop-states",
+            "--checkpoint",
+            str(tiny_planner_dir),
+            "--out",
+            str(out),
+            "--episodes",
+            "3",
+            "--duration",
+            "1",
+            "--k",
+            "2",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    ds = SceneDataset(out)
+    assert ds.schema == p.schema and ds.card["source"] == "closed-loop" and ds.card["episode_seeds"] == [100000, 100002]
+    assert sum(ds.card["splits"].values()) == ds.card["num_scenes"] > 0

@@ -165,3 +165,28 @@ def test_reward_is_scored_on_the_last_step_mean_or_the_sample(scenes):
         assert torch.equal(last["next", "x_t"], last["action"])
     with pytest.raises(ValueError, match="reward_on"):
         make(scenes, reward_on="median")
+
+
+def test_mixed_rl_scenes_get_the_style_reward_on_the_primary_scenes_only(scenes):
+    """RL scenes beyond D_p: the extra scenes' terminal reward is the safety terms' alone (0 when they pass)."""
+    from trajhf_rl.data.source import MixedSceneSource
+    from trajhf_rl.envs.rewards import SceneWeightedReward
+    from trajhf_rl.envs.safety import SafetyReward
+
+    planner = tiny_planner(scenes)
+    cache = SceneCache()
+    pri, ext = scenes[:8], scenes[8:]
+    ext = ext.clone()
+    ext["agents", "mask"][:] = False  # nothing to collide with: the safety term passes on every extra scene
+    src = MixedSceneSource(pri, ext, share=0.5, generator=torch.Generator().manual_seed(1))
+    reward = SafetyReward(SceneWeightedReward(NegativeADEReward()), {"collision": 2.0})
+    env = DenoisingEnv(planner, src, reward, num_scenes=4, group_size=3, cache=cache)
+    policy = make_policy(planner, cache, spec=env.action_spec)
+    with torch.no_grad():
+        td = env.rollout(env.T, policy, break_when_any_done=False)
+    r = td["next", "reward"][:, -1, 0]
+    uid = td["scene_uid"][:, 0]
+    extra = uid >= 8
+    assert extra.sum() == 6  # 2 of the 4 scenes, K = 3 rows each
+    assert torch.all(r[extra] == 0.0)
+    assert torch.all(r[~extra] < 0.0)  # -ADE to the recorded future (minus 2 where a plan collides)

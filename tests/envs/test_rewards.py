@@ -73,3 +73,23 @@ def test_scene_cache_slot_survives_capacity_and_is_replaced():
     with pytest.raises(KeyError):
         cache.scenes(torch.tensor([100]))
     assert cache.scenes(torch.tensor([200])).batch_size[0] == 1
+
+
+def test_scene_weighted_reward_scales_by_the_weight_and_skips_weight_zero_rows():
+    from trajhf_rl.envs.rewards import SceneWeightedReward
+
+    seen = []
+
+    def reward(td):
+        seen.append(td.batch_size[0])
+        return NegativeADEReward()(td)
+
+    td = empty_scenes(4)
+    td["trajectory"] = td["future"].clone()
+    td["trajectory"][:, :, 1] += torch.tensor([1.0, 2.0, 3.0, 4.0])[:, None]  # ADE 1, 2, 3, 4 m
+    td["style_weight"] = torch.tensor([1.0, 0.0, 0.5, 0.0])
+    r = SceneWeightedReward(reward)(td)
+    assert r.tolist() == [-1.0, 0.0, -1.5, 0.0]
+    assert seen == [2]  # the two weight-0 rows never reach the style reward
+    del td["style_weight"]  # no weight: the plain reward
+    assert SceneWeightedReward(reward)(td).tolist() == [-1.0, -2.0, -3.0, -4.0]

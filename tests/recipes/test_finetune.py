@@ -264,3 +264,22 @@ def test_checkpoint_selection_normal_figure_clipped_or_plain(setup, tmp_path):
     plain = _recipe().main([*common[:2], f"out={tmp_path / 'p'}", *common[3:], "select.clip=null"])
     plain = plain["selection"]["checks"][0]["normal"]
     assert clipped <= 0.01 + 1e-9 < plain
+
+
+def test_extra_rl_scenes_join_the_batch_scored_by_the_safety_terms(setup, tmp_path):
+    from trajhf_rl.envs.rewards import SceneWeightedReward
+    from trajhf_rl.envs.safety import SafetyReward
+    from trajhf_rl.training.config import load_config
+
+    recipe = _recipe()
+    cfg = load_config(recipe.DEFAULT_CONFIG, ["reward=ade", f"grpo.extra_data={setup / 'ds'}", "safety.collision=1"])
+    reward = recipe.make_reward(cfg)
+    assert isinstance(reward, SafetyReward) and isinstance(reward.reward, SceneWeightedReward)
+
+    out = tmp_path / "run"
+    base = args(setup, out, iters=2)
+    recipe.main([*base, f"grpo.extra_data={setup / 'ds'}", "grpo.extra_share=0.5", "safety.collision=1.0"])
+    assert (out / "model" / "model.safetensors").is_file()
+    assert (out / "logs" / "scalars" / "train" / "safety_collision.csv").is_file()
+    with pytest.raises(ValueError, match="both must be at least 1"):  # 0.1 of 2 scenes: no extra scene
+        recipe.main([*args(setup, tmp_path / "r2", iters=1), f"grpo.extra_data={setup / 'ds'}", "grpo.extra_share=0.1"])

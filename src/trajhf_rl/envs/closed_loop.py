@@ -473,14 +473,25 @@ def profile_rollout(
 
 
 def drive_episode(
-    planner, env: ClosedLoopDriving, seed: int, *, k: int = 8, generator: torch.Generator | None = None
+    planner,
+    env: ClosedLoopDriving,
+    seed: int,
+    *,
+    k: int = 8,
+    generator: torch.Generator | None = None,
+    scenes: list | None = None,
 ) -> EpisodeLog:
-    """One closed-loop episode with ``planner`` (its EM-aggregated plan of K samples) in the loop."""
+    """One closed-loop episode with ``planner`` (its EM-aggregated plan of K samples) in the loop.
+
+    With ``scenes`` (a list), every scene the planner was asked to plan from is appended to it (the
+    closed-loop states, e.g. as RL scenes: :func:`trajhf_rl.evaluation.closed_loop_eval.closed_loop_states`)."""
     dev = next(planner.parameters()).device
     g = generator or torch.Generator(device=dev).manual_seed(seed)
     scene = env.reset(seed)
     planner.eval()
     while scene is not None:
+        if scenes is not None:
+            scenes.append(scene)
         with torch.no_grad():
             out = planner.plan(scene.to(dev), k, generator=g)
         scene = env.step(out.get("plan")[0].float().cpu().numpy())

@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from trajhf_rl.data.style_stats import style_statistics
-from trajhf_rl.keys import SCENE, TRAJECTORY_KEY
+from trajhf_rl.keys import SCENE, STYLE_WEIGHT_KEY, TRAJECTORY_KEY
 
 SCENE_UID_KEY = "scene_uid"  # optional: rows sharing it are the same scene (the K samples of a group)
 
@@ -192,3 +192,38 @@ class RewardModelReward(nn.Module):
         if self.normalize:
             r = (r - self.model.reward_mean) / self.model.reward_std
         return r
+
+
+class SceneWeightedReward(nn.Module):
+    """A reward applied with a per-scene weight: ``w * r(x)``, ``w = td[weight_key]`` (1 where absent).
+
+    The RL batch beyond D_p (:class:`trajhf_rl.data.source.MixedSceneSource`) marks its extra scenes
+    with weight 0: the style reward, fitted on D_p, is not asked about them, and only the terms
+    added around it (the safety terms of :class:`trajhf_rl.envs.safety.SafetyReward`) score them.
+    Rows of weight 0 are not passed to the wrapped reward at all. A constant reward within a group of
+    samples of one scene gives no group-relative advantage, so the extra scenes' gradient comes from
+    the safety terms alone.
+
+    Example:
+        >>> from trajhf_rl.data.schema import empty_scenes
+        >>> td = empty_scenes(3); td["trajectory"] = td["future"].clone(); td["trajectory"][:, :, 1] += 1
+        >>> td["style_weight"] = torch.tensor([1.0, 0.0, 0.5])
+        >>> SceneWeightedReward(NegativeADEReward())(td).tolist()
+        [-1.0, 0.0, -0.5]
+    """
+
+    def __init__(self, reward: nn.Module, *, weight_key=STYLE_WEIGHT_KEY):
+        super().__init__()
+        self.reward, self.weight_key = reward, weight_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        w = td.get(self.weight_key, None)
+        if w is None:
+            return self.reward(td).float()
+        w = w.float()
+        out = torch.zeros(td.batch_size[0], dtype=torch.float32, device=w.device)
+        on = w != 0
+        if on.any():
+            out[on] = self.reward(td[on]).float() * w[on]
+        return out

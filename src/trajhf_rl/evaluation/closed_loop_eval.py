@@ -46,6 +46,72 @@ def _episode(args: tuple[int, int]):
     return drive_episode(_WORKER["planner"], _WORKER["env"], seed, k=k)
 
 
+def _episode_states(args: tuple[int, int]):
+    from trajhf_rl.envs.closed_loop import drive_episode
+
+    seed, k = args
+    scenes: list = []
+    log = drive_episode(_WORKER["planner"], _WORKER["env"], seed, k=k, scenes=scenes)
+    return log, scenes
+
+
+def closed_loop_states(
+    checkpoint: str | os.PathLike,
+    *,
+    episodes: int,
+    seed: int = 100_000,
+    suite: str = "highway",
+    replan_hz: float = 2.0,
+    duration_s: float = 20.0,
+    k: int = 8,
+    workers: int = 1,
+    progress: bool = True,
+):
+    """The scenes a planner plans from when it drives seeded episodes (seeds ``seed ..``), stacked [M].
+
+    These are the states the planner's own plans lead to, which a dataset recorded with an IDM/MOBIL
+    ego never shows it (closer leaders, other speeds, lateral offsets): the RL scenes beyond D_p that
+    the safety terms score (docs/safety.md). The default seeds start at 100000, far from the
+    evaluation's (0 ..), so the states are never the evaluated episodes'. Every scene keeps its
+    episode's seed as ``recording_id``; ``scene_id`` numbers them. The future is padding (there is
+    none in closed loop): only rewards that do not read it (the safety terms) apply. Returns
+    ``(scenes, summary)``, the summary being the episodes' closed-loop score.
+
+    Example:
+        >>> scenes, summary = closed_loop_states("runs/pretrain/model", episodes=4)  # doctest: +SKIP
+        >>> scenes.batch_size, summary["pdms"]  # doctest: +SKIP
+    """
+    import torch
+
+    from trajhf_rl.keys import SCENE
+
+    init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1)
+    tasks = [(seed + i, k) for i in range(episodes)]
+    bar = tqdm(total=episodes, desc=f"closed-loop states {Path(checkpoint).parent.name}", disable=not progress)
+    logs, parts = [], []
+    if workers <= 1:
+        _init(*init)
+        results = map(_episode_states, tasks)
+        ex = None
+    else:
+        ex = ProcessPoolExecutor(workers, initializer=_init, initargs=init)
+        results = ex.map(_episode_states, tasks)
+    try:
+        for log, scenes in results:
+            logs.append(log)
+            parts.extend(scenes)
+            bar.update(1)
+    finally:
+        if ex is not None:
+            ex.shutdown()
+        bar.close()
+    if not parts:
+        raise ValueError(f"{checkpoint}: {episodes} closed-loop episodes gave no scene to plan from")
+    td = torch.cat(parts)
+    td.set(SCENE.scene_id, torch.arange(td.batch_size[0], dtype=torch.int64))
+    return td, summarize(logs)
+
+
 def evaluate_closed_loop(
     checkpoint: str | os.PathLike,
     *,

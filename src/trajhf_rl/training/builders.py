@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
 
-from trajhf_rl.data.source import SceneSource
+from trajhf_rl.data.source import MixedSceneSource, SceneSource
 from trajhf_rl.envs.denoising import DenoisingEnv
 from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.policy import make_policy
@@ -69,6 +69,31 @@ def make_regularizer_source(cfg: dict, schema, *, seed: int = 0, rank: int = 0) 
     if rds.schema != schema:
         raise ValueError(f"grpo.regularizer_data={gc['regularizer_data']}: scene schema differs from the planner's")
     return SceneSource(rds.split("train"), torch.Generator().manual_seed(seed + 17 + rank))
+
+
+def make_rl_source(cfg: dict, scenes: TensorDictBase, schema, *, seed: int = 0) -> SceneSource:
+    """The RL batch's scenes: ``scenes`` (D_p), joined by ``grpo.extra_data``'s ``grpo.extra_split``
+    at the share ``grpo.extra_share`` of every batch when it is set (:class:`MixedSceneSource`).
+
+    The generator is seeded ``seed + 1``, as the environment seeds the source it builds itself."""
+    from trajhf_rl.data.dataset import SceneDataset
+
+    gc = cfg["grpo"]
+    g = torch.Generator().manual_seed(seed + 1)
+    if not gc.get("extra_data"):
+        return SceneSource(scenes, g)
+    eds = SceneDataset(gc["extra_data"])
+    if eds.schema != schema:
+        raise ValueError(f"grpo.extra_data={gc['extra_data']}: scene schema differs from the planner's")
+    extra = eds.split(str(gc.get("extra_split") or "train"))
+    source = MixedSceneSource(scenes, extra, float(gc.get("extra_share", 0.25)), g)
+    npri, nex = source.counts(int(gc["num_scenes"]))
+    if nex == 0 or npri == 0:
+        raise ValueError(
+            f"grpo.extra_share={source.share} of grpo.num_scenes={gc['num_scenes']} gives {npri} D_p and {nex} "
+            "extra scenes per batch; both must be at least 1 (or leave grpo.extra_data unset)"
+        )
+    return source
 
 
 def make_collector(env: DenoisingEnv, policy: nn.Module, iterations: int) -> Collector:

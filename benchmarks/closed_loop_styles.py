@@ -8,9 +8,13 @@ IDM/MOBIL profile). Then the mean over seeds with a 95 % Student-t interval, and
 closed-loop issue checked against it (aggressive: +1.0 m/s, headway -0.3 s, collisions and
 off-road <= 2 %, PDMS >= 0.95; defensive: slower, longer headways, no collision, PDMS >= 0.90).
 
+Several experiment rows (``--tags rl_alone sl ppo dpo``: the closed-loop table per objective) and
+planners from anywhere (``--planner NAME=STYLE=PATH``, e.g. a pilot finetune; ``NAME`` groups the
+seeds of one configuration when it ends in ``seedN``) drive the same episodes.
+
 Usage:
     python benchmarks/closed_loop_styles.py --pretrained runs/pipeline-aggressive/pretrain/model \
-        --runs runs/experiments/runs --tag rl_alone --styles aggressive defensive --seeds 3 \
+        --runs runs/experiments/runs --tags rl_alone --styles aggressive defensive --seeds 3 \
         --episodes 50 --workers 2 --out docs/figures/results/closed_loop_seeds.json
 """
 
@@ -26,7 +30,16 @@ from trajhf_rl.training.recipes import load_recipe
 
 WO_FT = "w/o FT"
 SUMMARY_KEYS = ("pdms", "nc", "dac", "ep", "ttc", "c", "collision_rate", "offroad_rate", "mean_speed", "headway_median")
-ORACLE_KEYS = ("delta_speed", "delta_headway", "toward_speed", "toward_headway", "toward_both")
+ORACLE_KEYS = (
+    "delta_speed",
+    "delta_headway",
+    "toward_speed",
+    "toward_headway",
+    "toward_both",
+    "lane_changes",
+    "toward_lane_changes",
+    "toward_all",
+)
 # (figure, test, threshold, what the closed-loop issue asks)
 TARGETS = {
     "aggressive": [
@@ -53,7 +66,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrained", required=True, help="the pretrained planner (the baseline)")
     ap.add_argument("--runs", required=True, help="the experiment's runs folder: RUNS/STYLE/TAG/seedN/model")
-    ap.add_argument("--tag", default="rl_alone", help="the experiment row whose runs drive")
+    ap.add_argument("--tags", nargs="+", default=["rl_alone"], help="the experiment rows whose runs drive")
+    ap.add_argument(
+        "--planner",
+        action="append",
+        default=[],
+        metavar="NAME=STYLE=PATH",
+        help="another planner checkpoint and its target style (repeatable); NAME 'x seedN' groups seeds of x",
+    )
     ap.add_argument("--styles", nargs="+", default=["aggressive", "defensive"])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--episodes", type=int, default=50)
@@ -64,14 +84,26 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     ci95 = load_recipe("pipeline/experiment").ci95
 
-    checkpoints, targets = {WO_FT: args.pretrained}, {}
-    for style in args.styles:
-        for s in range(args.seeds):
-            path = Path(args.runs) / style / args.tag / f"seed{s}" / "model"
-            if not (path / "config.json").is_file():
-                raise FileNotFoundError(f"{path}: no planner checkpoint (run recipes/pipeline/experiment.py first)")
-            checkpoints[f"{style} seed{s}"] = str(path)
-            targets[f"{style} seed{s}"] = style
+    checkpoints, targets, groups = {WO_FT: args.pretrained}, {}, {}
+    for tag in args.tags:
+        for style in args.styles:
+            for s in range(args.seeds):
+                path = Path(args.runs) / style / tag / f"seed{s}" / "model"
+                if not (path / "config.json").is_file():
+                    raise FileNotFoundError(f"{path}: no planner checkpoint (run recipes/pipeline/experiment.py first)")
+                name = f"{style} seed{s}" if args.tags == ["rl_alone"] else f"{style} {tag} seed{s}"
+                checkpoints[name], targets[name] = str(path), style
+                groups.setdefault((style, tag), []).append(name)
+    for spec in args.planner:
+        parts = spec.split("=", 2)
+        if len(parts) != 3 or not all(parts):
+            raise SystemExit(f"--planner {spec!r}: expected NAME=STYLE=PATH")
+        name, style, path = parts
+        if not (Path(path) / "config.json").is_file():
+            raise FileNotFoundError(f"--planner {spec}: {path} holds no planner checkpoint")
+        checkpoints[name], targets[name] = path, style
+        group = name.rsplit(" seed", 1)[0] if " seed" in name else name
+        groups.setdefault((style, group), []).append(name)
     res, _, _ = compare_closed_loop(
         checkpoints,
         style=targets,
@@ -82,8 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
         workers=args.workers,
     )
     by_style: dict = {}
-    for style in args.styles:
-        names = [n for n, t in targets.items() if t == style]
+    for (style, tag), names in groups.items():
         figs = {}
         for key in SUMMARY_KEYS:
             vals = [res["planners"][n]["summary"][key] for n in names]
@@ -97,36 +128,41 @@ def main(argv: list[str] | None = None) -> dict:
             {"target": text, "figure": key, "mean": figs[key]["mean"], "met": _met(figs[key]["mean"], op, thr)}
             for key, op, thr, text in TARGETS.get(style, [])
         ]
-        by_style[style] = {"figures": figs, "targets": checks}
+        key = style if args.tags == ["rl_alone"] and tag == "rl_alone" else f"{style} {tag}"
+        by_style[key] = {"style": style, "tag": tag, "planners": names, "figures": figs, "targets": checks}
     res["by_style"] = by_style
-    res["tag"], res["seeds"] = args.tag, args.seeds
+    res["tags"], res["seeds"] = args.tags, args.seeds
 
+    others = [p.split("=", 1)[0] for p in args.planner]
     lines = [
         f"Closed loop, {args.suite}, {args.episodes} episodes of {args.duration:g} s per planner; finetuned: the "
-        f"`{args.tag}` runs, seeds 0-{args.seeds - 1}; baseline: {WO_FT}.",
+        f"{', '.join(f'`{t}`' for t in args.tags)} runs, seeds 0-{args.seeds - 1}"
+        + (f", and {', '.join(f'`{n}`' for n in others)}" if others else "")
+        + f"; baseline: {WO_FT}.",
         "",
         closed_loop_table({n: r["summary"] for n, r in res["planners"].items()}),
         "",
         style_table(res),
         "",
-        "| style | PDMS | collision rate | off-road rate | mean speed - w/o FT (m/s) | median headway - w/o FT (s) "
-        "| toward the style (both) |",
-        "|---|---|---|---|---|---|---|",
+        "| planners | seeds | PDMS | collision rate | off-road rate | mean speed - w/o FT (m/s) "
+        "| median headway - w/o FT (s) | lane changes / episode | toward the style (both) | toward (all) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(f: dict, key: str, d: int = 3) -> str:
         return f"{f[key]['mean']:.{d}f} ± {f[key]['ci95']:.{d}f}"
 
-    for style, b in by_style.items():
+    for key, b in by_style.items():
         f = b["figures"]
         lines.append(
-            f"| {style} | {cell(f, 'pdms')} | {cell(f, 'collision_rate')} | {cell(f, 'offroad_rate')} | "
-            f"{cell(f, 'delta_speed', 2)} | {cell(f, 'delta_headway', 2)} | {cell(f, 'toward_both', 2)} |"
+            f"| {key} | {len(b['planners'])} | {cell(f, 'pdms')} | {cell(f, 'collision_rate')} | "
+            f"{cell(f, 'offroad_rate')} | {cell(f, 'delta_speed', 2)} | {cell(f, 'delta_headway', 2)} | "
+            f"{cell(f, 'lane_changes', 2)} | {cell(f, 'toward_both', 2)} | {cell(f, 'toward_all', 2)} |"
         )
     lines.append("")
-    for style, b in by_style.items():
+    for key, b in by_style.items():
         for c in b["targets"]:
-            lines.append(f"- {style}: {c['target']}: {c['mean']:.3f} -> {'met' if c['met'] else 'not met'}")
+            lines.append(f"- {key}: {c['target']}: {c['mean']:.3f} -> {'met' if c['met'] else 'not met'}")
     md = "\n".join(lines)
     print(md)
     if args.out:

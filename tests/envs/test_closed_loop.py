@@ -70,6 +70,11 @@ def test_tracker_follows_an_accelerating_plan_and_a_lane_change():
         pytest.skip("traffic blocked the scripted manoeuvre in this seed")
     assert drive[-1, 3] > v0 + 2.0
     assert abs(drive[-1, 1] - target) < 0.6
+    from trajhf_rl.envs.closed_loop import lane_changes
+
+    assert log.lane.shape == (log.num_frames,)
+    assert lane_changes(log.lane[log.start_frame :]) == 1  # the one lane change, seen in the lane track
+    assert lane_changes(run_scripted(env, seed=4, speed=v0, steps=10).lane) == 0  # lane keeping: none
 
 
 def test_same_seed_same_episode_and_bad_plans_rejected():
@@ -184,6 +189,8 @@ def test_profile_rollout_forks_the_warmup_and_the_style_changes_the_driving():
         }
         for r in runs.values():  # the same warm-up, frame for frame, up to the fork
             np.testing.assert_array_equal(r["x"][: start + 1], ref["x"][: start + 1])
+            np.testing.assert_array_equal(r["lane"][: start + 1], ref["lane"][: start + 1])
+            assert r["lane"].dtype == np.int64 and (r["lane"] >= 0).all()
             np.testing.assert_array_equal(r["speed"][: start + 1], ref["speed"][: start + 1])
         drive = slice(start + 1, None)
         fast.append(runs["aggressive"]["speed"][drive].mean() - ref["speed"][drive].mean())

@@ -66,3 +66,35 @@ def test_style_table_and_profile_summary():
     md = style_table(res)
     assert "| tiny | aggressive | 1 | +0.00 ± nan | +6.00 |" in md and "| aggressive | 1 | 25.00 |" in md
     assert style_table({}) == ""
+
+
+def test_lane_changes_count_held_lanes_only():
+    from trajhf_rl.envs.closed_loop import lane_changes
+
+    assert lane_changes(np.array([0] * 8 + [1] * 8 + [2] * 8)) == 2
+    assert lane_changes(np.array([1] * 8 + [0, 1, 0, 1] + [1] * 8)) == 0  # a flicker on the line is no change
+    assert lane_changes(np.array([1] * 8 + [0] * 4 + [1] * 8), min_frames=5) == 0  # 4 frames: not held
+    assert lane_changes(np.array([1] * 8 + [0] * 5 + [1] * 8), min_frames=5) == 2  # out and back
+    assert lane_changes(np.array([-1, -1, 0, 0, 0, 0, 0])) == 0 and lane_changes(np.array([], int)) == 0
+
+
+def test_style_oracle_counts_lane_changes_toward_the_profile():
+    def run(seed, lanes, speed=22.0, headway=2.0):
+        r = ep(seed, [speed] * len(lanes), [headway] * len(lanes))
+        r["lane"] = np.r_[np.zeros(2, int), np.asarray(lanes, int)]  # the warm-up's 2 frames
+        return r
+
+    keep, one, two = [0] * 20, [0] * 10 + [1] * 10, [0] * 7 + [1] * 7 + [2] * 6
+    base = [run(0, keep), run(1, keep), run(2, one)]
+    style = [run(0, two, 26, 1.0), run(1, keep, 26, 1.0), run(2, two, 26, 1.0)]  # episode 1: no lane change either
+    planner = [run(0, one, 24, 1.5), run(1, one, 24, 1.5), run(2, one, 24, 1.5)]
+    r = style_oracle(planner, style, base)
+    assert r["lane_changes"] == pytest.approx(1.0)
+    assert r["baseline_lane_changes"] == pytest.approx(1 / 3) and r["style_lane_changes"] == pytest.approx(4 / 3)
+    # episodes 0 and 2 have a profile that changes lanes differently from the baseline: the planner moves
+    # toward it in episode 0 (1 > 0 lane changes) and not in episode 2 (1 == 1)
+    assert r["lane_change_episodes"] == 2 and r["toward_lane_changes"] == pytest.approx(0.5)
+    assert r["toward_both"] == 1.0 and r["toward_all"] == pytest.approx(2 / 3)
+    # runs without lane tracks (older logs): speed and headway as before, no lane figures
+    plain = style_oracle([ep(0, [24] * 20, [1.5] * 20)], [ep(0, [26] * 20, [1.0] * 20)], [ep(0, [22] * 20, [2.0] * 20)])
+    assert np.isnan(plain["lane_changes"]) and plain["lane_change_episodes"] == 0 and plain["toward_all"] == 1.0

@@ -146,7 +146,8 @@ class EpisodeLog:
     Arrays: ``ego`` [F, 5] (x, y, heading, speed, acceleration), ``offroad`` [F] (a corner off every
     lane), ``ttc_violation`` [F] (the constant-velocity projection 0.3/0.6/0.9 s ahead hits an agent
     in front), ``collision`` [F] (at fault), ``collision_any`` [F], ``headway`` [F] s (NaN without
-    a leader in the lane within 100 m), ``reference_x`` [F] progress of the reference driver.
+    a leader in the lane within 100 m), ``reference_x`` [F] progress of the reference driver,
+    ``lane`` [F] the index of the ego's lane on its road segment (-1 where unknown).
     """
 
     seed: int
@@ -162,6 +163,7 @@ class EpisodeLog:
     headway: np.ndarray
     reference_x: np.ndarray
     plans: list[np.ndarray] = field(default_factory=list)
+    lane: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -169,6 +171,33 @@ class EpisodeLog:
 
 
 # ----------------------------------------------------------------------------- the env
+
+
+def _lane_id(ego) -> int:
+    """The index of the ego's lane on its road segment (highway-env's ``lane_index[2]``), -1 if unknown."""
+    li = getattr(ego, "lane_index", None)
+    return int(li[2]) if li is not None else -1
+
+
+def lane_changes(lane: np.ndarray, min_frames: int = 5) -> int:
+    """Lane changes in a per-frame lane-index track: the changes of lane between the stretches that
+    hold one lane for at least ``min_frames`` frames (a box straddling a lane line flickers between
+    two indices; a change only counts once the ego stays in the new lane).
+
+    Example:
+        >>> lane_changes(np.array([0] * 10 + [1, 0, 1] + [1] * 10 + [2] * 8))
+        2
+        >>> lane_changes(np.array([0] * 10 + [1, 0] + [0] * 10))
+        0
+    """
+    lane = np.asarray(lane)
+    lane = lane[lane >= 0]
+    if len(lane) == 0:
+        return 0
+    cuts = np.flatnonzero(np.diff(lane)) + 1
+    starts, ends = np.r_[0, cuts], np.r_[cuts, len(lane)]
+    held = [lane[a] for a, b in zip(starts, ends, strict=True) if b - a >= min_frames]
+    return int(sum(1 for a, b in zip(held, held[1:], strict=False) if a != b))
 
 
 def _leader_headway(road, ego, max_gap: float = 100.0) -> float:
@@ -297,6 +326,7 @@ class ClosedLoopDriving:
         self._log["collision_any"].append(bool(e.crashed))
         self._log["collision"].append(bool(e.crashed) and _at_fault(self.road, e))
         self._log["headway"].append(_leader_headway(self.road, e))
+        self._log["lane"].append(_lane_id(e))
 
     def _advance(self) -> None:
         self.road.act()
@@ -352,7 +382,7 @@ class ClosedLoopDriving:
         self.env = make_env(self.suite, self.seed)
         self.road, self.ego = install_ego(self.env, self.profile)
         self.frame, self._tracks = 0, {}
-        self._log = {k: [] for k in ("ego", "offroad", "ttc", "collision", "collision_any", "headway")}
+        self._log = {k: [] for k in ("ego", "offroad", "ttc", "collision", "collision_any", "headway", "lane")}
         self._prune()
         self._record()
         warm = int(round(self.suite.warmup_s * self.freq))
@@ -414,6 +444,7 @@ class ClosedLoopDriving:
             headway=np.asarray(self._log["headway"], float),
             reference_x=ref,
             plans=list(self.plans),
+            lane=np.asarray(self._log["lane"], np.int64),
         )
 
 
@@ -434,7 +465,8 @@ def profile_rollout(
     warmup: StyleProfile | None = None,
     switch_frame: int = 0,
 ) -> dict[str, np.ndarray]:
-    """An IDM/MOBIL profile driving the seeded episode: per frame ``x``, ``speed`` and ``headway`` [frames].
+    """An IDM/MOBIL profile driving the seeded episode: per frame ``x``, ``speed``, ``headway`` and
+    ``lane`` [frames] (the lane index on the road segment, as :class:`EpisodeLog`'s).
 
     With ``warmup``, that profile drives the first ``switch_frame`` frames and ``profile`` takes
     over from there (the closed-loop episode's warm-up, then the style's driver in the planner's
@@ -454,6 +486,7 @@ def profile_rollout(
     dt, freq = 1.0 / suite.simulation_frequency, int(suite.simulation_frequency)
     prune_vehicles(road, ego, suite.prune)  # the same pruning as the planner's episode: identical warm-ups
     out = {k: np.full(frames, np.nan) for k in ("x", "speed", "headway")}
+    out["lane"] = np.full(frames, -1, np.int64)
     fork = warmup is not None and switch_frame > 0
     for f in range(frames):
         if f > 0 and not ego.crashed:
@@ -463,6 +496,7 @@ def profile_rollout(
                 prune_vehicles(road, ego, suite.prune)
         out["x"][f] = ego.position[0]
         out["speed"][f] = 0.0 if ego.crashed else ego.speed
+        out["lane"][f] = _lane_id(ego)
         if not ego.crashed:
             out["headway"][f] = _leader_headway(road, ego)
         if fork and f == switch_frame:  # from this frame's action on (the planner's first): the profile drives,

@@ -169,7 +169,14 @@ def _profile_task(args: tuple) -> dict:
     r = profile_rollout(
         suite, seed, StyleProfile.load(profile), frames, warmup=StyleProfile.load(warmup), switch_frame=start
     )
-    return {"seed": seed, "start_frame": start, "speed": r["speed"], "headway": r["headway"], "x": r["x"]}
+    return {
+        "seed": seed,
+        "start_frame": start,
+        "speed": r["speed"],
+        "headway": r["headway"],
+        "x": r["x"],
+        "lane": r["lane"],
+    }
 
 
 def profile_episodes(
@@ -186,7 +193,7 @@ def profile_episodes(
 
     ``warmup`` drives the suite's warm-up (as in :class:`~trajhf_rl.envs.closed_loop.ClosedLoopDriving`),
     then ``profile`` drives ``duration_s`` seconds. Returns per episode ``{"seed", "start_frame",
-    "speed" [F], "headway" [F], "x" [F]}``, the input of :func:`style_oracle`.
+    "speed" [F], "headway" [F], "x" [F], "lane" [F]}``, the input of :func:`style_oracle`.
     """
     tasks = [(suite, seed + i, profile, warmup, float(duration_s)) for i in range(episodes)]
     if workers <= 1:
@@ -199,7 +206,13 @@ def _episode_frames(run) -> dict:
     """An :class:`~trajhf_rl.envs.closed_loop.EpisodeLog` or a :func:`profile_episodes` entry as arrays."""
     if isinstance(run, dict):
         return run
-    return {"seed": run.seed, "start_frame": run.start_frame, "speed": run.ego[:, 3], "headway": run.headway}
+    return {
+        "seed": run.seed,
+        "start_frame": run.start_frame,
+        "speed": run.ego[:, 3],
+        "headway": run.headway,
+        "lane": run.lane,
+    }
 
 
 def _speed_headway(run: dict, stop: int) -> tuple[float, float]:
@@ -209,7 +222,18 @@ def _speed_headway(run: dict, stop: int) -> tuple[float, float]:
     return float(np.mean(run["speed"][drive])), float(np.median(hw)) if len(hw) else float("nan")
 
 
-def style_oracle(planner: list, style: list, baseline: list, *, min_delta: float = 0.0) -> dict:
+def _lane_changes(run: dict, stop: int, min_frames: int) -> float:
+    from trajhf_rl.envs.closed_loop import lane_changes
+
+    lane = run.get("lane")
+    if lane is None:
+        return float("nan")
+    return float(lane_changes(np.asarray(lane)[run["start_frame"] : stop], min_frames))
+
+
+def style_oracle(
+    planner: list, style: list, baseline: list, *, min_delta: float = 0.0, lane_min_frames: int = 5
+) -> dict:
     """The closed-loop style oracle: does a planner drive toward a style's profile, episode by episode?
 
     ``planner``, ``style`` and ``baseline`` are runs on the same seeds (episode logs of a planner, or
@@ -221,6 +245,13 @@ def style_oracle(planner: list, style: list, baseline: list, *, min_delta: float
     leader within 100 m; an episode without one is judged on speed). Also the mean speed
     difference and the median headway difference against the baseline, for the planner and for
     the style's profile, with normal 95 % intervals of the mean.
+
+    Lane changes (the third mining rule; :func:`~trajhf_rl.envs.closed_loop.lane_changes`, a change
+    counting once the new lane is held ``lane_min_frames`` frames): per episode the planner's count
+    against the baseline's, toward the profile's where the profile's count differs from the
+    baseline's (``toward_lane_changes``, over those episodes only); the mean counts per episode
+    (``lane_changes``, ``baseline_lane_changes``, ``style_lane_changes``); ``toward_all`` asks for
+    speed, headway and, where the profile changed lanes differently, lane changes.
 
     Example:
         >>> ep = lambda v, h: {"seed": 0, "start_frame": 0, "speed": np.full(5, v), "headway": np.full(5, h)}
@@ -234,6 +265,7 @@ def style_oracle(planner: list, style: list, baseline: list, *, min_delta: float
             f"and {len(baseline)} baseline episodes"
         )
     sp, hw, both, dv, dh, sv, sh = [], [], [], [], [], [], []
+    lc_p, lc_b, lc_s, lc_toward, allw = [], [], [], [], []
     for p, s, b in zip(planner, style, baseline, strict=True):
         p, s, b = _episode_frames(p), _episode_frames(s), _episode_frames(b)
         if not p["seed"] == s["seed"] == b["seed"]:
@@ -254,6 +286,17 @@ def style_oracle(planner: list, style: list, baseline: list, *, min_delta: float
             both.append(ok_v and ok_h)
         else:
             both.append(ok_v)
+        lp, ls, lb = (_lane_changes(r, stop, lane_min_frames) for r in (p, s, b))
+        ok_all = both[-1]
+        if np.isfinite([lp, ls, lb]).all():
+            lc_p.append(lp)
+            lc_s.append(ls)
+            lc_b.append(lb)
+            if ls != lb:
+                ok_l = (lp - lb) * np.sign(ls - lb) > 0
+                lc_toward.append(ok_l)
+                ok_all = ok_all and ok_l
+        allw.append(ok_all)
     if not sp:
         raise ValueError("style_oracle: no episode was driven by the planner")
     m = lambda v: float(np.mean(v)) if len(v) else float("nan")  # noqa: E731
@@ -268,6 +311,12 @@ def style_oracle(planner: list, style: list, baseline: list, *, min_delta: float
         "delta_headway_ci95": _ci(dh),
         "style_delta_speed": m(sv),
         "style_delta_headway": m(sh),
+        "lane_changes": m(lc_p),
+        "baseline_lane_changes": m(lc_b),
+        "style_lane_changes": m(lc_s),
+        "lane_change_episodes": len(lc_toward),
+        "toward_lane_changes": m(lc_toward),
+        "toward_all": m(allw),
     }
 
 
@@ -300,15 +349,19 @@ def style_table(results: dict) -> str:
         "IDM/MOBIL driver after the same warm-up):",
         "",
         "| planner | target | episodes | mean speed - baseline (m/s) | profile's | median headway - baseline (s) "
-        "| profile's | toward the target: speed | headway | both |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| profile's | lane changes / episode (baseline, profile) | toward the target: speed | headway | both "
+        "| lane changes (episodes) | all |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    f2 = lambda v: "-" if v is None or not np.isfinite(v) else f"{v:.2f}"  # noqa: E731
     for name, o in st["oracle"].items():
+        lc = f"{f2(o.get('lane_changes'))} ({f2(o.get('baseline_lane_changes'))}, {f2(o.get('style_lane_changes'))})"
         lines.append(
             f"| {name} | {o['target']} | {o['episodes']} | {o['delta_speed']:+.2f} ± {o['delta_speed_ci95']:.2f} | "
             f"{o['style_delta_speed']:+.2f} | {o['delta_headway']:+.2f} ± {o['delta_headway_ci95']:.2f} | "
-            f"{o['style_delta_headway']:+.2f} | {o['toward_speed']:.2f} | {o['toward_headway']:.2f} | "
-            f"{o['toward_both']:.2f} |"
+            f"{o['style_delta_headway']:+.2f} | {lc} | {o['toward_speed']:.2f} | {o['toward_headway']:.2f} | "
+            f"{o['toward_both']:.2f} | {f2(o.get('toward_lane_changes'))} ({o.get('lane_change_episodes', 0)}) | "
+            f"{f2(o.get('toward_all'))} |"
         )
     lines += ["", "| profile | episodes | mean speed (m/s) | headway median [IQR] (s) | headway < 1 s |"]
     lines.append("|---|---|---|---|---|")

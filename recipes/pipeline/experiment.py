@@ -150,7 +150,13 @@ def build_jobs(cfg: dict) -> list[dict]:
         key = (style, tag, s)
         if key not in seen:
             seen.add(key)
-            jobs.append({"style": style, "tag": tag, "objective": objective, "seed": s, "extra": extra})
+            extra = dict(extra)
+            rm = extra.pop(RETRAIN_RM, None)
+            job = {"style": style, "tag": tag, "objective": objective, "seed": s, "extra": extra}
+            if rm:  # the reward model retrained with these settings (e.g. on the same share of D_p) is the reward
+                job["rm"] = dict(rm)
+                extra["reward_model"] = str(rm_job_dir(cfg, style, job["rm"]) / "model")
+            jobs.append(job)
 
     for style in cfg["styles"]:
         for tag in cfg["rows"]:
@@ -196,6 +202,64 @@ def point_tag(cfg: dict, ab_name: str, ab: dict, label: str, style: str | None =
         if same and r["objective"] == base["objective"] and r["seeds"] >= n and styles <= set(r["styles"]):
             return tag
     return f"{ab_name}-{label}"
+
+
+RETRAIN_RM = "retrain_reward_model"  # a row's or point's section: settings of a reward model retrained for it
+
+
+def rm_job_dir(cfg: dict, style: str, settings: dict) -> Path:
+    """Where the reward model retrained with ``settings`` for ``style`` lives (one per distinct settings)."""
+    key = hashlib.sha256(json.dumps(flatten(settings), sort_keys=True, default=str).encode()).hexdigest()[:10]
+    return Path(cfg["out"]) / "reward_models" / style / key
+
+
+def reward_model_args(cfg: dict, style: str, settings: dict, out: Path) -> list[str]:
+    """The reward-model recipe's command line of a retrain: the pipeline's own reward model's recorded
+    configuration (``reward_model/config.resolved.json``), its planner and D_p half from the folder,
+    then ``settings`` (e.g. ``data_fraction``)."""
+    base, _ = style_entry(cfg, style)
+    recorded = base / "reward_model" / "config.resolved.json"
+    if not recorded.is_file():
+        raise FileNotFoundError(f"styles.{style}: {recorded} is missing (the pipeline's reward model stage records it)")
+    rec = json.loads(recorded.read_text())
+    rec.pop("resumed_from", None)
+    args = {
+        **flatten(rec),
+        "planner": base / "pretrain" / "model",
+        "dp": base / "dp_rm" if (base / "dp_rm").exists() else base / "dp",
+        "out": out,
+        "threads": 1,
+        "progress": "false",
+        "logger": "csv",
+        **flatten(settings),
+    }
+    return [f"{k}={'null' if v is None else json.dumps(v) if isinstance(v, list) else v}" for k, v in args.items()]
+
+
+def run_reward_model(cfg: dict, style: str, settings: dict) -> dict:
+    """Train (or reuse) the reward model of ``settings`` for ``style``; cached like the finetunes (its
+    arguments, the code and the pipeline folder's inputs)."""
+    out = rm_job_dir(cfg, style, settings)
+    args = reward_model_args(cfg, style, settings, out)
+    base, _ = style_entry(cfg, style)
+    record = {"args": args, "code": code_key(), "inputs": inputs_fingerprint(str(base))}
+    recorded = out / "args.json"
+    if recorded.is_file() and json.loads(recorded.read_text()) != record:
+        import shutil
+
+        shutil.rmtree(out)
+    if (out / "model" / "config.json").is_file() and (out / "results.json").is_file():
+        return {"style": style, "settings": settings, "seconds": 0.0, "skipped": True}
+    out.mkdir(parents=True, exist_ok=True)
+    recorded.write_text(json.dumps(record))
+    t0 = time.perf_counter()
+    with open(out / "stdout.log", "w") as log:
+        r = subprocess.run(
+            [sys.executable, str(RECIPES / "reward_model" / "train.py"), *args], stdout=log, stderr=subprocess.STDOUT
+        )
+    if r.returncode != 0:
+        raise RuntimeError(f"reward model {style} {settings} failed: see {out / 'stdout.log'}")
+    return {"style": style, "settings": settings, "seconds": time.perf_counter() - t0, "skipped": False}
 
 
 def job_dir(cfg: dict, job: dict) -> Path:
@@ -531,6 +595,13 @@ def main(argv: list[str] | None = None) -> dict:
     jobs = build_jobs(cfg)
     workers = int(cfg["workers"])
     timings = []
+    rm_jobs = {json.dumps([j["style"], j["rm"]], sort_keys=True): (j["style"], j["rm"]) for j in jobs if j.get("rm")}
+    if rm_jobs:  # the reward models that rows or points retrain, before the finetunes that use them
+        print(f"[experiment] {len(rm_jobs)} reward models to retrain, {workers} workers", flush=True)
+        with ThreadPoolExecutor(workers) as ex:
+            for f in as_completed([ex.submit(run_reward_model, cfg, st, rs) for st, rs in rm_jobs.values()]):
+                r = f.result()
+                print(f"[experiment] reward model {r['style']} {r['settings']} {r['seconds']:.0f} s", flush=True)
     print(f"[experiment] {len(jobs)} finetune runs, {workers} workers", flush=True)
     with ThreadPoolExecutor(workers) as ex:  # finetunes are subprocesses; evaluation releases the GIL in torch
         futs = [ex.submit(run_finetune, cfg, j) for j in jobs]
@@ -655,6 +726,13 @@ def main(argv: list[str] | None = None) -> dict:
                 ],
                 "",
             ]
+            retrained = {}
+            for label, ov in ab["points"].items():
+                if (ov or {}).get(RETRAIN_RM):
+                    retrained[f"{label}: retrained {flatten(ov[RETRAIN_RM])}"] = rm_job_dir(cfg, style, ov[RETRAIN_RM])
+            if retrained:  # the points' own reward models (their RL reward), beside the pipeline's
+                md += ["The reward models of the points (the pipeline's first):", ""]
+                md += reward_model_lines(style_entry(cfg, style)[0], retrained) + [""]
             if numeric:
                 fig = figs / f"ablation_{ab_name}_{style.replace('@', '_')}.png"
                 ablation_plot(sorted(numeric, key=lambda p: p[0]), ab["plot"], fig, logx=bool(ab.get("logx")))
@@ -682,15 +760,18 @@ def main(argv: list[str] | None = None) -> dict:
     return results
 
 
-def reward_model_lines(folder: Path) -> list[str]:
-    """The RL reward model's and the judge's held-out accuracy beside their tell-classifier accuracy."""
+def reward_model_lines(folder: Path | None, runs: dict[str, Path] | None = None) -> list[str]:
+    """The RL reward model's and the judge's (of a pipeline ``folder``), then any ``runs`` (name: a
+    reward-model run folder), held-out accuracy beside their tell-classifier accuracy."""
     lines = [
-        "| reward model | test pairs | accuracy | vs raw samples | tell (velocity) raw -> AE | "
+        "| reward model | train pairs | test pairs | accuracy | vs raw samples | tell (velocity) raw -> AE | "
         "tell (motion) raw -> AE | hard: over-styled / off-lane / overlap |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for name in ("reward_model", "judge_model"):
-        f = Path(folder) / name / "results.json"
+    entries = [(n.replace("_", " "), Path(folder) / n) for n in ("reward_model", "judge_model")] if folder else []
+    entries += [(n, Path(p)) for n, p in (runs or {}).items()]
+    for name, run in entries:
+        f = run / "results.json"
         if not f.is_file():
             continue
         r = json.loads(f.read_text())
@@ -700,7 +781,8 @@ def reward_model_lines(folder: Path) -> list[str]:
             return "-" if v is None else f"{v:.3f}"
 
         lines.append(
-            f"| {name.replace('_', ' ')} | {r['pairs']['test']} | {g('test_accuracy')} | {g('test_accuracy_raw')} | "
+            f"| {name} | {r['pairs']['train']} | {r['pairs']['test']} | {g('test_accuracy')} | "
+            f"{g('test_accuracy_raw')} | "
             f"{g('tell_velocity_raw')} -> {g('tell_velocity_autoencoded')} | {g('tell_motion_raw')} -> "
             f"{g('tell_motion_autoencoded')} | {g('test_accuracy_hard_overstyled')} / {g('test_accuracy_hard_offlane')}"
             f" / {g('test_accuracy_hard_overlap')} |"

@@ -44,6 +44,8 @@ rows:                               # the comparison rows besides w/o FT: name, 
   rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}}
   refresh_only: {name: refresh only, objective: grpo, set: {grpo.iterations: 0, refresh.steps: 50}}
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
+  sl_refresh: {name: SL (refresh budget), objective: sl, set: {offline.steps: 50, offline.batch_size: 64, grpo.lr: 5.0e-5}}
+                                    # the refresh's steps, batch and lr (refresh only's budget, with the selection)
   ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
   # without the selection: the last iterate of the same runs (their last_model/), no run of their own
@@ -92,6 +94,18 @@ ablations:                          # each point: the base row with these overri
     styles: [aggressive]
     seeds: 2
     points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
+  data_scale:
+    title: data scale (share of D_p)
+    base: rl_alone
+    styles: [aggressive]
+    seeds: 2
+    plot: share of D_p (RL scenes and the reward model's pairs)
+    points:                         # RL's half of D_p subset (data_fraction) and the reward model retrained on the
+                                    # same share of its half (retrain_reward_model: the pipeline's reward-model
+                                    # settings with these keys; 1.0 is the pipeline's own reward model)
+      "0.25": {data_fraction: 0.25, retrain_reward_model: {data_fraction: 0.25}}
+      "0.5": {data_fraction: 0.5, retrain_reward_model: {data_fraction: 0.5}}
+      "1.0": {}
   paper:
     title: the paper's DPGRPO
     base: rl_alone

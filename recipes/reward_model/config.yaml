@@ -5,6 +5,8 @@ dp: data/dp/highway-aggressive      # preference scenes D_p (from `trajhf-rl pre
 out: runs/reward-model
 seed: 0
 q: 3                                # planner samples per preference scene
+data_fraction: 1.0                  # share of D_p's train split used (the data-scale ablation; a seeded subset of
+                                    # scenes, the finetune recipe's rule; val and test stay whole)
 autoencoder:
   enabled: true                     # false: x_i = x_raw (the ablation)
   epochs: 100

@@ -229,6 +229,13 @@ def main(argv: list[str] | None = None) -> dict:
     for s, td in splits.items():
         if td.batch_size[0] == 0:
             raise ValueError(f"{cfg['dp']}: split '{s}' is empty; mine more preference scenes")
+    frac = float(cfg.get("data_fraction", 1.0))
+    if not 0.0 < frac <= 1.0:
+        raise ValueError(f"data_fraction must be in (0, 1], got {frac}")
+    if frac < 1.0:  # the data-scale ablation: a seeded subset of the train split (the finetune recipe's rule)
+        n = splits["train"].batch_size[0]
+        keep = torch.randperm(n, generator=torch.Generator().manual_seed(seed + 5))[: max(1, round(frac * n))]
+        splits["train"] = splits["train"][keep.sort().values]
 
     # x_raw: q planner samples per scene; the autoencoder is fit on the train split; pairs per split
     pairs, ae_hist = make_pairs(planner, splits, cfg, seed)

@@ -194,6 +194,47 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     assert all(v > 0 for v in redone["finetune_seconds"].values())
 
 
+def test_experiment_data_scale_point_retrains_the_reward_model_on_the_same_share(tiny_run, tmp_path):
+    """A point with retrain_reward_model trains its own reward model (the pipeline's recorded settings plus
+    the point's), on that share of D_p's reward-model half, and its finetune is rewarded by it."""
+    base = tiny_run[0]
+    out = tmp_path / "exp"
+    args = [
+        f"styles={{aggressive: {base}}}",
+        f"out={out}",
+        "seeds=1",
+        "workers=1",
+        "rows={rl_alone: {name: RL alone}}",
+        "rl.grpo.iterations=1",
+        "rl.grpo.num_scenes=2",
+        "rl.grpo.group_size=2",
+        "rl.grpo.regularizer_scenes=2",
+        "ablations={scale: {base: rl_alone, points: {'0.5': {data_fraction: 0.5, retrain_reward_model: "
+        "{data_fraction: 0.5}}, '1.0': {}}}}",
+        "dpo_beta_sweep=null",
+        "evaluate.k=2",
+        "evaluate.max_scenes=4",
+    ]
+    exp = load_recipe("pipeline/experiment")
+    res = exp.main(args)
+    rm_dirs = list((out / "reward_models" / "aggressive").iterdir())
+    assert len(rm_dirs) == 1
+    rm_cfg = json.loads((rm_dirs[0] / "config.resolved.json").read_text())
+    pipe_cfg = json.loads((base / "reward_model" / "config.resolved.json").read_text())
+    assert rm_cfg["data_fraction"] == 0.5 and rm_cfg["reward_model"] == pipe_cfg["reward_model"]
+    assert Path(rm_cfg["dp"]) == base / "dp_rm" and Path(rm_cfg["planner"]) == base / "pretrain" / "model"
+    ours = json.loads((rm_dirs[0] / "results.json").read_text())["pairs"]
+    full = json.loads((base / "reward_model" / "results.json").read_text())["pairs"]
+    assert ours["train"] < full["train"] and ours["test"] == full["test"]  # half the train scenes, the same test
+    ft = json.loads((out / "runs" / "aggressive" / "scale-0.5" / "seed0" / "config.resolved.json").read_text())
+    assert Path(ft["reward_model"]) == rm_dirs[0] / "model" and ft["data_fraction"] == 0.5
+    assert set(res["ablations"]["scale"]["aggressive"]) == {"0.5", "1.0 (RL alone)"}
+    text = (out / "results.md").read_text()
+    assert "0.5: retrained" in text and f"| {ours['train']} | {ours['test']} |" in text
+    again = exp.main(args)  # the reward model is reused like the finetunes
+    assert all(v == 0.0 for v in again["finetune_seconds"].values())
+
+
 def test_experiment_inputs_fingerprint_follows_the_pipeline_folder(tmp_path):
     exp = load_recipe("pipeline/experiment")
     (tmp_path / "pretrain" / "model").mkdir(parents=True)

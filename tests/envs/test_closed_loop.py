@@ -242,3 +242,25 @@ def test_closed_loop_states_are_the_scenes_the_planner_planned_from(tiny_planner
     ds = SceneDataset(out)
     assert ds.schema == p.schema and ds.card["source"] == "closed-loop" and ds.card["episode_seeds"] == [100000, 100002]
     assert sum(ds.card["splits"].values()) == ds.card["num_scenes"] > 0
+
+
+def test_an_episode_stops_where_the_road_ends():
+    """merge-v0's main road ends at x = 460 m; driving on past it would count as leaving the road."""
+    from trajhf_rl.envs.closed_loop import road_end_x
+
+    env = ClosedLoopDriving(SceneSchema(), "merge", duration_s=40.0)
+    scene, steps = env.reset(seed=0), 0
+    assert road_end_x(env.road) == pytest.approx(460.0)
+    while scene is not None and steps < 200:
+        scene = env.step(lane_keeping_plan(env, 25.0))
+        steps += 1
+    log = env.log()
+    if log.collision_any.any():
+        pytest.skip("traffic ended this seed's episode first")
+    drive = log.ego[log.start_frame :]
+    assert (log.num_frames - log.start_frame) < 40 * 10  # it ended before its 40 s
+    assert drive[-1, 0] + 2.5 >= 460.0 - 3.0  # at the road's end (within one 0.1 s step at 25 m/s)
+    assert not log.offroad.any()  # and never off the lanes on the way
+    highway = ClosedLoopDriving(SceneSchema(), "highway", duration_s=1.0)
+    highway.reset(seed=0)
+    assert road_end_x(highway.road) > 5000.0  # highway-v0's lanes run on

@@ -200,6 +200,12 @@ def lane_changes(lane: np.ndarray, min_frames: int = 5) -> int:
     return int(sum(1 for a, b in zip(held, held[1:], strict=False) if a != b))
 
 
+def road_end_x(road) -> float:
+    """The largest x of any lane's end on the road: where a road that ends (merge-v0's main road ends at
+    x = 460 m) stops being drivable; highway-v0's lanes run 10 km."""
+    return float(max(lane.position(lane.length, 0.0)[0] for lane in road.network.lanes_list()))
+
+
 def _leader_headway(road, ego, max_gap: float = 100.0) -> float:
     try:
         front, _ = road.neighbour_vehicles(ego, ego.lane_index)
@@ -389,6 +395,7 @@ class ClosedLoopDriving:
         while self.frame < warm:
             self._advance()
         self.start_frame = self.frame
+        self.road_end = road_end_x(self.road)
         from highway_env.vehicle.kinematics import Vehicle
 
         acc0 = float(self.ego.action.get("acceleration", 0.0)) if isinstance(self.ego.action, dict) else 0.0
@@ -404,7 +411,8 @@ class ClosedLoopDriving:
     def step(self, plan) -> TensorDict | None:
         """Track ``plan`` ([L, >=2] ego-frame poses at 0.5 s, metres) until the next replan.
 
-        Returns the next scene [1], or None when the episode ended (time up or a collision).
+        Returns the next scene [1], or None when the episode ended (time up, a collision, or the ego's
+        front reached the end of a road that ends, :func:`road_end_x`).
         """
         if self.done:
             raise RuntimeError("step() on a finished episode; call reset(seed)")
@@ -418,7 +426,8 @@ class ClosedLoopDriving:
         for i in range(self.replan_every):
             e.action = self.tracker.command(e.position, float(e.heading), float(e.speed), i * self.dt, self.dt)
             self._advance()
-            if e.crashed or self.frame - self.start_frame >= self.duration_frames:
+            at_end = e.position[0] + 0.5 * e.LENGTH >= self.road_end  # the road ends (merge): the episode too
+            if e.crashed or at_end or self.frame - self.start_frame >= self.duration_frames:
                 self.done = True
                 break
         if self.done:
@@ -465,8 +474,10 @@ def profile_rollout(
     warmup: StyleProfile | None = None,
     switch_frame: int = 0,
 ) -> dict[str, np.ndarray]:
-    """An IDM/MOBIL profile driving the seeded episode: per frame ``x``, ``speed``, ``headway`` and
-    ``lane`` [frames] (the lane index on the road segment, as :class:`EpisodeLog`'s).
+    """An IDM/MOBIL profile driving the seeded episode: per frame ``x``, ``speed``, ``headway``,
+    ``lane`` [frames] (the lane index on the road segment, as :class:`EpisodeLog`'s) and ``offroad``
+    (the closed-loop DAC check on this driver, which follows lanes: any True is a false alarm of the
+    check on the suite's road).
 
     With ``warmup``, that profile drives the first ``switch_frame`` frames and ``profile`` takes
     over from there (the closed-loop episode's warm-up, then the style's driver in the planner's
@@ -487,6 +498,7 @@ def profile_rollout(
     prune_vehicles(road, ego, suite.prune)  # the same pruning as the planner's episode: identical warm-ups
     out = {k: np.full(frames, np.nan) for k in ("x", "speed", "headway")}
     out["lane"] = np.full(frames, -1, np.int64)
+    out["offroad"] = np.zeros(frames, bool)
     fork = warmup is not None and switch_frame > 0
     for f in range(frames):
         if f > 0 and not ego.crashed:
@@ -497,6 +509,7 @@ def profile_rollout(
         out["x"][f] = ego.position[0]
         out["speed"][f] = 0.0 if ego.crashed else ego.speed
         out["lane"][f] = _lane_id(ego)
+        out["offroad"][f] = _offroad(road, ego)  # the DAC check on a driver that never leaves the road
         if not ego.crashed:
             out["headway"][f] = _leader_headway(road, ego)
         if fork and f == switch_frame:  # from this frame's action on (the planner's first): the profile drives,

@@ -25,21 +25,10 @@ import json
 from pathlib import Path
 
 from trajhf_rl import jsonio
-from trajhf_rl.evaluation.closed_loop_eval import closed_loop_table, compare_closed_loop, style_table
+from trajhf_rl.evaluation.closed_loop_eval import closed_loop_table, compare_closed_loop, seed_figures, style_table
 from trajhf_rl.training.recipes import load_recipe
 
 WO_FT = "w/o FT"
-SUMMARY_KEYS = ("pdms", "nc", "dac", "ep", "ttc", "c", "collision_rate", "offroad_rate", "mean_speed", "headway_median")
-ORACLE_KEYS = (
-    "delta_speed",
-    "delta_headway",
-    "toward_speed",
-    "toward_headway",
-    "toward_both",
-    "lane_changes",
-    "toward_lane_changes",
-    "toward_all",
-)
 # (figure, test, threshold, what the closed-loop issue asks)
 TARGETS = {
     "aggressive": [
@@ -115,15 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     by_style: dict = {}
     for (style, tag), names in groups.items():
-        figs = {}
-        for key in SUMMARY_KEYS:
-            vals = [res["planners"][n]["summary"][key] for n in names]
-            m, h = ci95(vals)
-            figs[key] = {"mean": m, "ci95": h, "per_seed": vals}
-        for key in ORACLE_KEYS:
-            vals = [res["style"]["oracle"][n][key] for n in names]
-            m, h = ci95(vals)
-            figs[key] = {"mean": m, "ci95": h, "per_seed": vals}
+        figs = seed_figures(res, names, ci95)
         checks = [
             {"target": text, "figure": key, "mean": figs[key]["mean"], "met": _met(figs[key]["mean"], op, thr)}
             for key, op, thr, text in TARGETS.get(style, [])

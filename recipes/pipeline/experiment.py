@@ -463,7 +463,7 @@ def aggregate(evals: list[dict], split: str) -> dict:
 
 
 def fmt(cell: dict | None, digits: int = 3) -> str:
-    if not cell:
+    if not cell or cell.get("mean") is None or math.isnan(cell["mean"]):
         return "-"
     if math.isnan(cell["ci95"]):
         return f"{cell['mean']:.{digits}f}"
@@ -630,6 +630,8 @@ def main(argv: list[str] | None = None) -> dict:
     def group(style, tag, n=None):
         return [evals[(style, tag, sd)] for sd in seeds if (style, tag, sd) in evals and (n is None or sd < n)]
 
+    clc = cfg.get("closed_loop") or {}
+    cl_suites = list(clc.get("suites") or []) if clc.get("rows") and int(clc.get("episodes", 0)) > 0 else []
     results: dict = {"config": cfg, "code_version": code_version(), "styles": {}, "ablations": {}}
     results["config_hash"] = config_hash(cfg)
     md = [
@@ -691,6 +693,10 @@ def main(argv: list[str] | None = None) -> dict:
         velocity_plot(by_row, target, fig)
         md += [f"Velocity distributions ({target} split, EM plans): ![velocity]({_rel(fig, cfg)})", ""]
         md += wasserstein_table(by_row) + [""]
+        for suite in cl_suites:
+            res_cl = run_closed_loop(cfg, style, suite)
+            results.setdefault("closed_loop", {}).setdefault(style, {})[suite] = res_cl
+            md += closed_loop_lines(cfg, style, suite, res_cl) + [""]
 
     for ab_name, ab in (cfg.get("ablations") or {}).items():
         results["ablations"][ab_name] = {}
@@ -758,6 +764,100 @@ def main(argv: list[str] | None = None) -> dict:
         Path(cfg["docs"]).write_text(text)
     print(text)
     return results
+
+
+def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[str, list[str]]]:
+    """The planners the closed-loop section drives for ``style``: w/o FT and every seed of each row in
+    ``closed_loop.rows`` (a ``last_of`` row: its source runs' ``last_model/``), as ``({name: checkpoint},
+    {row tag: [names]})``."""
+    base, _ = style_entry(cfg, style)
+    ckpts, groups = {WO_FT: str(base / "pretrain" / "model")}, {}
+    for tag in cfg["closed_loop"]["rows"]:
+        if tag not in cfg["rows"]:  # a row this experiment does not run (rows overridden)
+            continue
+        r = row_spec(cfg, tag)
+        if style not in r["styles"]:
+            continue
+        src = last_of(cfg, tag)
+        for sd in range(r["seeds"]):
+            run = job_dir(cfg, {"style": style, "tag": src or tag, "seed": sd})
+            name = f"{r['name']} seed{sd}"
+            ckpts[name] = str(run / ("last_model" if src else "model"))
+            groups.setdefault(tag, []).append(name)
+    return ckpts, groups
+
+
+def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
+    """:func:`~trajhf_rl.evaluation.closed_loop_eval.compare_closed_loop` of :func:`closed_loop_planners`
+    on ``suite``, the oracle toward the target style against w/o FT; cached under OUT/closed_loop, keyed
+    by the code, the settings and each checkpoint's weights (a planner retrained drives again)."""
+    from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop
+
+    clc = cfg["closed_loop"]
+    base, target = style_entry(cfg, style)
+    ckpts, groups = closed_loop_planners(cfg, style)
+    weights = {
+        n: hashlib.sha256((Path(p) / "model.safetensors").read_bytes()).hexdigest()[:16] for n, p in ckpts.items()
+    }
+    settings = {k: clc.get(k) for k in ("episodes", "duration_s")}
+    record = {"code": code_key(), "inputs": inputs_fingerprint(str(base)), "weights": weights, "settings": settings}
+    f = Path(cfg["out"]) / "closed_loop" / style / f"{suite}.json"
+    if f.is_file():
+        old = json.loads(f.read_text())
+        if old.get("record") == record:
+            return old
+    res, _, _ = compare_closed_loop(
+        ckpts,
+        style={n: target for n in ckpts if n != WO_FT},
+        baseline=WO_FT,
+        episodes=int(clc["episodes"]),
+        suite=suite,
+        duration_s=float(clc.get("duration_s", 20.0)),
+        workers=int(cfg["workers"]),
+        progress=False,
+    )
+    res = {**json.loads(jsonio.dumps(res)), "groups": groups, "record": record}
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text(json.dumps(res, indent=1))
+    return res
+
+
+def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]:
+    """The closed-loop table of the rows (mean over seeds, 95 % interval) beside w/o FT."""
+    from trajhf_rl.evaluation.closed_loop_eval import seed_figures
+
+    _, target = style_entry(cfg, style)
+    wo = res["planners"][WO_FT]["summary"]
+    lines = [
+        f"### Closed loop ({suite}, {res['episodes']} episodes of {res['duration_s']:g} s per planner, every seed)",
+        "",
+        f"Every planner drives the same seeded episodes (docs/closed_loop.md); the style oracle moves from w/o FT "
+        f"toward the `{target}` profile on the same episodes. w/o FT: PDMS {wo['pdms']:.3f}, at-fault collisions "
+        f"{wo['collision_rate']:.3f}, off-road {wo['offroad_rate']:.3f}, {wo['mean_speed']:.2f} m/s, headway median "
+        f"{wo['headway_median']:.2f} s. Profiles: "
+        + ", ".join(
+            f"{n} {p['mean_speed']:.2f} m/s, headway {p['headway_median']:.2f} s"
+            for n, p in res["style"]["profiles"].items()
+        )
+        + ".",
+        "",
+        "| model | seeds | PDMS | DAC | at-fault collision rate | off-road rate | mean speed - w/o FT (m/s) "
+        "| median headway - w/o FT (s) | lane changes / episode | toward the style (speed and headway) "
+        "| toward (all) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for tag, names in res["groups"].items():
+        f = seed_figures(res, names, ci95)
+
+        def c(key, d=3, f=f):
+            return fmt(f.get(key), d)
+
+        lines.append(
+            f"| {row_spec(cfg, tag)['name']} | {len(names)} | {c('pdms')} | {c('dac')} | {c('collision_rate')} | "
+            f"{c('offroad_rate')} | {c('delta_speed', 2)} | {c('delta_headway', 2)} | {c('lane_changes', 2)} | "
+            f"{c('toward_both', 2)} | {c('toward_all', 2)} |"
+        )
+    return lines
 
 
 def reward_model_lines(folder: Path | None, runs: dict[str, Path] | None = None) -> list[str]:

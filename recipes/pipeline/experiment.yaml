@@ -115,6 +115,12 @@ ablations:                          # each point: the base row with these overri
       ours: {}
       paper: {grpo.regularizer: bc, grpo.alpha: 0.1, grpo.regularizer_scenes: 0, grpo.reward_on: sample,
               grpo.reward_form: raw, grpo.adv_std_floor: 0.0, grpo.rl_steps: null}
+closed_loop:                        # the rows' planners driven in closed loop, every seed, beside w/o FT, with the
+                                    # style oracle toward the target (docs/closed_loop.md); rows: [] skips it
+  rows: [rl_alone, sl, ppo, dpo]    # those of these rows the experiment runs (a last_of row drives its last iterate)
+  episodes: 50                      # per planner (about 1.2 min per planner on 2 workers)
+  duration_s: 20.0
+  suites: [highway]                 # highway | highway-dense | merge (envs/suites)
 dpo_beta_sweep: null                # e.g. {style: aggressive, values: [5.0, 50.0, 500.0]}: Diffusion-DPO beta, one seed
 evaluate:
   k: 8

@@ -153,9 +153,17 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "dpo_beta_sweep={style: aggressive, values: [5.0]}",
         "evaluate.k=2",
         "evaluate.max_scenes=4",
+        "closed_loop.rows=[rl_alone, sl, rl_last, ppo]",  # ppo: not a row here, left out
+        "closed_loop.episodes=2",
+        "closed_loop.duration_s=1.0",
     ]
     exp = load_recipe("pipeline/experiment")
     res = exp.main(args)
+    cl = res["closed_loop"]["aggressive"]["highway"]
+    assert set(cl["groups"]) == {"rl_alone", "sl", "rl_last"} and len(cl["groups"]["rl_alone"]) == 2
+    assert set(cl["planners"]) == {"w/o FT", *[n for g in cl["groups"].values() for n in g]}
+    assert cl["planners"]["RL last seed0"]["checkpoint"].endswith("rl_alone/seed0/last_model")
+    assert "toward_all" in cl["style"]["oracle"]["RL alone seed1"]
     rows = {k.split(" (")[0]: v for k, v in res["styles"]["aggressive"]["style"].items()}  # names: + the selection
     assert set(rows) == {"w/o FT", "SL", "RL alone", "RL no floor", "RL last"}
     assert not any("rl_last" in k for k in res["finetune_seconds"])  # the last iterate of rl_alone's runs: no run
@@ -179,6 +187,7 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     text = (tmp_path / "results.md").read_text()
     assert "Code version `" in text and "EM ADE" in text and "oracle wins" in text
     assert "### Ablation: floor (aggressive)" in text and "beta = 5.0" in text
+    assert "### Closed loop (highway, 2 episodes of 1 s per planner, every seed)" in text and "| RL last | 2 |" in text
     assert (out / "figures" / "velocity_aggressive.png").is_file()
     again = exp.main(args)  # finished runs and evaluations are reused
     assert all(v == 0.0 for v in again["finetune_seconds"].values())

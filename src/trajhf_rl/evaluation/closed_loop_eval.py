@@ -444,6 +444,48 @@ def compare_closed_loop(
     return results, runs, profiles
 
 
+SEED_SUMMARY_KEYS = (
+    "pdms",
+    "nc",
+    "dac",
+    "ep",
+    "ttc",
+    "c",
+    "collision_rate",
+    "offroad_rate",
+    "mean_speed",
+    "headway_median",
+)
+SEED_ORACLE_KEYS = (
+    "delta_speed",
+    "delta_headway",
+    "toward_speed",
+    "toward_headway",
+    "toward_both",
+    "lane_changes",
+    "toward_lane_changes",
+    "toward_all",
+)
+
+
+def seed_figures(results: dict, names: list[str], ci) -> dict:
+    """Mean and interval over several planners of one configuration (its seeds) in a
+    :func:`compare_closed_loop` result: ``{key: {"mean", "ci95", "per_seed"}}`` for the summary keys
+    and, where the planners have one, the style oracle's. ``ci(values) -> (mean, half-width)``."""
+    figs = {}
+    for key in SEED_SUMMARY_KEYS:
+        vals = [results["planners"][n]["summary"].get(key) for n in names]
+        m, h = ci(vals)
+        figs[key] = {"mean": m, "ci95": h, "per_seed": vals}
+    oracle = (results.get("style") or {}).get("oracle") or {}
+    if all(n in oracle for n in names):
+        for key in SEED_ORACLE_KEYS:
+            vals = [oracle[n].get(key) for n in names]
+            m, h = ci(vals)
+            figs[key] = {"mean": m, "ci95": h, "per_seed": vals}
+    return figs
+
+
 COLUMNS = (
     ("PDMS", "pdms"),
     ("NC", "nc"),

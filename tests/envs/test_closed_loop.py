@@ -264,3 +264,16 @@ def test_an_episode_stops_where_the_road_ends():
     highway = ClosedLoopDriving(SceneSchema(), "highway", duration_s=1.0)
     highway.reset(seed=0)
     assert road_end_x(highway.road) > 5000.0  # highway-v0's lanes run on
+
+
+def test_profile_rollout_records_what_it_is_asked():
+    from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+    from trajhf_rl.envs.closed_loop import profile_rollout
+
+    suite, normal = ScenarioSuite.load("highway"), StyleProfile.load("normal")
+    only_x = profile_rollout(suite, 0, normal, 12, record=("x",))
+    full = profile_rollout(suite, 0, normal, 12)
+    assert set(only_x) == {"x"} and set(full) == {"x", "speed", "headway", "lane", "offroad"}
+    np.testing.assert_array_equal(only_x["x"], full["x"])
+    with pytest.raises(ValueError, match="unknown record keys"):
+        profile_rollout(suite, 0, normal, 12, record=("x", "yaw"))

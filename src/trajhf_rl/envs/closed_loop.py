@@ -462,7 +462,7 @@ def reference_rollout(suite: ScenarioSuite, seed: int, profile: StyleProfile, fr
 
     After a crash the position is held (the reference makes no more progress).
     """
-    return profile_rollout(suite, seed, profile, frames)["x"]
+    return profile_rollout(suite, seed, profile, frames, record=("x",))["x"]
 
 
 def profile_rollout(
@@ -473,11 +473,13 @@ def profile_rollout(
     *,
     warmup: StyleProfile | None = None,
     switch_frame: int = 0,
+    record: tuple[str, ...] = ("x", "speed", "headway", "lane", "offroad"),
 ) -> dict[str, np.ndarray]:
     """An IDM/MOBIL profile driving the seeded episode: per frame ``x``, ``speed``, ``headway``,
     ``lane`` [frames] (the lane index on the road segment, as :class:`EpisodeLog`'s) and ``offroad``
     (the closed-loop DAC check on this driver, which follows lanes: any True is a false alarm of the
-    check on the suite's road).
+    check on the suite's road). ``record`` picks what is computed (the reference rollout of every
+    episode's EP only needs ``x``; the headway and lane checks cost a neighbour search per frame).
 
     With ``warmup``, that profile drives the first ``switch_frame`` frames and ``profile`` takes
     over from there (the closed-loop episode's warm-up, then the style's driver in the planner's
@@ -496,9 +498,14 @@ def profile_rollout(
     road, ego = install_ego(env, warmup if warmup is not None and switch_frame > 0 else profile)
     dt, freq = 1.0 / suite.simulation_frequency, int(suite.simulation_frequency)
     prune_vehicles(road, ego, suite.prune)  # the same pruning as the planner's episode: identical warm-ups
-    out = {k: np.full(frames, np.nan) for k in ("x", "speed", "headway")}
-    out["lane"] = np.full(frames, -1, np.int64)
-    out["offroad"] = np.zeros(frames, bool)
+    unknown = set(record) - {"x", "speed", "headway", "lane", "offroad"}
+    if unknown:
+        raise ValueError(f"profile_rollout: unknown record keys {sorted(unknown)}")
+    out = {k: np.full(frames, np.nan) for k in ("x", "speed", "headway") if k in record or k == "x"}
+    if "lane" in record:
+        out["lane"] = np.full(frames, -1, np.int64)
+    if "offroad" in record:
+        out["offroad"] = np.zeros(frames, bool)
     fork = warmup is not None and switch_frame > 0
     for f in range(frames):
         if f > 0 and not ego.crashed:
@@ -507,10 +514,13 @@ def profile_rollout(
             if f % freq == 0:
                 prune_vehicles(road, ego, suite.prune)
         out["x"][f] = ego.position[0]
-        out["speed"][f] = 0.0 if ego.crashed else ego.speed
-        out["lane"][f] = _lane_id(ego)
-        out["offroad"][f] = _offroad(road, ego)  # the DAC check on a driver that never leaves the road
-        if not ego.crashed:
+        if "speed" in out:
+            out["speed"][f] = 0.0 if ego.crashed else ego.speed
+        if "lane" in out:
+            out["lane"][f] = _lane_id(ego)
+        if "offroad" in out:
+            out["offroad"][f] = _offroad(road, ego)  # the DAC check on a driver that never leaves the road
+        if "headway" in out and not ego.crashed:
             out["headway"][f] = _leader_headway(road, ego)
         if fork and f == switch_frame:  # from this frame's action on (the planner's first): the profile drives,
             ego.__class__ = profile.vehicle_class()  # the same fork as the switch episodes' styled futures

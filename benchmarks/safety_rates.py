@@ -47,9 +47,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
-    scenes = SceneDataset(a.data).split(a.split)
+    ds = SceneDataset(a.data)
+    scenes = ds.split(a.split)
     scenes = scenes[: min(a.scenes, scenes.batch_size[0])]
-    table = {"recorded future": pass_rates(scenes, scenes.get(SCENE.future)[:, None])}
+    table = {}
+    if ds.card.get("source") != "closed-loop":  # closed-loop states have no recorded future (it is padding)
+        table["recorded future"] = pass_rates(scenes, scenes.get(SCENE.future)[:, None])
     for spec in a.checkpoint:
         name, sep, folder = spec.partition("=")
         if not sep:

@@ -35,8 +35,18 @@ def test_mixed_source_is_seeded_and_checks_its_inputs():
         MixedSceneSource(pri, ext, 1.5)
     with pytest.raises(ValueError, match="4 extra distinct scenes per batch from sources of 10 and 3"):
         MixedSceneSource(pri, _scenes(3, 100), 0.5)(8)
-    other = _scenes(4, 100)
-    other["extra_field"] = torch.zeros(4)
-    with pytest.raises(ValueError, match="extra_field"):
-        MixedSceneSource(pri, other, 0.5)
+    lacking = _scenes(4, 100).exclude(SCENE.ego_size)
+    with pytest.raises(ValueError, match="lack scene keys.*'ego', 'size'"):
+        MixedSceneSource(pri, lacking, 0.5)
+
+
+def test_mixed_source_keeps_the_keys_both_sources_hold():
+    """D_p's own fields (its counterfactual future) are not in closed-loop states: a batch holds the common keys."""
+    pri, ext = _scenes(6, 0), _scenes(6, 100)
+    pri["pref", "counterfactual_future"] = torch.zeros(6, 8, 3)
+    ext["closed_loop_only"] = torch.zeros(6)
+    scenes, _ = MixedSceneSource(pri, ext, 0.5, torch.Generator().manual_seed(0))(4)
+    keys = set(scenes.keys(True, True))
+    assert ("pref", "counterfactual_future") not in keys and "closed_loop_only" not in keys
+    assert SCENE.future in keys and STYLE_WEIGHT_KEY in keys
     assert MixedSceneSource(pri, ext, 0.5).store is None and SceneSource(pri).store is pri

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from trajhf_rl.keys import STYLE_WEIGHT_KEY, NestedKey
+from trajhf_rl.keys import SCENE, STYLE_WEIGHT_KEY, NestedKey
 
 
 class SceneSource:
@@ -46,6 +46,9 @@ class MixedSceneSource(SceneSource):
     scene, 0.0 for an extra one, which :class:`trajhf_rl.envs.rewards.SceneWeightedReward` reads to
     apply the style reward only where it was fitted (the safety terms apply everywhere). Ids are
     the primary's row indices and ``len(primary) + row`` for the extra scenes, so they stay unique.
+    A batch holds the keys both sources have (D_p's own fields, such as its counterfactual future,
+    are left out); the extra scenes must have every scene key (``trajhf_rl.keys.SCENE``) the
+    primary ones have.
 
     Example:
         >>> from trajhf_rl.data.schema import empty_scenes
@@ -69,11 +72,15 @@ class MixedSceneSource(SceneSource):
     ):
         if not 0.0 <= float(share) <= 1.0:
             raise ValueError(f"extra share must be in [0, 1], got {share}")
-        if set(primary.keys(True, True)) != set(extra.keys(True, True)):
-            diff = sorted(map(str, set(primary.keys(True, True)) ^ set(extra.keys(True, True))))
-            raise ValueError(f"the extra scenes' keys differ from the primary scenes': {', '.join(diff[:6])}")
+        pk, ek = set(primary.keys(True, True)), set(extra.keys(True, True))
+        required = {k for k in (getattr(SCENE, f) for f in SCENE.__dataclass_fields__) if k in pk}
+        missing = sorted(map(str, required - ek))
+        if missing:
+            raise ValueError(f"the extra scenes lack scene keys the primary scenes have: {', '.join(missing[:6])}")
         super().__init__(primary, generator)
         self.extra, self.share, self.weight_key = extra, float(share), weight_key
+        # the keys both sources hold: D_p's own fields (e.g. its counterfactual future) stay out of a mixed batch
+        self.keys = sorted(pk & ek, key=str)
 
     @property
     def store(self) -> TensorDictBase | None:
@@ -95,7 +102,7 @@ class MixedSceneSource(SceneSource):
         ie = torch.randperm(n_e, generator=self.generator)[:nex]
         parts = []
         for td, idx, w in ((self.source, ip, 1.0), (self.extra, ie, 0.0)):
-            part = td[idx].clone()
+            part = td[idx].select(*self.keys).clone()
             part.set(self.weight_key, torch.full((len(idx),), w, dtype=torch.float32))
             parts.append(part)
         return torch.cat(parts), torch.cat([ip, n_p + ie])

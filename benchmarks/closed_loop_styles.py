@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     ci95 = load_recipe("pipeline/experiment").ci95
 
-    checkpoints, targets, groups = {WO_FT: args.pretrained}, {}, {}
+    checkpoints, targets, groups, planner_groups = {WO_FT: args.pretrained}, {}, {}, set()
     for tag in args.tags:
         for style in args.styles:
             for s in range(args.seeds):
@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> dict:
         checkpoints[name], targets[name] = path, style
         group = name.rsplit(" seed", 1)[0] if " seed" in name else name
         groups.setdefault((style, group), []).append(name)
+        planner_groups.add((style, group))
     res, _, _ = compare_closed_loop(
         checkpoints,
         style=targets,
@@ -109,7 +110,10 @@ def main(argv: list[str] | None = None) -> dict:
             {"target": text, "figure": key, "mean": figs[key]["mean"], "met": _met(figs[key]["mean"], op, thr)}
             for key, op, thr, text in TARGETS.get(style, [])
         ]
-        key = style if args.tags == ["rl_alone"] and tag == "rl_alone" else f"{style} {tag}"
+        if (style, tag) in planner_groups:
+            key = tag  # a --planner group: its own name
+        else:
+            key = style if args.tags == ["rl_alone"] and tag == "rl_alone" else f"{style} {tag}"
         by_style[key] = {"style": style, "tag": tag, "planners": names, "figures": figs, "targets": checks}
     res["by_style"] = by_style
     res["tags"], res["seeds"] = args.tags, args.seeds
@@ -131,6 +135,10 @@ def main(argv: list[str] | None = None) -> dict:
     ]
 
     def cell(f: dict, key: str, d: int = 3) -> str:
+        if key not in f or f[key]["mean"] != f[key]["mean"]:  # absent or NaN
+            return "-"
+        if f[key]["ci95"] != f[key]["ci95"]:  # one seed: no interval
+            return f"{f[key]['mean']:.{d}f}"
         return f"{f[key]['mean']:.{d}f} ± {f[key]['ci95']:.{d}f}"
 
     for key, b in by_style.items():

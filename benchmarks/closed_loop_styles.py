@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrained", required=True, help="the pretrained planner (the baseline)")
     ap.add_argument("--runs", required=True, help="the experiment's runs folder: RUNS/STYLE/TAG/seedN/model")
-    ap.add_argument("--tags", nargs="+", default=["rl_alone"], help="the experiment rows whose runs drive")
+    ap.add_argument("--tags", "--tag", nargs="+", default=["rl_alone"], help="the experiment rows whose runs drive")
     ap.add_argument(
         "--planner",
         action="append",

@@ -55,6 +55,26 @@ def _episode_states(args: tuple[int, int]):
     return log, scenes
 
 
+def _run_episodes(init: tuple, fn, tasks: list, desc: str, workers: int, progress: bool) -> list:
+    """``fn`` over ``tasks`` in ``workers`` processes (each initialised with ``_init(*init)``), in order."""
+    bar = tqdm(total=len(tasks), desc=desc, disable=not progress)
+    out = []
+    try:
+        if workers <= 1:
+            _init(*init)
+            for t in tasks:
+                out.append(fn(t))
+                bar.update(1)
+        else:
+            with ProcessPoolExecutor(workers, initializer=_init, initargs=init) as ex:
+                for r in ex.map(fn, tasks):
+                    out.append(r)
+                    bar.update(1)
+    finally:
+        bar.close()
+    return out
+
+
 def closed_loop_states(
     checkpoint: str | os.PathLike,
     *,
@@ -87,24 +107,10 @@ def closed_loop_states(
 
     init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1)
     tasks = [(seed + i, k) for i in range(episodes)]
-    bar = tqdm(total=episodes, desc=f"closed-loop states {Path(checkpoint).parent.name}", disable=not progress)
-    logs, parts = [], []
-    if workers <= 1:
-        _init(*init)
-        results = map(_episode_states, tasks)
-        ex = None
-    else:
-        ex = ProcessPoolExecutor(workers, initializer=_init, initargs=init)
-        results = ex.map(_episode_states, tasks)
-    try:
-        for log, scenes in results:
-            logs.append(log)
-            parts.extend(scenes)
-            bar.update(1)
-    finally:
-        if ex is not None:
-            ex.shutdown()
-        bar.close()
+    desc = f"closed-loop states {Path(checkpoint).parent.name}"
+    results = _run_episodes(init, _episode_states, tasks, desc, workers, progress)
+    logs = [log for log, _ in results]
+    parts = [scene for _, scenes in results for scene in scenes]
     if not parts:
         raise ValueError(f"{checkpoint}: {episodes} closed-loop episodes gave no scene to plan from")
     td = torch.cat(parts)
@@ -132,19 +138,8 @@ def evaluate_closed_loop(
     """
     init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1)
     tasks = [(seed + i, k) for i in range(episodes)]
-    bar = tqdm(total=episodes, desc=f"closed loop {name or Path(checkpoint).parent.name}", disable=not progress)
-    logs = []
-    if workers <= 1:
-        _init(*init)
-        for t in tasks:
-            logs.append(_episode(t))
-            bar.update(1)
-    else:
-        with ProcessPoolExecutor(workers, initializer=_init, initargs=init) as ex:
-            for log in ex.map(_episode, tasks):
-                logs.append(log)
-                bar.update(1)
-    bar.close()
+    desc = f"closed loop {name or Path(checkpoint).parent.name}"
+    logs = _run_episodes(init, _episode, tasks, desc, workers, progress)
     return {
         "checkpoint": str(checkpoint),
         "suite": suite,

@@ -277,3 +277,14 @@ def test_profile_rollout_records_what_it_is_asked():
     np.testing.assert_array_equal(only_x["x"], full["x"])
     with pytest.raises(ValueError, match="unknown record keys"):
         profile_rollout(suite, 0, normal, 12, record=("x", "yaw"))
+
+
+def test_closed_loop_results_do_not_depend_on_the_worker_count(tiny_planner_dir):
+    from trajhf_rl.evaluation.closed_loop_eval import closed_loop_states, evaluate_closed_loop
+
+    one = evaluate_closed_loop(tiny_planner_dir, episodes=2, duration_s=1.0, k=2, workers=1, progress=False)
+    two = evaluate_closed_loop(tiny_planner_dir, episodes=2, duration_s=1.0, k=2, workers=2, progress=False)
+    assert one["summary"] == two["summary"] and [g.seed for g in two["logs"]] == [0, 1]
+    a, _ = closed_loop_states(tiny_planner_dir, episodes=2, duration_s=1.0, k=2, workers=1, progress=False)
+    b, _ = closed_loop_states(tiny_planner_dir, episodes=2, duration_s=1.0, k=2, workers=2, progress=False)
+    assert torch.equal(a["ego", "history"], b["ego", "history"]) and a.batch_size == b.batch_size

@@ -397,7 +397,7 @@ def compare_closed_loop(
         ...     {"w/o FT": "runs/pipeline-aggressive/pretrain/model",
         ...      "aggressive": "runs/pipeline-aggressive/finetune/model"},
         ...     style={"aggressive": "aggressive"}, baseline="w/o FT", episodes=10)
-        >>> print(style_table(res))  # doctest: +SKIP
+        >>> table = style_table(res)  # a Markdown table  # doctest: +SKIP
     """
     if baseline is not None and baseline not in checkpoints:
         raise ValueError(f"baseline {baseline!r} is not one of the planners {sorted(checkpoints)}")

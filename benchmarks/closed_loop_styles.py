@@ -54,14 +54,23 @@ def _met(value: float, op: str, threshold: float) -> bool:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrained", required=True, help="the pretrained planner (the baseline)")
-    ap.add_argument("--runs", required=True, help="the experiment's runs folder: RUNS/STYLE/TAG/seedN/model")
-    ap.add_argument("--tags", "--tag", nargs="+", default=["rl_alone"], help="the experiment rows whose runs drive")
+    ap.add_argument("--runs", default=None, help="the experiment's runs folder: RUNS/STYLE/TAG/seedN/model")
+    ap.add_argument(
+        "--tags", "--tag", nargs="*", default=["rl_alone"], help="the experiment rows whose runs drive (none: --tags)"
+    )
     ap.add_argument(
         "--planner",
         action="append",
         default=[],
         metavar="NAME=STYLE=PATH",
         help="another planner checkpoint and its target style (repeatable); NAME 'x seedN' groups seeds of x",
+    )
+    ap.add_argument(
+        "--safety-select",
+        nargs="+",
+        default=[],
+        metavar="NAME",
+        help="planners (names, group names, or 'all') that drive with safety selection of their samples",
     )
     ap.add_argument("--styles", nargs="+", default=["aggressive", "defensive"])
     ap.add_argument("--seeds", type=int, default=3)
@@ -74,6 +83,8 @@ def main(argv: list[str] | None = None) -> dict:
     ci95 = load_recipe("pipeline/experiment").ci95
 
     checkpoints, targets, groups, planner_groups = {WO_FT: args.pretrained}, {}, {}, set()
+    if args.tags and args.runs is None:
+        raise SystemExit("--tags needs --runs (the experiment's runs folder); pass --tags alone for none")
     for tag in args.tags:
         for style in args.styles:
             for s in range(args.seeds):
@@ -94,8 +105,19 @@ def main(argv: list[str] | None = None) -> dict:
         group = name.rsplit(" seed", 1)[0] if " seed" in name else name
         groups.setdefault((style, group), []).append(name)
         planner_groups.add((style, group))
+    selected: set[str] = set()
+    for item in args.safety_select:
+        names = (
+            list(checkpoints)
+            if item == "all"
+            else [n for n in checkpoints if n == item] or [n for (_, g), ns in groups.items() if g == item for n in ns]
+        )
+        if not names:
+            raise SystemExit(f"--safety-select {item}: no planner or group of that name ({sorted(checkpoints)})")
+        selected.update(names)
     res, _, _ = compare_closed_loop(
         checkpoints,
+        safety_select=sorted(selected),
         style=targets,
         baseline=WO_FT,
         episodes=args.episodes,
@@ -116,14 +138,15 @@ def main(argv: list[str] | None = None) -> dict:
             key = style if args.tags == ["rl_alone"] and tag == "rl_alone" else f"{style} {tag}"
         by_style[key] = {"style": style, "tag": tag, "planners": names, "figures": figs, "targets": checks}
     res["by_style"] = by_style
-    res["tags"], res["seeds"] = args.tags, args.seeds
+    res["tags"], res["seeds"], res["safety_select"] = args.tags, args.seeds, sorted(selected)
 
     others = [p.split("=", 1)[0] for p in args.planner]
     lines = [
         f"Closed loop, {args.suite}, {args.episodes} episodes of {args.duration:g} s per planner; finetuned: the "
         f"{', '.join(f'`{t}`' for t in args.tags)} runs, seeds 0-{args.seeds - 1}"
         + (f", and {', '.join(f'`{n}`' for n in others)}" if others else "")
-        + f"; baseline: {WO_FT}.",
+        + f"; baseline: {WO_FT}."
+        + (f" With safety selection of the samples: {', '.join(f'`{n}`' for n in sorted(selected))}." * bool(selected)),
         "",
         closed_loop_table({n: r["summary"] for n, r in res["planners"].items()}),
         "",

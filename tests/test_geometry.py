@@ -120,12 +120,42 @@ def test_motion_signals_closed_forms() -> None:
     assert torch.allclose(sig["yaw_rate"], torch.full_like(t, 0.2))
     assert torch.allclose(sig["lat_acc"], torch.full_like(t, 2.0))
     assert torch.allclose(sig["lon_acc"], torch.zeros_like(t)) and torch.allclose(sig["jerk"], torch.zeros_like(t))
-    # speed v = t^3: acceleration 3 t^2, jerk 6 t (central differences are exact for these inside)
-    sig = geometry.motion_signals(0 * t, t**3, dt)
-    assert torch.allclose(sig["lon_acc"][1:-1], 3 * t[1:-1] ** 2 + dt**2, atol=1e-9)
-    assert torch.allclose(sig["lon_jerk"][2:-2], 6 * t[2:-2], atol=1e-9)
+    # speed v = 1.5 t^2: acceleration 3 t, jerk 3 (the fits keep polynomials of their degree exactly)
+    sig = geometry.motion_signals(0 * t, 1.5 * t**2, dt)
+    assert torch.allclose(sig["lon_acc"], 3 * t, atol=1e-9)
+    assert torch.allclose(sig["lon_jerk"], torch.full_like(t, 3.0), atol=1e-9)
+    assert torch.allclose(sig["jerk"], torch.full_like(t, 3.0), atol=1e-9)  # the magnitude's derivative
+    # a heading h = 0.1 t^3: yaw rate 0.3 t^2 and yaw acceleration 0.6 t, exactly (cubic fit over 5 frames)
+    sig = geometry.motion_signals(0.1 * t**3, torch.full_like(t, 10.0), dt)
+    assert torch.allclose(sig["yaw_acc"], 0.6 * t, atol=1e-9)
+    # the 5-point quadratic derivative of t^3 is 3 t^2 + 3.4 dt^2 (sum k (t + k dt)^3 / (10 dt), k = -2..2)
+    assert torch.allclose(sig["yaw_rate"][2:-2], 0.1 * (3 * t[2:-2] ** 2 + 3.4 * dt**2), atol=1e-9)
     # one frame: all zeros
     assert all(float(v.abs().sum()) == 0 for v in geometry.motion_signals(t[:1], t[:1], dt).values())
+
+
+def test_savgol_matches_the_closed_form_filters() -> None:
+    # the classic coefficients (Savitzky & Golay 1964): quadratic smoothing over 5 points, (-3, 12, 17, 12, -3) / 35,
+    # and its first derivative, (-2, -1, 0, 1, 2) / 10
+    impulse = torch.zeros(9, dtype=torch.float64)
+    impulse[4] = 1.0
+    smooth = geometry.savgol(impulse, 5, 2)
+    assert torch.allclose(smooth[2:7] * 35, torch.tensor([-3.0, 12, 17, 12, -3], dtype=torch.float64))
+    slope = geometry.savgol(impulse, 5, 2, deriv=1)
+    assert torch.allclose(slope[2:7] * 10, torch.tensor([2.0, 1, 0, -1, -2], dtype=torch.float64))
+    # a window as long as the signal is one least-squares fit: the values of np.polyfit's quadratic
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=12)
+    fit = np.polyval(np.polyfit(np.arange(12.0), y, 2), np.arange(12.0))
+    assert np.allclose(geometry.savgol(torch.from_numpy(y), 12, 2).numpy(), fit)
+    # the ends use the window shifted inside: still exact on a quadratic, with derivatives scaled by dt
+    t = torch.arange(7, dtype=torch.float64) * 0.5
+    assert torch.allclose(geometry.savgol(t**2, 5, 2, deriv=1, dt=0.5), 2 * t)
+    assert torch.allclose(geometry.savgol(t**2, 5, 2, deriv=2, dt=0.5), torch.full_like(t, 2.0))
+    assert geometry.savgol(t[:1], 5, 2, deriv=1).tolist() == [0.0]  # one frame has no derivative
+    # smoothing shrinks noise
+    noise = torch.from_numpy(rng.normal(size=400))
+    assert geometry.savgol(noise, 15, 2).std() < 0.5 * noise.std()
 
 
 def test_comfortable_bounds_are_strict_per_signal() -> None:

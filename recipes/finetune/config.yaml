@@ -33,7 +33,8 @@ grpo:
   extra_data: null                  # RL scenes beyond D_p: a dataset of the same schema (normal driving, or the
                                     # closed-loop states of `trajhf-rl data closed-loop-states`) whose scenes join
                                     # every RL batch, scored by the safety terms only (the style reward is fitted on
-                                    # D_p and applies there; docs/safety.md)
+                                    # D_p and applies there; docs/safety.md); a list of folders joins their splits
+                                    # (e.g. the hard states of several collection rounds)
   extra_split: train                # the split of extra_data drawn from
   extra_share: 0.25                 # share of the num_scenes per batch drawn from extra_data (with extra_data set)
   regularizer_extra_weight: null    # null: every regulariser transition counts once (an extra scene has 1 chain, a

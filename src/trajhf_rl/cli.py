@@ -61,6 +61,7 @@ POS_INT = _bounded(int, 1)
 NONNEG_INT = _bounded(int, 0)
 POS_FLOAT = _bounded(float, 0.0, strict_lo=True)
 PORT = _bounded(int, 0, 65535)
+FRACTION = _bounded(float, 0.0, 1.0)
 
 
 def _add_schema_args(p: argparse.ArgumentParser) -> None:
@@ -121,8 +122,15 @@ def cmd_data_closed_loop_states(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=not args.quiet,
         overwrite=args.overwrite,
+        hard=args.hard_states,
     )
     print(f"wrote {args.out}\n{_card_summary(card)}")
+    if "hard_states" in card:
+        h = card["hard_states"]
+        print(
+            f"hard states: kept {h['kept']} of {h['collected']} (all samples fail {h['all_fail']}, "
+            f"mixed {h['mixed']}, all pass {h['all_pass']}, {h['keep_passing']:.0%} of those kept)"
+        )
     return 0
 
 
@@ -246,6 +254,17 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
     return 0
 
 
+def _safety_select(names: list[str] | None, named: dict) -> list[str]:
+    """``--safety-select`` names: planners of ``--checkpoint`` (``all``: every one)."""
+    names = list(names or [])
+    if "all" in names:
+        return list(named)
+    unknown = sorted(set(names) - set(named))
+    if unknown:
+        raise ValueError(f"--safety-select {', '.join(unknown)}: not a planner of --checkpoint ({sorted(named)})")
+    return names
+
+
 def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
     import torch
 
@@ -288,6 +307,7 @@ def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
         k=args.k,
         workers=args.workers,
         progress=not args.quiet,
+        safety_select=_safety_select(args.safety_select, named),
     )
     table = closed_loop_table({n: r["summary"] for n, r in out["planners"].items()})
     styled = style_table(out)
@@ -520,6 +540,14 @@ def build_parser() -> argparse.ArgumentParser:
     cs.add_argument("--duration", type=POS_FLOAT, default=20.0, help="planner-driven seconds per episode")
     cs.add_argument("--k", type=POS_INT, default=8, help="samples per plan (EM aggregation)")
     cs.add_argument("--workers", type=POS_INT, default=1)
+    cs.add_argument(
+        "--hard-states",
+        type=FRACTION,
+        default=None,
+        metavar="KEEP_PASSING",
+        help="keep only the states where not all of the planner's K samples pass the collision/TTC/drivable-area "
+        "checks, plus this fraction of the others (docs/safety.md)",
+    )
     cs.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     cs.add_argument("--quiet", action="store_true", help="no progress bars")
     cs.set_defaults(func=cmd_data_closed_loop_states)
@@ -632,6 +660,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--baseline",
         default=None,
         help="with --style: the planner NAME the oracle measures the move from (default: the normal profile)",
+    )
+    cl.add_argument(
+        "--safety-select",
+        action="append",
+        default=[],
+        metavar="PLANNER",
+        help="this planner (a --checkpoint NAME; 'all': every one) drives with safety selection: its K samples "
+        "pass the collision, drivable-area and TTC checks before the EM aggregation (docs/safety.md); repeat; "
+        "the same folder under two names compares with and without",
     )
     cl.add_argument("--out", default=None, help="folder for closed_loop.json/.md and the distributions plot")
     cl.add_argument("--json", action="store_true")

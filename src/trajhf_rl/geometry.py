@@ -11,9 +11,9 @@ agents and lanes with them (tensors, batched over plans). The definitions follow
 - a point is on a lane when its projection onto the lane's centreline polyline lies within half
   the lane width (:func:`on_any_lane`), the polyline's ends extended by ``end_margin`` metres, as
   highway-env's ``on_lane`` does with one vehicle length;
-- kinematic signals by finite differences (``torch.gradient``: central inside, one-sided at the ends,
-  the same as ``np.gradient``) and NAVSIM's comfort bounds (:func:`motion_signals`,
-  :func:`comfortable`).
+- kinematic signals from finite differences of speed and heading, filtered as NAVSIM's comfort metrics
+  filter them (Savitzky-Golay fits, :func:`savgol`), and NAVSIM's comfort bounds
+  (:func:`motion_signals`, :func:`comfortable`).
 
 Example:
     >>> import torch
@@ -25,6 +25,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -203,16 +204,68 @@ def unwrap(angle: torch.Tensor, dim: int = -1) -> torch.Tensor:
 
 
 def _grad(v: torch.Tensor, dt: float) -> torch.Tensor:
+    """d v / dt along the last dim: central differences inside, second-order one-sided at the ends
+    (exact for quadratics everywhere); zeros for a single frame."""
     if v.shape[-1] < 2:
         return torch.zeros_like(v)
-    return torch.gradient(v, spacing=dt, dim=-1)[0]
+    return torch.gradient(v, spacing=dt, dim=-1, edge_order=2 if v.shape[-1] >= 3 else 1)[0]
+
+
+@functools.lru_cache(maxsize=128)
+def _savgol_matrix(n: int, window: int, poly: int, deriv: int, dt: float) -> torch.Tensor:
+    w = min(window, n)
+    poly = min(poly, w - 1)
+    m = torch.zeros(n, n, dtype=torch.float64)
+    if deriv > poly:
+        return m  # the fitted polynomial has no such derivative
+    half = (w - 1) // 2
+    powers = torch.arange(poly + 1, dtype=torch.float64)
+    for i in range(n):
+        a = min(max(i - half, 0), n - w)  # the window, shifted inside at the ends
+        x = (torch.arange(a, a + w, dtype=torch.float64) - i) * dt
+        pinv = torch.linalg.pinv(x[:, None] ** powers)  # [poly + 1, w]: least-squares polynomial coefficients
+        m[i, a : a + w] = pinv[deriv] * math.factorial(deriv)
+    return m
+
+
+def savgol(values: torch.Tensor, window: int, poly: int, deriv: int = 0, dt: float = 1.0) -> torch.Tensor:
+    """Savitzky-Golay filter along the last dim: at every frame, the ``deriv``-th derivative at that frame of
+    the least-squares polynomial of degree ``poly`` through the ``window`` frames around it (``window`` capped
+    at the length; at the ends the window is shifted inside, scipy's ``mode="interp"``; a window as long as
+    the signal is one global fit). Odd windows match ``scipy.signal.savgol_filter``; an even window is
+    centred one half-frame later (frames ``i - (w-1)//2 .. i + w//2``) and evaluated at the frame itself.
+
+    Example:
+        >>> import torch
+        >>> t = torch.arange(10, dtype=torch.float64) * 0.1
+        >>> torch.allclose(savgol(3 * t**2, 5, 2, deriv=1, dt=0.1), 6 * t)   # quadratics are kept exactly
+        True
+        >>> (savgol(torch.tensor([0.0, 0, 1, 0, 0]), 5, 2)[2] * 35).round().item()   # the classic 17/35 centre tap
+        17.0
+    """
+    v = torch.as_tensor(values)
+    n = v.shape[-1]
+    if n < 2:
+        return torch.zeros_like(v) if deriv else v.clone()
+    m = _savgol_matrix(n, int(window), int(poly), int(deriv), float(dt)).to(dtype=v.dtype, device=v.device)
+    return v @ m.T
+
+
+ACC_WINDOW = 8  # frames: NAVSIM's smoothing of the acceleration before its jerk
+YAW_WINDOW = 5  # frames: NAVSIM's Savitzky-Golay window of the yaw rate and yaw acceleration
 
 
 def motion_signals(heading: torch.Tensor, speed: torch.Tensor, dt: float) -> dict[str, torch.Tensor]:
-    """Kinematic signals [..., F] of a track by finite differences of its speed and heading [..., F].
+    """Kinematic signals [..., F] of a track from its speed and heading [..., F], filtered as NAVSIM's
+    comfort metrics filter them (Savitzky-Golay, :func:`savgol`; F is the scored horizon, 4 s):
 
-    ``lon_acc`` = dv/dt, ``yaw_rate`` = dh/dt (heading unwrapped), ``lat_acc`` = v x yaw_rate,
-    ``yaw_acc``, ``lon_jerk`` = d lon_acc / dt, ``jerk`` = |(lon_jerk, d lat_acc / dt)|.
+    - the raw accelerations: longitudinal ``a_x = dv/dt``, lateral ``a_y = v dh/dt`` (finite differences,
+      heading unwrapped);
+    - ``lon_acc``, ``lat_acc``: ``a_x``, ``a_y`` smoothed by one quadratic fit over the whole horizon;
+    - ``lon_jerk``: the derivative of a quadratic fit over the horizon of ``a_x`` smoothed over
+      :data:`ACC_WINDOW` frames; ``jerk``: the same of the acceleration magnitude ``|(a_x, a_y)|``;
+    - ``yaw_rate``, ``yaw_acc``: the first derivative (quadratic) and second derivative (cubic) of the
+      heading over :data:`YAW_WINDOW` frames.
 
     Example:
         >>> import torch
@@ -222,16 +275,17 @@ def motion_signals(heading: torch.Tensor, speed: torch.Tensor, dt: float) -> dic
     """
     h = unwrap(torch.as_tensor(heading))
     v = torch.as_tensor(speed)
-    lon_acc, yaw_rate = _grad(v, dt), _grad(h, dt)
-    lat_acc = v * yaw_rate
-    lon_jerk = _grad(lon_acc, dt)
+    n = v.shape[-1]
+    a_x = _grad(v, dt)
+    a_y = v * _grad(h, dt)
+    mag = torch.hypot(a_x, a_y)
     return {
-        "lon_acc": lon_acc,
-        "lat_acc": lat_acc,
-        "jerk": torch.hypot(lon_jerk, _grad(lat_acc, dt)),
-        "lon_jerk": lon_jerk,
-        "yaw_acc": _grad(yaw_rate, dt),
-        "yaw_rate": yaw_rate,
+        "lon_acc": savgol(a_x, n, 2),
+        "lat_acc": savgol(a_y, n, 2),
+        "jerk": savgol(savgol(mag, ACC_WINDOW, 2), n, 2, deriv=1, dt=dt),
+        "lon_jerk": savgol(savgol(a_x, ACC_WINDOW, 2), n, 2, deriv=1, dt=dt),
+        "yaw_acc": savgol(h, YAW_WINDOW, 3, deriv=2, dt=dt),
+        "yaw_rate": savgol(h, YAW_WINDOW, 2, deriv=1, dt=dt),
     }
 
 

@@ -108,18 +108,31 @@ def closed_loop_states_dataset(
     workers: int = 1,
     progress: bool = True,
     overwrite: bool = False,
+    hard: float | None = None,
 ) -> dict:
     """The scenes a planner plans from in ``episodes`` closed-loop episodes, as a dataset in ``out``
-    (split by episode); the card, with the episodes' closed-loop summary under ``closed_loop``."""
+    (split by episode); the card, with the episodes' closed-loop summary under ``closed_loop``.
+
+    With ``hard`` (a fraction in [0, 1]), only the *hard states* are kept: the scenes where not all
+    of the planner's ``k`` samples pass the collision, TTC and drivable-area checks
+    (:func:`trajhf_rl.envs.safety.safety_pass_share`), plus that fraction of the others; the card's
+    ``hard_states`` says how many of each there were."""
+    import torch
+
     from trajhf_rl.data.dataset import check_output_dir, write_dataset
+    from trajhf_rl.envs.safety import HARD_STATE_TERMS, hard_states, safety_pass_share
     from trajhf_rl.evaluation.closed_loop_eval import closed_loop_states
+    from trajhf_rl.keys import SCENE
     from trajhf_rl.modules.planner import load_planner
 
     out = Path(out)
     check_output_dir(out, overwrite=overwrite)
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
-    schema = load_planner(checkpoint).schema
+    if hard is not None and not 0.0 <= hard <= 1.0:
+        raise ValueError(f"--hard-states must be a fraction in [0, 1], got {hard}")
+    planner = load_planner(checkpoint)
+    schema = planner.schema
     t = time.perf_counter()
     td, summary = closed_loop_states(
         checkpoint,
@@ -140,10 +153,124 @@ def closed_loop_states_dataset(
         "episode_seeds": [seed, seed + episodes - 1],
         "duration_s": duration_s,
         "k": k,
-        "seconds": time.perf_counter() - t,
         "closed_loop": {key: summary[key] for key in summary if not isinstance(summary[key], (list, dict))},
     }
+    if hard is not None:
+        g = torch.Generator().manual_seed(seed)
+        planner.eval()
+        share = safety_pass_share(planner, td, k=k, generator=g)
+        keep = hard_states(share, hard, generator=g)
+        meta["hard_states"] = {
+            "terms": list(HARD_STATE_TERMS),
+            "keep_passing": hard,
+            "collected": int(share.numel()),
+            "all_fail": int((share == 0).sum()),
+            "mixed": int(((share > 0) & (share < 1)).sum()),
+            "all_pass": int((share == 1).sum()),
+            "kept": int(keep.sum()),
+        }
+        if not keep.any():
+            raise ValueError(
+                f"{checkpoint}: no hard state among {share.numel()} closed-loop scenes (--hard-states {hard})"
+            )
+        td = td[keep]
+        td.set(SCENE.scene_id, torch.arange(td.batch_size[0], dtype=torch.int64))
+    meta["seconds"] = time.perf_counter() - t
     return write_dataset(out, td, schema=schema, meta=meta, split_seed=seed, overwrite=overwrite)
+
+
+SAFETY_WEIGHTS = {"collision": 2.0, "ttc": 1.0, "drivable_area": 1.0}  # the rounds' safety terms (docs/safety.md)
+
+
+def safety_rounds(
+    out: str | Path,
+    base: str | Path,
+    finetune_args: list[str],
+    *,
+    rounds: int = 2,
+    episodes: int = 100,
+    keep_passing: float = 0.15,
+    share: float = 0.5,
+    weights: dict[str, float] | None = None,
+    first_seed: int = 100_000,
+    suite: str = "highway",
+    duration_s: float = 20.0,
+    k: int = 8,
+    workers: int = 1,
+    progress: bool = True,
+) -> dict:
+    """Closed-loop hardening of a finetuned planner in ``rounds`` rounds (docs/safety.md, "safety rounds").
+
+    Round r drives the planner of round r - 1 (round 0: ``base``, e.g. the DPGRPO finetune) in
+    ``episodes`` closed-loop episodes (seeds ``first_seed + (r - 1) * episodes ..``), keeps their hard
+    states (:func:`closed_loop_states_dataset` with ``hard=keep_passing``) in ``OUT/round{r}/states``,
+    and finetunes again with ``finetune_args`` (the finetune recipe's arguments: the pretrained planner,
+    D_p, the reward; ``out`` is set here), the safety terms at ``weights`` and the hard states of rounds
+    1 .. r as extra RL scenes at ``share`` of every batch, into ``OUT/round{r}/finetune``. Every round
+    starts from the pretrained planner: what the rounds change is the scenes it learns on. A round
+    whose outputs exist is not redone. Returns ``{"model": the last round's model, "rounds": [...]}``,
+    each round with its states' ``hard_states`` counts and the collecting planner's closed-loop summary.
+
+    Example:
+        >>> safety_rounds("runs/p/safety", "runs/p/finetune/model",  # doctest: +SKIP
+        ...               ["pretrained=runs/p/pretrain/model", "data=runs/p/dp_rl", "reward=rm",
+        ...                "reward_model=runs/p/reward_model/model"], rounds=2)["model"]
+        'runs/p/safety/round2/finetune/model'
+    """
+    import json
+
+    from trajhf_rl.data.dataset import CARD
+
+    if rounds < 1 or episodes < 1:
+        raise ValueError(f"safety rounds need rounds >= 1 and episodes >= 1, got {rounds} and {episodes}")
+    if any(a.startswith(("out=", "grpo.extra_data=", "grpo.extra_share=")) for a in finetune_args):
+        raise ValueError("safety_rounds sets out, grpo.extra_data and grpo.extra_share itself; leave them out")
+    out, planner = Path(out), Path(base)
+    weights = dict(SAFETY_WEIGHTS if weights is None else weights)
+    states: list[Path] = []
+    log: list[dict] = []
+    for r in range(1, rounds + 1):
+        rd = out / f"round{r}"
+        st, ft = rd / "states", rd / "finetune"
+        if not (st / CARD).is_file():
+            closed_loop_states_dataset(
+                st,
+                planner,
+                episodes,
+                seed=first_seed + (r - 1) * episodes,
+                suite=suite,
+                duration_s=duration_s,
+                k=k,
+                workers=workers,
+                progress=progress,
+                overwrite=st.exists(),
+                hard=keep_passing,
+            )
+        states.append(st)
+        card = json.loads((st / CARD).read_text())
+        if not (ft / "summary.json").is_file():
+            train(
+                "finetune",
+                [
+                    *finetune_args,
+                    f"out={ft}",
+                    f"grpo.extra_data=[{','.join(str(p) for p in states)}]",
+                    f"grpo.extra_share={share}",
+                    *(f"safety.{name}={w}" for name, w in weights.items()),
+                ],
+            )
+        log.append(
+            {
+                "round": r,
+                "collected_with": str(planner),
+                "states": str(st),
+                "hard_states": card.get("hard_states"),
+                "collecting_closed_loop": card.get("closed_loop"),
+                "finetune": str(ft),
+            }
+        )
+        planner = ft / "model"
+    return {"model": str(planner), "rounds": log, "weights": weights, "share": share, "keep_passing": keep_passing}
 
 
 def commonroad_dataset(

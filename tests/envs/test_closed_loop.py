@@ -242,6 +242,31 @@ def test_closed_loop_states_are_the_scenes_the_planner_planned_from(tiny_planner
     ds = SceneDataset(out)
     assert ds.schema == p.schema and ds.card["source"] == "closed-loop" and ds.card["episode_seeds"] == [100000, 100002]
     assert sum(ds.card["splits"].values()) == ds.card["num_scenes"] > 0
+    assert "hard_states" not in ds.card
+
+
+def test_closed_loop_hard_states_keep_the_scenes_whose_samples_fail(tiny_planner_dir, tmp_path):
+    from trajhf_rl import stages
+    from trajhf_rl.data.dataset import SceneDataset
+
+    everything = stages.closed_loop_states_dataset(
+        tmp_path / "all", tiny_planner_dir, 3, duration_s=1.0, k=2, progress=False, hard=1.0
+    )
+    h = everything["hard_states"]
+    assert h["kept"] == h["collected"] == everything["num_scenes"]  # keep_passing 1: every state
+    assert h["all_fail"] + h["mixed"] + h["all_pass"] == h["collected"]
+    only = (
+        stages.closed_loop_states_dataset(
+            tmp_path / "hard", tiny_planner_dir, 3, duration_s=1.0, k=2, progress=False, hard=0.0
+        )
+        if h["all_fail"] + h["mixed"]
+        else None
+    )
+    if only is not None:  # the same episodes (same seeds, same sampling): exactly the failing ones are kept
+        assert only["num_scenes"] == only["hard_states"]["kept"] == h["all_fail"] + h["mixed"]
+        assert SceneDataset(tmp_path / "hard").card["hard_states"]["keep_passing"] == 0.0
+    with pytest.raises(ValueError, match=r"--hard-states must be a fraction in \[0, 1\]"):
+        stages.closed_loop_states_dataset(tmp_path / "bad", tiny_planner_dir, 1, hard=2.0)
 
 
 def test_an_episode_stops_where_the_road_ends():

@@ -13,6 +13,8 @@ from trajhf_rl.envs.safety import (
     NoCollisionTerm,
     SafetyReward,
     TTCTerm,
+    hard_states,
+    safety_pass_share,
 )
 from trajhf_rl.keys import SCENE
 
@@ -168,3 +170,41 @@ def test_terms_reject_a_bad_trajectory_shape() -> None:
     for term in (NoCollisionTerm(), DrivableAreaTerm(), TTCTerm(), ComfortTerm()):
         with pytest.raises(ValueError, match=r"'trajectory' must be \[N, L, 3\].*\(1, 8, 2\)"):
             term(td)
+
+
+# ----------------------------------------------------------------------------- hard states
+
+
+class FixedPlanner(torch.nn.Module):
+    """Stand-in planner whose K samples are given plans (the same for every scene)."""
+
+    def __init__(self, plans: list[torch.Tensor]) -> None:
+        super().__init__()
+        self.plans = torch.stack(plans)
+
+    def sample(self, scenes, k, generator=None):
+        return {"samples": self.plans[:k].expand(scenes.batch_size[0], k, *self.plans.shape[1:])}
+
+
+def test_safety_pass_share_counts_the_samples_that_pass_every_check() -> None:
+    td = scenes(straight(20.0), straight(20.0), straight(20.0))
+    add_agent(td, 1, 0, 40.0, 0.0)  # stopped car in the lane 40 m ahead: only the 8 m/s plan stops short of it
+    add_agent(td, 2, 0, 20.0, 4.0, vx=10.0)  # a slower car ahead in the other lane: the lane change runs into it
+    plans = [straight(20.0), straight(8.0), straight(20.0, y=4.0), straight(8.0, y=8.0)]
+    share = safety_pass_share(FixedPlanner(plans), td, k=4, batch_size=2)
+    # scene 0: the off-road plan (y = 8) fails; scene 1: also the 20 m/s plans; scene 2: the lane change too
+    assert share.tolist() == [0.75, 0.25, 0.5]
+    only_dac = safety_pass_share(FixedPlanner(plans), td, k=4, terms=("drivable_area",))
+    assert only_dac.tolist() == [0.75, 0.75, 0.75]
+    with pytest.raises(ValueError, match="non-empty subset"):
+        safety_pass_share(FixedPlanner(plans), td, terms=("speeding",))
+
+
+def test_hard_states_keep_every_unsafe_group_and_a_share_of_the_rest() -> None:
+    share = torch.tensor([1.0] * 1000 + [0.0, 0.5])
+    keep = hard_states(share, 0.2, generator=torch.Generator().manual_seed(0))
+    assert keep[-2:].all()  # every group with a failing sample is kept
+    assert 0.15 < keep[:1000].float().mean() < 0.25  # about 20 % of the all-pass ones
+    assert not hard_states(share, 0.0)[:1000].any()
+    with pytest.raises(ValueError, match=r"keep_passing must be in \[0, 1\]"):
+        hard_states(share, 1.5)

@@ -283,3 +283,23 @@ def test_extra_rl_scenes_join_the_batch_scored_by_the_safety_terms(setup, tmp_pa
     assert (out / "logs" / "scalars" / "train" / "safety_collision.csv").is_file()
     with pytest.raises(ValueError, match="both must be at least 1"):  # 0.1 of 2 scenes: no extra scene
         recipe.main([*args(setup, tmp_path / "r2", iters=1), f"grpo.extra_data={setup / 'ds'}", "grpo.extra_share=0.1"])
+
+
+def test_a_list_of_extra_datasets_joins_their_splits(setup):
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.training.builders import make_rl_source
+    from trajhf_rl.training.config import load_config
+
+    recipe = _recipe()
+    ds = SceneDataset(setup / "ds")
+    train = ds.split("train")
+    one = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data={setup / 'ds'}", "grpo.num_scenes=2"])
+    two = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data=[{setup / 'ds'},{setup / 'ds'}]", "grpo.num_scenes=2"])
+    assert two["grpo"]["extra_data"] == [str(setup / "ds")] * 2
+    src_one = make_rl_source(one, train, SceneSchema())
+    src_two = make_rl_source(two, train, SceneSchema())
+    assert src_two.extra.batch_size[0] == 2 * src_one.extra.batch_size[0] == 2 * train.batch_size[0]
+    assert (src_two.extra["ego", "state"] == torch.cat([train["ego", "state"]] * 2)).all()
+    bad = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data=[{setup / 'ds'},{setup / 'missing'}]"])
+    with pytest.raises(Exception, match="missing"):
+        make_rl_source(bad, train, SceneSchema())

@@ -269,3 +269,74 @@ class SafetyReward(nn.Module):
             self.last[name] = float(s.mean())
             r = r + self.weights[name] * (s - 1.0)
         return r
+
+
+HARD_STATE_TERMS = ("collision", "ttc", "drivable_area")
+
+
+@torch.no_grad()
+def safety_pass_share(
+    planner,
+    scenes: TensorDict,
+    *,
+    k: int = 8,
+    terms: tuple[str, ...] = HARD_STATE_TERMS,
+    batch_size: int = 64,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """The share [N] of a planner's ``k`` samples per scene that pass every one of the safety ``terms``.
+
+    A scene whose samples all pass (share 1) gives a group-relative objective no safety signal, and
+    one whose samples all fail (share 0) none either until the policy changes; the scenes in between
+    are where the safety terms of the reward rank the samples (docs/safety.md, "hard states").
+
+    Example:
+        >>> from trajhf_rl.data.schema import empty_scenes
+        >>> class Straight(torch.nn.Module):  # a stand-in planner: every sample drives 20 m/s straight
+        ...     def sample(self, scenes, k, generator=None):
+        ...         t = torch.arange(1, 9.0) * 0.5
+        ...         plan = torch.stack([20 * t, 0 * t, 0 * t], -1)
+        ...         return {"samples": plan.expand(scenes.batch_size[0], k, 8, 3)}
+        >>> td = empty_scenes(2)
+        >>> td["ego", "size"][:] = torch.tensor([5.0, 2.0])
+        >>> td["agents", "mask"][1, 0] = True                       # scene 1: a stopped car 40 m ahead
+        >>> td["agents", "pose"][1, 0] = torch.tensor([40.0, 0.0, 0.0])
+        >>> td["agents", "size"][1, 0] = torch.tensor([5.0, 2.0])
+        >>> safety_pass_share(Straight(), td, k=4, terms=("collision",)).tolist()
+        [1.0, 0.0]
+    """
+    unknown = sorted(set(terms) - set(SAFETY_TERMS))
+    if unknown or not terms:
+        raise ValueError(f"safety terms {list(terms)}: expected a non-empty subset of {sorted(SAFETY_TERMS)}")
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    checks = [SAFETY_TERMS[name]() for name in terms]
+    n = scenes.batch_size[0]
+    out = []
+    for i in range(0, n, batch_size):
+        sc = scenes[i : i + batch_size]
+        samples = planner.sample(sc, k, generator=generator)["samples"]  # [B, K, L, 3]
+        b = samples.shape[0]
+        td = sc[:, None].expand(b, k).reshape(b * k).clone()
+        td.set(TRAJECTORY_KEY, samples.reshape(b * k, *samples.shape[2:]).to(torch.float32))
+        ok = torch.ones(b * k, dtype=torch.bool)
+        for check in checks:
+            ok &= check(td).cpu() > 0.5
+        out.append(ok.view(b, k).float().mean(1))
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+def hard_states(share: torch.Tensor, keep_passing: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """The mask [N] of the scenes to keep: every scene where not all samples pass (``share < 1``) and a
+    random ``keep_passing`` fraction of the others (so the policy still sees states it drives safely).
+
+    Example:
+        >>> hard_states(torch.tensor([1.0, 0.5, 0.0, 1.0]), 0.0).tolist()
+        [False, True, True, False]
+        >>> hard_states(torch.tensor([1.0, 0.5]), 1.0).tolist()
+        [True, True]
+    """
+    if not 0.0 <= keep_passing <= 1.0:
+        raise ValueError(f"keep_passing must be in [0, 1], got {keep_passing}")
+    draw = torch.rand(share.shape, generator=generator)
+    return (share < 1.0) | (draw < keep_passing)

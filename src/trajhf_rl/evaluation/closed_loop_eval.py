@@ -16,6 +16,7 @@ Example:
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -27,14 +28,19 @@ from trajhf_rl.evaluation.pdms import _ci, summarize
 _WORKER: dict = {}
 
 
-def _init(checkpoint: str, suite: str, replan_hz: float, duration_s: float, threads: int) -> None:
+def _init(
+    checkpoint: str, suite: str, replan_hz: float, duration_s: float, threads: int, safety_select: bool = False
+) -> None:
     import torch
 
     from trajhf_rl.envs.closed_loop import ClosedLoopDriving
     from trajhf_rl.modules.planner import load_planner
+    from trajhf_rl.modules.safety_select import SafetySelectedPlanner
 
     torch.set_num_threads(threads)
     planner = load_planner(checkpoint)
+    if safety_select:
+        planner = SafetySelectedPlanner(planner)
     _WORKER["planner"] = planner
     _WORKER["env"] = ClosedLoopDriving(planner.schema, suite, replan_hz=replan_hz, duration_s=duration_s)
 
@@ -47,12 +53,21 @@ def _episode(args: tuple[int, int]):
 
 
 def _episode_states(args: tuple[int, int]):
+    """One episode's log and its scenes, stacked and serialised: tensors sent between processes as
+    tensors each hold a file descriptor in the receiver, and a few thousand scenes of ~25 tensors run
+    out of them (the pool's process dies); bytes are copied by value."""
+    import io
+
+    import torch
+
     from trajhf_rl.envs.closed_loop import drive_episode
 
     seed, k = args
     scenes: list = []
     log = drive_episode(_WORKER["planner"], _WORKER["env"], seed, k=k, scenes=scenes)
-    return log, scenes
+    buf = io.BytesIO()
+    torch.save(torch.cat(scenes) if scenes else None, buf)
+    return log, buf.getvalue()
 
 
 def _run_episodes(init: tuple, fn, tasks: list, desc: str, workers: int, progress: bool) -> list:
@@ -101,6 +116,8 @@ def closed_loop_states(
         >>> scenes, summary = closed_loop_states("runs/pretrain/model", episodes=4)  # doctest: +SKIP
         >>> scenes.batch_size, summary["pdms"]  # doctest: +SKIP
     """
+    import io
+
     import torch
 
     from trajhf_rl.keys import SCENE
@@ -110,7 +127,8 @@ def closed_loop_states(
     desc = f"closed-loop states {Path(checkpoint).parent.name}"
     results = _run_episodes(init, _episode_states, tasks, desc, workers, progress)
     logs = [log for log, _ in results]
-    parts = [scene for _, scenes in results for scene in scenes]
+    parts = [torch.load(io.BytesIO(blob), weights_only=False) for _, blob in results]
+    parts = [p for p in parts if p is not None]
     if not parts:
         raise ValueError(f"{checkpoint}: {episodes} closed-loop episodes gave no scene to plan from")
     td = torch.cat(parts)
@@ -130,13 +148,16 @@ def evaluate_closed_loop(
     workers: int = 1,
     progress: bool = True,
     name: str | None = None,
+    safety_select: bool = False,
 ) -> dict:
     """Drive ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``) with a planner checkpoint.
 
     Returns ``{"summary": summarize(logs), "logs": [EpisodeLog], ...settings}``. Episodes run in
     ``workers`` processes (each loads the checkpoint); results do not depend on the worker count.
+    ``safety_select``: the planner's samples pass the safety checks before the EM aggregation
+    (:class:`trajhf_rl.modules.safety_select.SafetySelectedPlanner`).
     """
-    init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1)
+    init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1, bool(safety_select))
     tasks = [(seed + i, k) for i in range(episodes)]
     desc = f"closed loop {name or Path(checkpoint).parent.name}"
     logs = _run_episodes(init, _episode, tasks, desc, workers, progress)
@@ -147,6 +168,7 @@ def evaluate_closed_loop(
         "duration_s": duration_s,
         "seed": seed,
         "k": k,
+        "safety_select": bool(safety_select),
         "summary": summarize(logs),
         "logs": logs,
     }
@@ -381,8 +403,13 @@ def compare_closed_loop(
     k: int = 8,
     workers: int = 1,
     progress: bool = True,
+    safety_select: Iterable[str] = (),
 ) -> tuple[dict, dict[str, list], dict[str, list[dict]]]:
     """Every planner on the same seeded episodes, and with ``style`` the closed-loop style oracle.
+
+    ``safety_select``: the planners (keys of ``checkpoints``) that drive with safety selection of their
+    samples (:class:`trajhf_rl.modules.safety_select.SafetySelectedPlanner`); a checkpoint may appear
+    twice under two names, with and without it.
 
     ``style``: one target style for every planner, or ``{planner: style}`` (planners left out get
     no oracle). ``baseline``: the planner (a key of ``checkpoints``) the oracle measures the move
@@ -401,6 +428,11 @@ def compare_closed_loop(
     """
     if baseline is not None and baseline not in checkpoints:
         raise ValueError(f"baseline {baseline!r} is not one of the planners {sorted(checkpoints)}")
+    selected = set(safety_select)
+    if selected - set(checkpoints):
+        raise ValueError(
+            f"safety_select names planners {sorted(selected - set(checkpoints))} not among {sorted(checkpoints)}"
+        )
     targets = {n: style for n in checkpoints} if isinstance(style, str) else dict(style or {})
     unknown = sorted(set(targets) - set(checkpoints))
     if unknown:
@@ -419,6 +451,7 @@ def compare_closed_loop(
             workers=workers,
             progress=progress,
             name=name,
+            safety_select=name in selected,
         )
         runs[name] = r.pop("logs")
         planners[name] = r

@@ -11,6 +11,8 @@ Example:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from tensordict import TensorDictBase
 from torch import nn
@@ -75,17 +77,29 @@ def make_rl_source(cfg: dict, scenes: TensorDictBase, schema, *, seed: int = 0) 
     """The RL batch's scenes: ``scenes`` (D_p), joined by ``grpo.extra_data``'s ``grpo.extra_split``
     at the share ``grpo.extra_share`` of every batch when it is set (:class:`MixedSceneSource`).
 
+    ``grpo.extra_data`` is one dataset folder or a list of them (e.g. the closed-loop states of
+    several rounds, each collected with the planner of the round before): their splits are joined.
     The generator is seeded ``seed + 1``, as the environment seeds the source it builds itself."""
     from trajhf_rl.data.dataset import SceneDataset
 
     gc = cfg["grpo"]
     g = torch.Generator().manual_seed(seed + 1)
-    if not gc.get("extra_data"):
+    paths = gc.get("extra_data")
+    if not paths:
         return SceneSource(scenes, g)
-    eds = SceneDataset(gc["extra_data"])
-    if eds.schema != schema:
-        raise ValueError(f"grpo.extra_data={gc['extra_data']}: scene schema differs from the planner's")
-    extra = eds.split(str(gc.get("extra_split") or "train"))
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    split = str(gc.get("extra_split") or "train")
+    parts = []
+    for path in paths:
+        eds = SceneDataset(path)
+        if eds.schema != schema:
+            raise ValueError(f"grpo.extra_data={path}: scene schema differs from the planner's")
+        parts.append(eds.split(split))
+    if len(parts) == 1:
+        extra = parts[0]
+    else:
+        common = set.intersection(*(set(p.keys(True, True)) for p in parts))
+        extra = torch.cat([p.select(*common) for p in parts])
     source = MixedSceneSource(scenes, extra, float(gc.get("extra_share", 0.25)), g)
     npri, nex = source.counts(int(gc["num_scenes"]))
     if nex == 0 or npri == 0:

@@ -75,6 +75,14 @@ finetune:                           # any key of recipes/finetune/config.yaml: b
     every: 5                        # (the policy swings with a ~10-iteration period), the best style-val EM ADE among
     clip: null                      # the checks whose normal-driving minADE (the normal dataset's val scenes) is
     max_ratio: 1.5                  # within 1.5x of the pretrained planner's: the normal test splits' goal
+safety_rounds:                      # closed-loop hardening after the finetune (docs/safety.md, "safety rounds"): each
+  rounds: 2                         # round drives the last round's planner (first: the finetune) in closed loop, keeps
+  episodes: 100                     # its hard states (the scenes where not all K samples pass the collision, drivable
+  keep_passing: 0.15                # area and TTC checks, plus keep_passing of the rest) and finetunes again from the
+  share: 0.5                        # pretrained planner with the safety terms at `weights` and every round's hard
+  weights: {collision: 2.0, ttc: 1.0, drivable_area: 1.0}   # states at `share` of each RL batch; rounds 0: none
+  duration_s: 20.0                  # planner-driven seconds per episode
+  workers: 2                        # closed-loop worker processes
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split
@@ -83,3 +91,5 @@ closed_loop:                        # the report's closed-loop table (docs/close
   duration_s: 20.0                  # closed-loop style oracle against w/o FT (the target style's IDM/MOBIL profile
   suite: highway                    # on the same episodes). A short run by default (about a minute on 2 workers);
   workers: 2                        # the full run: closed_loop.episodes=50; 0 skips it
+  safety_select: true               # the finetuned planner drives twice: as is, and with safety selection of its K
+                                    # samples before the EM aggregation (docs/safety.md)

@@ -44,7 +44,7 @@ SETTINGS = {
 METRICS = ("min_ade", "mean_ade", "min_fde", "mean_fde", "diversity", "em_ade", "em_fde")
 
 
-STAGES = ("data", "pretrain", "mine", "split", "reward_model", "judge_model", "finetune")
+STAGES = ("data", "pretrain", "mine", "split", "reward_model", "judge_model", "finetune", "safety_rounds")
 
 
 class _StopAfter(Exception):
@@ -184,6 +184,14 @@ def check_stage_sections(cfg: dict) -> None:
         ("judge_model", "reward_model/train", "reward_model", {**rm_section, **(cfg.get("judge_model") or {})}),
         ("finetune", "finetune/finetune", "grpo", cfg["finetune"]),
     )
+    from trajhf_rl.envs.safety import SAFETY_TERMS
+
+    weights = (cfg.get("safety_rounds") or {}).get("weights") or {}
+    unknown = sorted(set(weights) - set(SAFETY_TERMS))
+    if unknown:
+        raise ValueError(
+            f"safety_rounds.weights: unknown safety term(s) {unknown}, expected any of {sorted(SAFETY_TERMS)}"
+        )
     for section, recipe, bare, values in checks:
         try:
             keys = finetune_keys(values) if section == "finetune" else recipe_keys(values, recipe, bare)
@@ -403,37 +411,56 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
             judge_beside.join()
         _stage("judge_model", rmj / "results.json", judge, log)
     ft, fc = out / "finetune", cfg["finetune"]
-    _stage(
-        "finetune",
-        ft / "summary.json",
-        lambda: stages.train(
-            "finetune",
-            [
-                f"pretrained={pre / 'model'}",
-                f"data={dp_rl}",
-                f"out={ft}",
-                "objective=grpo",
-                "reward=rm",
-                f"reward_model={rm / 'model'}",
-                f"threads={th}",
-                f"seed={seed}",
-                *stage_overrides(cfg, "finetune/finetune", "grpo", {}, device_key="device", amp_key="amp"),
-                *finetune_overrides(fc, normal_data=d / "normal"),
-            ],
-        ),
-        log,
-    )
+    ft_args = [
+        f"pretrained={pre / 'model'}",
+        f"data={dp_rl}",
+        "objective=grpo",
+        "reward=rm",
+        f"reward_model={rm / 'model'}",
+        f"threads={th}",
+        f"seed={seed}",
+        *stage_overrides(cfg, "finetune/finetune", "grpo", {}, device_key="device", amp_key="amp"),
+        *finetune_overrides(fc, normal_data=d / "normal"),
+    ]
+    _stage("finetune", ft / "summary.json", lambda: stages.train("finetune", [*ft_args, f"out={ft}"]), log)
+    sr = cfg.get("safety_rounds") or {}
+    rounds = int(sr.get("rounds", 0) or 0)
+    if rounds > 0:  # closed-loop hardening: hard states of the last round's planner, then a finetune that sees them
+        sd = out / "safety"
+        _stage(
+            "safety_rounds",
+            sd / f"round{rounds}" / "finetune" / "summary.json",
+            lambda: stages.safety_rounds(
+                sd,
+                ft / "model",
+                ft_args,
+                rounds=rounds,
+                episodes=int(sr.get("episodes", 100)),
+                keep_passing=float(sr.get("keep_passing", 0.15)),
+                share=float(sr.get("share", 0.5)),
+                weights=dict(sr.get("weights") or stages.SAFETY_WEIGHTS),
+                duration_s=float(sr.get("duration_s", 20.0)),
+                workers=int(sr.get("workers", 2)),
+                progress=progress,
+            ),
+            log,
+        )
+    else:
+        log["safety_rounds"] = "off"
+        if until == "safety_rounds":
+            raise _StopAfter("safety_rounds")
     if judge_beside is not None:
         judge_beside.join()
         _stage("judge_model", rmj / "results.json", judge, log)
-    curves = save_learning_curves(ft / "logs", out / "report" / "learning_curves.png")
+    final = out / "safety" / f"round{rounds}" / "finetune" if rounds > 0 else ft
+    curves = save_learning_curves(final / "logs", out / "report" / "learning_curves.png")
 
     # evaluation: pretrained (w/o FT) vs DPGRPO on the style test split, its scenes with the normal
     # counterfactual future (switch setting) and the normal-episode test split
     ec = cfg["evaluate"]
-    ft_summary = json.loads((ft / "summary.json").read_text())
-    name = finetuned_name(ft_summary)
-    models = {"w/o FT": load_planner(pre / "model"), name: load_planner(ft / "model")}
+    ft_summary = json.loads((final / "summary.json").read_text())
+    name = finetuned_name(ft_summary) + (f" + safety rounds ({rounds})" if rounds > 0 else "")
+    models = {"w/o FT": load_planner(pre / "model"), name: load_planner(final / "model")}
     judge_model = load_reward_model(rmj / "model")
     log.pop("_until", None)
     results: dict = {"style": style, "stages": log, "splits": {}}
@@ -462,8 +489,12 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
         results["splits"][split_name] = row
     cc = cfg["closed_loop"]
     if int(cc["episodes"]) > 0:  # the planners in the loop, and whether the finetuned one drives in the style
-        planners = {"w/o FT": pre / "model", name: ft / "model"}
-        results["closed_loop"] = closed_loop(cc, planners, name, style, out, progress)
+        planners = {"w/o FT": pre / "model", name: final / "model"}
+        selected = []
+        if cc.get("safety_select", True):  # the finetuned planner also drives with safety selection of its samples
+            planners[f"{name} + safety selection"] = final / "model"
+            selected = [f"{name} + safety selection"]
+        results["closed_loop"] = closed_loop(cc, planners, style, out, progress, selected)
     results["reward_model"] = {
         k: v for k, v in json.loads((rm / "results.json").read_text()).items() if k != "calibration"
     }
@@ -484,14 +515,18 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
     return results
 
 
-def closed_loop(cc: dict, checkpoints: dict, finetuned: str, style: str, out: Path, progress: bool) -> dict:
-    """The report's closed-loop run: PDMS of both planners and the finetuned one's style oracle
-    against w/o FT; writes ``report/closed_loop.json`` and the speed/headway distributions plot."""
+def closed_loop(
+    cc: dict, checkpoints: dict, style: str, out: Path, progress: bool, selected: list | None = None
+) -> dict:
+    """The report's closed-loop run: PDMS of the planners and the finetuned ones' style oracle against
+    w/o FT (``selected``: the planners that drive with safety selection of their samples); writes
+    ``report/closed_loop.json`` and the speed/headway distributions plot."""
     from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop, save_closed_loop_plot
 
     res, runs, profiles = compare_closed_loop(
         {k: str(v) for k, v in checkpoints.items()},
-        style={finetuned: style},
+        style={n: style for n in checkpoints if n != "w/o FT"},
+        safety_select=list(selected or []),
         baseline="w/o FT",
         episodes=int(cc["episodes"]),
         suite=str(cc["suite"]),

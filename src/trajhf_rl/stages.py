@@ -225,8 +225,13 @@ def safety_rounds(
         raise ValueError(f"safety rounds need rounds >= 1 and episodes >= 1, got {rounds} and {episodes}")
     if any(a.startswith(("out=", "grpo.extra_data=", "grpo.extra_share=")) for a in finetune_args):
         raise ValueError("safety_rounds sets out, grpo.extra_data and grpo.extra_share itself; leave them out")
+    from trajhf_rl.envs.safety import SAFETY_TERMS
+
     out, planner = Path(out), Path(base)
     weights = dict(SAFETY_WEIGHTS if weights is None else weights)
+    unknown = sorted(set(weights) - set(SAFETY_TERMS))
+    if unknown:
+        raise ValueError(f"safety_rounds weights {unknown}: expected safety terms among {sorted(SAFETY_TERMS)}")
     states: list[Path] = []
     log: list[dict] = []
     for r in range(1, rounds + 1):

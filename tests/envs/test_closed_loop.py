@@ -255,16 +255,18 @@ def test_closed_loop_hard_states_keep_the_scenes_whose_samples_fail(tiny_planner
     h = everything["hard_states"]
     assert h["kept"] == h["collected"] == everything["num_scenes"]  # keep_passing 1: every state
     assert h["all_fail"] + h["mixed"] + h["all_pass"] == h["collected"]
-    only = (
-        stages.closed_loop_states_dataset(
+    failing = h["all_fail"] + h["mixed"]
+    if failing:  # the same episodes (same seeds, same sampling): exactly the failing ones are kept
+        only = stages.closed_loop_states_dataset(
             tmp_path / "hard", tiny_planner_dir, 3, duration_s=1.0, k=2, progress=False, hard=0.0
         )
-        if h["all_fail"] + h["mixed"]
-        else None
-    )
-    if only is not None:  # the same episodes (same seeds, same sampling): exactly the failing ones are kept
-        assert only["num_scenes"] == only["hard_states"]["kept"] == h["all_fail"] + h["mixed"]
+        assert only["num_scenes"] == only["hard_states"]["kept"] == failing
         assert SceneDataset(tmp_path / "hard").card["hard_states"]["keep_passing"] == 0.0
+    else:  # nothing to keep: a clear error, no empty dataset
+        with pytest.raises(ValueError, match="no hard state among"):
+            stages.closed_loop_states_dataset(
+                tmp_path / "hard", tiny_planner_dir, 3, duration_s=1.0, k=2, progress=False, hard=0.0
+            )
     with pytest.raises(ValueError, match=r"--hard-states must be a fraction in \[0, 1\]"):
         stages.closed_loop_states_dataset(tmp_path / "bad", tiny_planner_dir, 1, hard=2.0)
 
@@ -313,3 +315,22 @@ def test_closed_loop_results_do_not_depend_on_the_worker_count(tiny_planner_dir)
     a, _ = closed_loop_states(tiny_planner_dir, episodes=2, duration_s=1.0, k=2, workers=1, progress=False)
     b, _ = closed_loop_states(tiny_planner_dir, episodes=2, duration_s=1.0, k=2, workers=2, progress=False)
     assert torch.equal(a["ego", "history"], b["ego", "history"]) and a.batch_size == b.batch_size
+
+
+def test_safety_selection_in_the_loop_and_on_the_command_line(tiny_planner_dir):
+    from trajhf_rl.modules.planner import load_planner
+    from trajhf_rl.modules.safety_select import SafetySelectedPlanner
+
+    p = SafetySelectedPlanner(load_planner(tiny_planner_dir))
+    env = ClosedLoopDriving(p.schema, "highway", duration_s=1.0)
+    log = drive_episode(p, env, seed=3, k=2)
+    assert len(log.plans) >= 1 and log.num_frames > log.start_frame
+    base = [sys.executable, "-m", "trajhf_rl.cli", "eval", "closed-loop", "--episodes", "1", "--duration", "1"]
+    base += ["--k", "2", "--quiet", "--checkpoint", f"plain={tiny_planner_dir}"]
+    base += ["--checkpoint", f"sel={tiny_planner_dir}"]
+    r = subprocess.run([*base, "--safety-select", "sel", "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout[r.stdout.index("{") :])
+    assert res["planners"]["sel"]["safety_select"] is True and res["planners"]["plain"]["safety_select"] is False
+    bad = subprocess.run([*base, "--safety-select", "other"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--safety-select other: not a planner of --checkpoint" in bad.stderr

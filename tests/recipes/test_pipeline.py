@@ -22,6 +22,11 @@ TINY = [
     "finetune.regularizer_scenes=2",
     "evaluate.k=2",
     "evaluate.max_scenes=4",
+    "safety_rounds.rounds=1",
+    "safety_rounds.episodes=1",
+    "safety_rounds.duration_s=1.0",
+    "safety_rounds.keep_passing=1.0",
+    "safety_rounds.workers=1",
     "closed_loop.episodes=2",
     "closed_loop.duration_s=1.0",
     "closed_loop.workers=1",
@@ -46,8 +51,18 @@ def test_pipeline_end_to_end_and_resume(tiny_run):
     out, res = tiny_run
     assert set(res["splits"]) == {"aggressive", "normal_future", "normal"}
     name = res["finetuned"]  # the row says what produced it (TINY has one refresh step; the selection
-    # checks its 2 iterations and may keep the pretrained weights, and then the refresh did all the work)
-    assert name in {"DPGRPO + refresh", "refresh only (DPGRPO's checkpoint selection kept the pretrained weights)"}
+    # checks its 2 iterations and may keep the pretrained weights, and then the refresh did all the work), and
+    # that the safety round's finetune did it
+    assert name in {
+        "DPGRPO + refresh + safety rounds (1)",
+        "refresh only (DPGRPO's checkpoint selection kept the pretrained weights) + safety rounds (1)",
+    }
+    rd = out / "safety" / "round1"
+    assert (rd / "finetune" / "model" / "config.json").is_file()
+    card = json.loads((rd / "states" / "card.json").read_text())
+    assert card["hard_states"]["kept"] == card["hard_states"]["collected"] == card["num_scenes"]  # keep_passing 1
+    cfg = json.loads((rd / "finetune" / "config.resolved.json").read_text())
+    assert cfg["grpo"]["extra_data"] == [str(rd / "states")] and cfg["safety"]["collision"] == 2.0
     for key in ("aggressive", "normal"):
         split = res["splits"][key]
         assert {"w/o FT", name} <= set(split) and 0 <= split[name]["boe_oracle"] <= 1
@@ -63,7 +78,9 @@ def test_pipeline_end_to_end_and_resume(tiny_run):
     ).read_text()
     # the closed loop: both planners on the same 2 episodes, the finetuned one's style oracle against w/o FT
     cl = res["closed_loop"]
-    assert set(cl["planners"]) == {"w/o FT", name} and cl["style"]["baseline"] == "w/o FT"
+    sel = f"{name} + safety selection"
+    assert set(cl["planners"]) == {"w/o FT", name, sel} and cl["style"]["baseline"] == "w/o FT"
+    assert cl["planners"][sel]["safety_select"] and not cl["planners"][name]["safety_select"]
     assert cl["style"]["oracle"][name]["target"] == "aggressive" and cl["style"]["oracle"][name]["episodes"] == 2
     md = (out / "report" / "results.md").read_text()
     assert "## Closed loop (highway, 2 episodes of 1 s" in md and "Closed-loop style oracle" in md
@@ -154,6 +171,11 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "evaluate.k=2",
         "evaluate.max_scenes=4",
         "closed_loop.rows=[rl_alone, sl, rl_last, ppo]",  # ppo: not a row here, left out
+        "safety_rounds.rounds=1",
+        "safety_rounds.episodes=1",
+        "safety_rounds.duration_s=1.0",
+        "safety_rounds.keep_passing=1.0",
+        "safety_rounds.workers=1",
         "closed_loop.episodes=2",
         "closed_loop.duration_s=1.0",
     ]
@@ -369,3 +391,10 @@ def test_report_names_a_row_the_selection_left_at_the_pretrained_weights():
     assert line.endswith("the best outside it: iteration 10, EM ADE 1.700 at 0.340.")
     assert pipeline.selection_line(moved).startswith("Checkpoint selection: exported iteration 10 of 10")
     assert pipeline.selection_line(None) is None
+
+
+def test_an_unknown_safety_weight_fails_before_any_stage(tmp_path):
+    out = tmp_path / "x"
+    with pytest.raises(ValueError, match=r"safety_rounds.weights: unknown safety term\(s\) \['speed'\]"):
+        _recipe().main(["style=aggressive", f"out={out}", "safety_rounds.weights={speed: 1}"])
+    assert not out.exists()

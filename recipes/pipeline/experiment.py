@@ -114,7 +114,31 @@ def row_spec(cfg: dict, tag: str) -> dict:
         "seeds": int(r.get("seeds", cfg["seeds"])),
         "styles": ablation_styles(cfg, r),
         "last_of": r.get("last_of"),
+        "after": r.get("after"),
+        "rounds": {**ROUNDS_DEFAULTS, **dict(r.get("rounds") or {})},
     }
+
+
+ROUNDS_DEFAULTS = {"rounds": 2, "episodes": 100, "keep_passing": 0.15, "share": 0.5}  # docs/safety.md
+
+
+def rounds_of(cfg: dict, tag: str) -> str | None:
+    """The row whose runs a safety-rounds row (``after: ROW``) hardens, checked: that row runs, on at
+    least the rounds row's styles and seeds."""
+    if tag not in cfg["rows"]:
+        return None
+    src = cfg["rows"][tag].get("after")
+    if src is None:
+        return None
+    if src not in cfg["rows"] or cfg["rows"][src].get("last_of") or cfg["rows"][src].get("after"):
+        raise ValueError(f"rows.{tag}.after: {src!r} is not a row that runs (rows: {sorted(cfg['rows'])})")
+    a, b = row_spec(cfg, tag), row_spec(cfg, src)
+    if a["seeds"] > b["seeds"] or not set(a["styles"]) <= set(b["styles"]):
+        raise ValueError(f"rows.{tag}: its seeds and styles must be among those of rows.{src}, which it hardens")
+    unknown = sorted(set(cfg["rows"][tag].get("rounds") or {}) - set(ROUNDS_DEFAULTS))
+    if unknown:
+        raise ValueError(f"rows.{tag}.rounds: unknown keys {unknown}, expected any of {sorted(ROUNDS_DEFAULTS)}")
+    return src
 
 
 def last_of(cfg: dict, tag: str) -> str | None:
@@ -161,8 +185,8 @@ def build_jobs(cfg: dict) -> list[dict]:
     for style in cfg["styles"]:
         for tag in cfg["rows"]:
             r = row_spec(cfg, tag)
-            if style not in r["styles"] or last_of(cfg, tag):  # a last_of row reads another row's runs
-                continue
+            if style not in r["styles"] or last_of(cfg, tag) or rounds_of(cfg, tag):
+                continue  # a last_of row reads another row's runs; a rounds row runs after its row's
             for s in range(r["seeds"]):
                 add(style, tag, r["objective"], r["set"], s)
     for ab_name, ab in (cfg.get("ablations") or {}).items():
@@ -297,6 +321,58 @@ def run_finetune(cfg: dict, job: dict) -> dict:
     (out / "run.lock").unlink(missing_ok=True)
     if r.returncode != 0:
         raise RuntimeError(f"finetune {job['style']}/{job['tag']}/seed{job['seed']} failed: see {out / 'stdout.log'}")
+    return {**job, "seconds": time.perf_counter() - t0, "skipped": False}
+
+
+def build_round_jobs(cfg: dict) -> list[dict]:
+    """Every safety-rounds run: {style, tag, seed, after, rounds} (a row with ``after: ROW``)."""
+    jobs = []
+    for style in cfg["styles"]:
+        for tag in cfg["rows"]:
+            src = rounds_of(cfg, tag)
+            r = row_spec(cfg, tag)
+            if src and style in r["styles"]:
+                jobs += [
+                    {"style": style, "tag": tag, "seed": s, "after": src, "rounds": r["rounds"]}
+                    for s in range(r["seeds"])
+                ]
+    return jobs
+
+
+def run_rounds(cfg: dict, job: dict) -> dict:
+    """Safety rounds (``trajhf-rl safety-rounds``) on the ``after`` row's run of the same style and seed:
+    its model is round 0 and its finetune arguments every round's. The run folder holds the rounds in
+    ``rounds/``, ``model`` (a link to the last round's) and its ``summary.json``, as a finetune run's;
+    cached on the code, the base run's record and the rounds' settings."""
+    import shutil
+
+    out = job_dir(cfg, job)
+    base_dir = job_dir(cfg, {**job, "tag": job["after"]})
+    base = json.loads((base_dir / "args.json").read_text())
+    record = {"after": base, "rounds": job["rounds"], "code": code_key()}
+    recorded = out / "args.json"
+    if recorded.is_file() and json.loads(recorded.read_text()) != record:
+        shutil.rmtree(out)
+    if (out / "summary.json").is_file():
+        return {**job, "seconds": 0.0, "skipped": True}
+    out.mkdir(parents=True, exist_ok=True)
+    recorded.write_text(json.dumps(record))
+    rc = job["rounds"]
+    fa = [a for a in base["args"] if not a.startswith(("out=", "progress="))]
+    cmd = [sys.executable, "-m", "trajhf_rl.cli", "safety-rounds", "--base", str(base_dir / "model")]
+    cmd += ["--out", str(out / "rounds"), "--rounds", str(rc["rounds"]), "--episodes", str(rc["episodes"])]
+    cmd += ["--keep-passing", str(rc["keep_passing"]), "--share", str(rc["share"]), "--workers", "1", "--quiet", *fa]
+    t0 = time.perf_counter()
+    with open(out / "stdout.log", "w") as log:
+        r = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT)
+    if r.returncode != 0:
+        raise RuntimeError(
+            f"safety rounds {job['style']}/{job['tag']}/seed{job['seed']} failed: see {out / 'stdout.log'}"
+        )
+    final = out / "rounds" / f"round{rc['rounds']}" / "finetune"
+    (out / "model").unlink(missing_ok=True)
+    (out / "model").symlink_to(Path("rounds") / f"round{rc['rounds']}" / "finetune" / "model")
+    shutil.copy(final / "summary.json", out / "summary.json")
     return {**job, "seconds": time.perf_counter() - t0, "skipped": False}
 
 
@@ -611,10 +687,18 @@ def main(argv: list[str] | None = None) -> dict:
             print(
                 f"[experiment] {i}/{len(jobs)} {r['style']}/{r['tag']}/seed{r['seed']} {r['seconds']:.0f} s", flush=True
             )
+    round_jobs = build_round_jobs(cfg)
+    if round_jobs:  # the safety rounds on their rows' finished runs
+        print(f"[experiment] {len(round_jobs)} safety-rounds runs, {workers} workers", flush=True)
+        with ThreadPoolExecutor(workers) as ex:
+            for f in as_completed([ex.submit(run_rounds, cfg, j) for j in round_jobs]):
+                r = f.result()
+                timings.append(r)
+                print(f"[experiment] rounds {r['style']}/{r['tag']}/seed{r['seed']} {r['seconds']:.0f} s", flush=True)
     # evaluation (w/o FT once per style and seed)
     seeds = range(int(cfg["seeds"]))
     ev_jobs = {(s, "wo_ft", sd) for s in cfg["styles"] for sd in seeds}
-    ev_jobs |= {(j["style"], j["tag"], j["seed"]) for j in jobs}
+    ev_jobs |= {(j["style"], j["tag"], j["seed"]) for j in jobs + round_jobs}
     for tag in cfg["rows"]:  # the last_of rows: the last iterate of their source rows' runs
         if last_of(cfg, tag):
             r = row_spec(cfg, tag)
@@ -766,10 +850,14 @@ def main(argv: list[str] | None = None) -> dict:
     return results
 
 
-def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[str, list[str]]]:
+SELECT = "+select"  # the closed-loop group suffix of a row driven with safety selection of its samples
+
+
+def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[str, list[str]], list[str]]:
     """The planners the closed-loop section drives for ``style``: w/o FT and every seed of each row in
-    ``closed_loop.rows`` (a ``last_of`` row: its source runs' ``last_model/``), as ``({name: checkpoint},
-    {row tag: [names]})``."""
+    ``closed_loop.rows`` (a ``last_of`` row: its source runs' ``last_model/``), and again with safety
+    selection of their samples each row of ``closed_loop.safety_select`` (``wo_ft``: the pretrained
+    planner), as ``({name: checkpoint}, {row tag (+select): [names]}, [names with selection])``."""
     base, _ = style_entry(cfg, style)
     ckpts, groups = {WO_FT: str(base / "pretrain" / "model")}, {}
     for tag in cfg["closed_loop"]["rows"]:
@@ -784,7 +872,27 @@ def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[st
             name = f"{r['name']} seed{sd}"
             ckpts[name] = str(run / ("last_model" if src else "model"))
             groups.setdefault(tag, []).append(name)
-    return ckpts, groups
+    selected = []
+    for tag in cfg["closed_loop"].get("safety_select") or []:
+        if tag == "wo_ft":
+            name = f"{WO_FT} + safety selection"
+            ckpts[name] = ckpts[WO_FT]
+            groups[tag + SELECT] = [name]
+            selected.append(name)
+            continue
+        for name in groups.get(tag, []):
+            sel = name.replace(" seed", " + safety selection seed")
+            ckpts[sel] = ckpts[name]
+            groups.setdefault(tag + SELECT, []).append(sel)
+            selected.append(sel)
+    return ckpts, groups, selected
+
+
+def closed_loop_row_name(cfg: dict, tag: str) -> str:
+    """The closed-loop table's name of a group of :func:`closed_loop_planners`."""
+    plain = tag[: -len(SELECT)] if tag.endswith(SELECT) else tag
+    name = WO_FT if plain == "wo_ft" else row_spec(cfg, plain)["name"]
+    return name + (" + safety selection" if tag.endswith(SELECT) else "")
 
 
 def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
@@ -795,11 +903,11 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
 
     clc = cfg["closed_loop"]
     base, target = style_entry(cfg, style)
-    ckpts, groups = closed_loop_planners(cfg, style)
+    ckpts, groups, selected = closed_loop_planners(cfg, style)
     weights = {
         n: hashlib.sha256((Path(p) / "model.safetensors").read_bytes()).hexdigest()[:16] for n, p in ckpts.items()
     }
-    settings = {k: clc.get(k) for k in ("episodes", "duration_s")}
+    settings = {k: clc.get(k) for k in ("episodes", "duration_s")} | {"safety_select": selected}
     record = {"code": code_key(), "inputs": inputs_fingerprint(str(base)), "weights": weights, "settings": settings}
     f = Path(cfg["out"]) / "closed_loop" / style / f"{suite}.json"
     if f.is_file():
@@ -815,6 +923,7 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
         duration_s=float(clc.get("duration_s", 20.0)),
         workers=int(cfg["workers"]),
         progress=False,
+        safety_select=selected,
     )
     res = {**json.loads(jsonio.dumps(res)), "groups": groups, "record": record}
     f.parent.mkdir(parents=True, exist_ok=True)
@@ -853,7 +962,7 @@ def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]
             return fmt(f.get(key), d)
 
         lines.append(
-            f"| {row_spec(cfg, tag)['name']} | {len(names)} | {c('pdms')} | {c('dac')} | {c('collision_rate')} | "
+            f"| {closed_loop_row_name(cfg, tag)} | {len(names)} | {c('pdms')} | {c('dac')} | {c('collision_rate')} | "
             f"{c('offroad_rate')} | {c('delta_speed', 2)} | {c('delta_headway', 2)} | {c('lane_changes', 2)} | "
             f"{c('toward_both', 2)} | {c('toward_all', 2)} |"
         )
@@ -926,6 +1035,13 @@ def row_doc(cfg: dict, tag: str) -> str:
     r = row_spec(cfg, tag)
     if r["last_of"]:
         return f"the last iterate of the `{row_spec(cfg, r['last_of'])['name']}` runs, without the selection"
+    if r["after"]:
+        rc = r["rounds"]
+        return (
+            f"{rc['rounds']} safety rounds on the `{row_spec(cfg, r['after'])['name']}` runs ({rc['episodes']} "
+            f"closed-loop episodes a round, hard states with {rc['keep_passing']:g} of the passing ones kept, at "
+            f"{rc['share']:g} of every RL batch; safety terms collision 2, TTC 1, drivable area 1; docs/safety.md)"
+        )
     extra = ", ".join(f"{k}={v}" for k, v in flatten(r["set"]).items())
     return f"objective={r['objective']}" + (f", {extra}" if extra else "")
 

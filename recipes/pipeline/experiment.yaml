@@ -49,6 +49,10 @@ rows:                               # the comparison rows besides w/o FT: name, 
   ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
   # without the selection: the last iterate of the same runs (their last_model/), no run of their own
+  rl_safety: {name: RL alone + safety terms (D_p), objective: grpo, set: {safety.collision: 2.0, safety.ttc: 1.0, safety.drivable_area: 1.0}}
+  rl_rounds: {name: RL alone + safety rounds (2), after: rl_alone}   # closed-loop hardening of each rl_alone run
+                                    # (docs/safety.md): `rounds:` {rounds, episodes, keep_passing, share} overrides
+                                    # the defaults 2, 100, 0.15, 0.5; the pipeline's default finetune
   rl_last: {name: RL alone (last iterate), last_of: rl_alone}
   sl_last: {name: SL (last step), last_of: sl}
   ppo_last: {name: PPO (last iterate), last_of: ppo}
@@ -117,7 +121,10 @@ ablations:                          # each point: the base row with these overri
               grpo.reward_form: raw, grpo.adv_std_floor: 0.0, grpo.rl_steps: null}
 closed_loop:                        # the rows' planners driven in closed loop, every seed, beside w/o FT, with the
                                     # style oracle toward the target (docs/closed_loop.md); rows: [] skips it
-  rows: [rl_alone, sl, ppo, dpo]    # those of these rows the experiment runs (a last_of row drives its last iterate)
+  rows: [rl_alone, rl_safety, rl_rounds, sl, ppo, dpo]   # those of these rows the experiment runs (a last_of row
+                                    # drives its last iterate)
+  safety_select: [wo_ft, rl_alone, rl_rounds]   # these rows drive again with safety selection of their samples
+                                    # (wo_ft: the pretrained planner; docs/safety.md)
   episodes: 50                      # per planner (about 1.2 min per planner on 2 workers)
   duration_s: 20.0
   suites: [highway]                 # highway | highway-dense | merge (envs/suites)

@@ -483,6 +483,49 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _weights(items: list[str] | None) -> dict[str, float] | None:
+    """``--weight NAME=W`` items as {name: w} (None: the rounds' default weights)."""
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        name, eq, w = item.partition("=")
+        try:
+            out[name] = float(w)
+        except ValueError:
+            raise ValueError(f"--weight {item}: expected NAME=NUMBER, e.g. collision=2") from None
+        if not eq or not name:
+            raise ValueError(f"--weight {item}: expected NAME=NUMBER, e.g. collision=2")
+    return out
+
+
+def cmd_safety_rounds(args: argparse.Namespace) -> int:
+    res = stages.safety_rounds(
+        args.out,
+        args.base,
+        list(args.finetune_args),
+        rounds=args.rounds,
+        episodes=args.episodes,
+        keep_passing=args.keep_passing,
+        share=args.share,
+        weights=_weights(args.weight),
+        first_seed=args.seed,
+        suite=args.suite,
+        duration_s=args.duration,
+        k=args.k,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    for r in res["rounds"]:
+        h = r["hard_states"] or {}
+        print(
+            f"round {r['round']}: {h.get('kept')} hard states of {h.get('collected')} from {r['collected_with']} "
+            f"-> {r['finetune']}"
+        )
+    print(f"final planner: {res['model']}")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """Argument parser whose help texts show each option's default (the sub-commands inherit it)."""
 
@@ -606,6 +649,36 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     pl.add_argument("overrides", nargs="*", help="config overrides key=value (recipes/pipeline/config.yaml)")
     pl.set_defaults(func=cmd_pipeline)
+
+    sr = sub.add_parser(
+        "safety-rounds",
+        help="closed-loop hardening of a finetuned planner: hard states, then finetunes that see them (docs/safety.md)",
+        description="Round r drives the planner of round r-1 (round 0: --base) in closed loop, keeps its hard states "
+        "(the scenes where not all K samples pass the collision / drivable-area / TTC checks, plus --keep-passing "
+        "of the rest) and runs the finetune recipe with FINETUNE_ARGS (key=value: the pretrained planner, data, "
+        "reward, ...), the safety terms and every round's hard states at --share of each RL batch.",
+    )
+    sr.add_argument("--base", required=True, help="the round-0 planner checkpoint (e.g. the DPGRPO finetune's model)")
+    sr.add_argument("--out", required=True, help="folder of the rounds (OUT/round{r}/states, OUT/round{r}/finetune)")
+    sr.add_argument("--rounds", type=POS_INT, default=2)
+    sr.add_argument("--episodes", type=POS_INT, default=100, help="closed-loop episodes per round")
+    sr.add_argument("--keep-passing", type=FRACTION, default=0.15)
+    sr.add_argument("--share", type=FRACTION, default=0.5, help="share of every RL batch drawn from the hard states")
+    sr.add_argument(
+        "--weight",
+        action="append",
+        default=[],
+        metavar="NAME=W",
+        help="a safety term's weight (repeat; default collision=2 ttc=1 drivable_area=1)",
+    )
+    sr.add_argument("--seed", type=int, default=100_000, help="first episode seed (round r: seed + (r-1) x episodes)")
+    sr.add_argument("--suite", default="highway")
+    sr.add_argument("--duration", type=POS_FLOAT, default=20.0)
+    sr.add_argument("--k", type=POS_INT, default=8)
+    sr.add_argument("--workers", type=POS_INT, default=1)
+    sr.add_argument("--quiet", action="store_true")
+    sr.add_argument("finetune_args", nargs="*", metavar="FINETUNE_ARGS", help="key=value of recipes/finetune")
+    sr.set_defaults(func=cmd_safety_rounds)
 
     tr = sub.add_parser(
         "train",

@@ -160,7 +160,8 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "seeds=2",
         "workers=2",
         "rows={rl_alone: {name: RL alone}, sl: {name: SL, objective: sl, set: {offline.steps: 2}}, "
-        "rl_nofloor: {name: RL no floor, set: {grpo.adv_std_floor: 0.0}}, rl_last: {name: RL last, last_of: rl_alone}}",
+        "rl_nofloor: {name: RL no floor, set: {grpo.adv_std_floor: 0.0}}, rl_last: {name: RL last, last_of: rl_alone}, "
+        "rl_rounds: {name: RL rounds, after: rl_alone, seeds: 1, rounds: {rounds: 1, episodes: 1, keep_passing: 1.0}}}",
         "rl.grpo.iterations=2",
         "rl.grpo.num_scenes=2",
         "rl.grpo.group_size=2",
@@ -170,24 +171,34 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "dpo_beta_sweep={style: aggressive, values: [5.0]}",
         "evaluate.k=2",
         "evaluate.max_scenes=4",
-        "closed_loop.rows=[rl_alone, sl, rl_last, ppo]",  # ppo: not a row here, left out
-        "safety_rounds.rounds=1",
-        "safety_rounds.episodes=1",
-        "safety_rounds.duration_s=1.0",
-        "safety_rounds.keep_passing=1.0",
-        "safety_rounds.workers=1",
+        "closed_loop.rows=[rl_alone, sl, rl_last, rl_rounds, ppo]",  # ppo: not a row here, left out
+        "closed_loop.safety_select=[wo_ft, rl_alone]",
         "closed_loop.episodes=2",
         "closed_loop.duration_s=1.0",
     ]
     exp = load_recipe("pipeline/experiment")
     res = exp.main(args)
     cl = res["closed_loop"]["aggressive"]["highway"]
-    assert set(cl["groups"]) == {"rl_alone", "sl", "rl_last"} and len(cl["groups"]["rl_alone"]) == 2
+    assert set(cl["groups"]) == {"rl_alone", "sl", "rl_last", "rl_rounds", "wo_ft+select", "rl_alone+select"}
+    assert len(cl["groups"]["rl_alone"]) == len(cl["groups"]["rl_alone+select"]) == 2
     assert set(cl["planners"]) == {"w/o FT", *[n for g in cl["groups"].values() for n in g]}
+    sel = cl["planners"]["RL alone + safety selection seed1"]
+    assert sel["safety_select"] and sel["checkpoint"] == cl["planners"]["RL alone seed1"]["checkpoint"]
+    assert (
+        cl["planners"]["w/o FT + safety selection"]["safety_select"] and not cl["planners"]["w/o FT"]["safety_select"]
+    )
+    # the rounds row: one safety round on rl_alone's seed-0 run, its last round's model evaluated as a run's
+    rr = out / "runs" / "aggressive" / "rl_rounds" / "seed0"
+    assert (rr / "model").resolve() == (rr / "rounds" / "round1" / "finetune" / "model").resolve()
+    rcfg = json.loads((rr / "rounds" / "round1" / "finetune" / "config.resolved.json").read_text())
+    base_cfg = json.loads((out / "runs" / "aggressive" / "rl_alone" / "seed0" / "config.resolved.json").read_text())
+    assert rcfg["grpo"]["extra_data"] == [str(rr / "rounds" / "round1" / "states")] and rcfg["safety"]["collision"] == 2
+    assert rcfg["grpo"]["alpha"] == base_cfg["grpo"]["alpha"] and rcfg["seed"] == base_cfg["seed"] == 0
     assert cl["planners"]["RL last seed0"]["checkpoint"].endswith("rl_alone/seed0/last_model")
     assert "toward_all" in cl["style"]["oracle"]["RL alone seed1"]
     rows = {k.split(" (")[0]: v for k, v in res["styles"]["aggressive"]["style"].items()}  # names: + the selection
-    assert set(rows) == {"w/o FT", "SL", "RL alone", "RL no floor", "RL last"}
+    assert set(rows) == {"w/o FT", "SL", "RL alone", "RL no floor", "RL last", "RL rounds"}
+    assert rows["RL rounds"]["min_ade"]["n"] == 1
     assert not any("rl_last" in k for k in res["finetune_seconds"])  # the last iterate of rl_alone's runs: no run
     assert rows["RL last"]["min_ade"]["n"] == 2 and "selected_iteration" not in rows["RL last"]
     assert 0.0 <= rows["RL alone"]["missed"]["mean"] <= 1.0  # the share of scenes every sample misses by > 1 m
@@ -210,6 +221,8 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     assert "Code version `" in text and "EM ADE" in text and "oracle wins" in text
     assert "### Ablation: floor (aggressive)" in text and "beta = 5.0" in text
     assert "### Closed loop (highway, 2 episodes of 1 s per planner, every seed)" in text and "| RL last | 2 |" in text
+    assert "| RL alone + safety selection | 2 |" in text and "| w/o FT + safety selection | 1 |" in text
+    assert "1 safety rounds on the `RL alone` runs" in text
     assert (out / "figures" / "velocity_aggressive.png").is_file()
     again = exp.main(args)  # finished runs and evaluations are reused
     assert all(v == 0.0 for v in again["finetune_seconds"].values())

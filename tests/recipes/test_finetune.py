@@ -293,8 +293,8 @@ def test_a_list_of_extra_datasets_joins_their_splits(setup):
     recipe = _recipe()
     ds = SceneDataset(setup / "ds")
     train = ds.split("train")
-    one = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data={setup / 'ds'}", "grpo.num_scenes=2"])
-    two = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data=[{setup / 'ds'},{setup / 'ds'}]", "grpo.num_scenes=2"])
+    one = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data={setup / 'ds'}", "grpo.num_scenes=4"])
+    two = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data=[{setup / 'ds'},{setup / 'ds'}]", "grpo.num_scenes=4"])
     assert two["grpo"]["extra_data"] == [str(setup / "ds")] * 2
     src_one = make_rl_source(one, train, SceneSchema())
     src_two = make_rl_source(two, train, SceneSchema())

@@ -316,14 +316,18 @@ def safety_pass_share(
     for i in range(0, n, batch_size):
         sc = scenes[i : i + batch_size]
         samples = planner.sample(sc, k, generator=generator)["samples"]  # [B, K, L, 3]
-        b = samples.shape[0]
-        td = sc[:, None].expand(b, k).reshape(b * k).clone()
-        td.set(TRAJECTORY_KEY, samples.reshape(b * k, *samples.shape[2:]).to(torch.float32))
-        ok = torch.ones(b * k, dtype=torch.bool)
-        for check in checks:
-            ok &= check(td).cpu() > 0.5
-        out.append(ok.view(b, k).float().mean(1))
+        out.append(samples_passed(sc, samples, checks).all(-1).float().mean(1).cpu())
     return torch.cat(out) if out else torch.zeros(0)
+
+
+@torch.no_grad()
+def samples_passed(scenes: TensorDict, samples: torch.Tensor, checks) -> torch.Tensor:
+    """[B, K, len(checks)] bool: which of the samples [B, K, L, 3] (metres, ego frame) pass which check
+    (term modules, 1.0 = pass) on their scene of ``scenes`` [B]."""
+    b, k = samples.shape[:2]
+    td = scenes[:, None].expand(b, k).reshape(b * k).clone()
+    td.set(TRAJECTORY_KEY, samples.reshape(b * k, *samples.shape[2:]).to(torch.float32))
+    return torch.stack([check(td) > 0.5 for check in checks], -1).view(b, k, -1)
 
 
 def hard_states(share: torch.Tensor, keep_passing: float, generator: torch.Generator | None = None) -> torch.Tensor:

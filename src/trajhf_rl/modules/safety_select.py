@@ -22,8 +22,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from trajhf_rl.diffusion.actions import with_heading
-from trajhf_rl.envs.safety import SAFETY_TERMS
-from trajhf_rl.keys import TRAJECTORY_KEY
+from trajhf_rl.envs.safety import SAFETY_TERMS, samples_passed
 from trajhf_rl.modules.em import EMConfig, em_aggregate
 
 SELECT_TERMS = ("collision", "drivable_area", "ttc")
@@ -77,10 +76,7 @@ class SafetySelectedPlanner(nn.Module):
     @torch.no_grad()
     def passed(self, scenes: TensorDict, samples: torch.Tensor) -> torch.Tensor:
         """[B, K, len(terms)] bool: which samples [B, K, L, 3] pass which check on their scene."""
-        b, k = samples.shape[:2]
-        td = scenes[:, None].expand(b, k).reshape(b * k).clone()
-        td.set(TRAJECTORY_KEY, samples.reshape(b * k, *samples.shape[2:]).float())
-        return torch.stack([check(td) > 0.5 for check in self.checks], -1).view(b, k, -1)
+        return samples_passed(scenes, samples, self.checks)
 
     @torch.no_grad()
     def plan(self, scenes: TensorDict, k: int = 8, *, em: EMConfig | None = None, **kw) -> TensorDict:

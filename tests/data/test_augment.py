@@ -50,3 +50,18 @@ def test_mirrored_raster_is_the_raster_of_the_mirrored_scene():
     td = empty_scenes(1, schema)
     td["bev"][0] = torch.from_numpy(bev)
     assert torch.equal(mirror_scenes(td)["bev"][0], torch.from_numpy(bev_m))
+
+
+def test_raster_speed_channel_clips_negative_and_high_speeds():
+    """An agent with a slightly negative speed (highway-env's IDM braking a stopped car, seen on merge-v0)
+    rasters as standing still, one above the scale as the top level; neither overflows the uint8 channel."""
+    from trajhf_rl.data.schema import RASTER_CHANNELS, RASTER_SPEED_SCALE
+
+    schema = SceneSchema()
+    centre = np.stack([np.linspace(-20, 80, 50), np.full(50, 0.0)], 1)
+    lane = (centre, centre + [0, 2.0], centre - [0, 2.0])
+    agents = np.array([[20.0, 0.0, 0.0, 5.0, 2.0], [50.0, 0.0, 0.0, 5.0, 2.0]])
+    bev = render_raster(schema, [lane], agents, np.array([-0.3, 2 * RASTER_SPEED_SCALE]), np.array([5.0, 2.0]))
+    speed, occupied = bev[RASTER_CHANNELS.index("agent_speed")], bev[RASTER_CHANNELS.index("agents")] > 0
+    assert speed.max() == 255 and occupied.sum() > 0
+    assert set(np.unique(speed[occupied]).tolist()) == {0, 255}  # the stopped car 0, the fast one the top level

@@ -185,7 +185,10 @@ def render_raster(
     for (x, y, h, ln, wd), sp in zip(agents, agent_speed, strict=True):
         flat = _fill_box(schema, cells, x, y, h, ln, wd)
         out[2][flat] = 255
-        out[3][flat] = np.maximum(out[3][flat], np.uint8(round(min(1.0, sp / RASTER_SPEED_SCALE) * 255)))
+        # the speed channel is the speed in [0, RASTER_SPEED_SCALE]: highway-env's IDM can brake a stopped car
+        # to a small negative speed (seen on merge-v0), which counts as standing still
+        level = np.uint8(round(min(1.0, max(0.0, float(sp)) / RASTER_SPEED_SCALE) * 255))
+        out[3][flat] = np.maximum(out[3][flat], level)
     out[4][_fill_box(schema, cells, 0.0, 0.0, 0.0, float(ego_size[0]), float(ego_size[1]))] = 255
     return out.reshape(len(RASTER_CHANNELS), r.rows, r.cols)
 

@@ -119,7 +119,8 @@ def row_spec(cfg: dict, tag: str) -> dict:
     }
 
 
-ROUNDS_DEFAULTS = {"rounds": 2, "episodes": 100, "keep_passing": 0.15, "share": 0.5}  # docs/safety.md
+# docs/safety.md: rounds, closed-loop episodes a round, passing states kept, batch share, episode seconds
+ROUNDS_DEFAULTS = {"rounds": 2, "episodes": 100, "keep_passing": 0.15, "share": 0.5, "duration_s": 20.0}
 
 
 def rounds_of(cfg: dict, tag: str) -> str | None:
@@ -361,7 +362,8 @@ def run_rounds(cfg: dict, job: dict) -> dict:
     fa = [a for a in base["args"] if not a.startswith(("out=", "progress="))]
     cmd = [sys.executable, "-m", "trajhf_rl.cli", "safety-rounds", "--base", str(base_dir / "model")]
     cmd += ["--out", str(out / "rounds"), "--rounds", str(rc["rounds"]), "--episodes", str(rc["episodes"])]
-    cmd += ["--keep-passing", str(rc["keep_passing"]), "--share", str(rc["share"]), "--workers", "1", "--quiet", *fa]
+    cmd += ["--keep-passing", str(rc["keep_passing"]), "--share", str(rc["share"]), "--duration", str(rc["duration_s"])]
+    cmd += ["--workers", "1", "--quiet", *fa]
     t0 = time.perf_counter()
     with open(out / "stdout.log", "w") as log:
         r = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT)

@@ -161,7 +161,8 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "workers=2",
         "rows={rl_alone: {name: RL alone}, sl: {name: SL, objective: sl, set: {offline.steps: 2}}, "
         "rl_nofloor: {name: RL no floor, set: {grpo.adv_std_floor: 0.0}}, rl_last: {name: RL last, last_of: rl_alone}, "
-        "rl_rounds: {name: RL rounds, after: rl_alone, seeds: 1, rounds: {rounds: 1, episodes: 1, keep_passing: 1.0}}}",
+        "rl_rounds: {name: RL rounds, after: rl_alone, seeds: 1, "
+        "rounds: {rounds: 1, episodes: 1, keep_passing: 1.0, duration_s: 1.0}}}",
         "rl.grpo.iterations=2",
         "rl.grpo.num_scenes=2",
         "rl.grpo.group_size=2",

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,17 +31,6 @@ def base_args(run: Path, threads: int) -> list[str]:
     """The finetune arguments of an experiment run (its ``args.json``) for a safety round."""
     args = json.loads((run / "args.json").read_text())["args"]
     return [a for a in args if not a.startswith(DROP)] + [f"threads={threads}", "progress=false"]
-
-
-def code_version() -> str:
-    try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "src", "recipes", "envs"], capture_output=True, text=True, check=False
-        )
-        return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -59,7 +47,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     out = Path(args.out)
-    summary: dict = {"code": code_version(), "settings": vars(args), "runs": {}}
+    from trajhf_rl.training.recipes import load_recipe
+
+    code = load_recipe("pipeline/experiment").code_version()  # the experiment's: the last commit of src/recipes/envs
+    summary: dict = {"code": code, "settings": vars(args), "runs": {}}
     for seed in range(args.seeds):
         for style in args.styles:
             run = Path(args.runs) / style / "rl_alone" / f"seed{seed}"

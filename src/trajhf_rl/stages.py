@@ -217,16 +217,13 @@ def safety_rounds(
         ...                "reward_model=runs/p/reward_model/model"], rounds=2)["model"]
         'runs/p/safety/round2/finetune/model'
     """
-    import json
-
-    from trajhf_rl.data.dataset import CARD
+    from trajhf_rl.data.dataset import CARD, SceneDataset
+    from trajhf_rl.envs.safety import SAFETY_TERMS
 
     if rounds < 1 or episodes < 1:
         raise ValueError(f"safety rounds need rounds >= 1 and episodes >= 1, got {rounds} and {episodes}")
     if any(a.startswith(("out=", "grpo.extra_data=", "grpo.extra_share=")) for a in finetune_args):
         raise ValueError("safety_rounds sets out, grpo.extra_data and grpo.extra_share itself; leave them out")
-    from trajhf_rl.envs.safety import SAFETY_TERMS
-
     out, planner = Path(out), Path(base)
     weights = dict(SAFETY_WEIGHTS if weights is None else weights)
     unknown = sorted(set(weights) - set(SAFETY_TERMS))
@@ -252,7 +249,7 @@ def safety_rounds(
                 hard=keep_passing,
             )
         states.append(st)
-        card = json.loads((st / CARD).read_text())
+        card = SceneDataset(st).card
         if not (ft / "summary.json").is_file():
             train(
                 "finetune",

@@ -5,4 +5,4 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 V="${VENV:-.venv}"
 "$V/bin/ruff" check src tests benchmarks recipes examples
-"$V/bin/python" -m pytest -q --doctest-modules src tests "$@"
+"$V/bin/python" -m pytest -q --durations=15 --doctest-modules src tests "$@"

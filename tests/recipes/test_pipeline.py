@@ -234,8 +234,14 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     assert len(ran) == 1 and "6.0" in next(iter(ran))  # that job runs again, the others are kept
     assert f"config hash `{changed['config_hash']}`" in (tmp_path / "results.md").read_text()
     assert changed["config_hash"] != again["config_hash"]
-    monkeypatch.setattr(exp, "code_key", lambda: "another-code-version")  # the code changed: every job reruns
-    redone = exp.main([*args, "dpo_beta_sweep={style: aggressive, values: [6.0]}"])
+    # the code changed: every job reruns (a subset of the jobs above, which would otherwise be reused)
+    few = [a for a in args if not a.startswith(("rows=", "ablations=", "dpo_beta_sweep=", "closed_loop."))]
+    few += ["rows={rl_alone: {name: RL alone}}", "ablations={}", "dpo_beta_sweep=null", "closed_loop.rows=[]"]
+    kept = exp.main(few)
+    assert set(kept["finetune_seconds"]) and all(v == 0.0 for v in kept["finetune_seconds"].values())
+    monkeypatch.setattr(exp, "code_key", lambda: "another-code-version")
+    redone = exp.main(few)
+    assert set(redone["finetune_seconds"]) == set(kept["finetune_seconds"])
     assert all(v > 0 for v in redone["finetune_seconds"].values())
 
 

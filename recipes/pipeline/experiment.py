@@ -857,11 +857,13 @@ SELECT = "+select"  # the closed-loop group suffix of a row driven with safety s
 
 def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[str, list[str]], list[str]]:
     """The planners the closed-loop section drives for ``style``: w/o FT and every seed of each row in
-    ``closed_loop.rows`` (a ``last_of`` row: its source runs' ``last_model/``), and again with safety
+    ``closed_loop.rows`` (the first N of them for a row in ``closed_loop.seeds``, {row: N}; a ``last_of``
+    row: its source runs' ``last_model/``), and again with safety
     selection of their samples each row of ``closed_loop.safety_select`` (``wo_ft``: the pretrained
     planner), as ``({name: checkpoint}, {row tag (+select): [names]}, [names with selection])``."""
     base, _ = style_entry(cfg, style)
     ckpts, groups = {WO_FT: str(base / "pretrain" / "model")}, {}
+    seeds = cfg["closed_loop"].get("seeds") or {}
     for tag in cfg["closed_loop"]["rows"]:
         if tag not in cfg["rows"]:  # a row this experiment does not run (rows overridden)
             continue
@@ -869,7 +871,7 @@ def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[st
         if style not in r["styles"]:
             continue
         src = last_of(cfg, tag)
-        for sd in range(r["seeds"]):
+        for sd in range(min(r["seeds"], int(seeds.get(tag, r["seeds"])))):
             run = job_dir(cfg, {"style": style, "tag": src or tag, "seed": sd})
             name = f"{r['name']} seed{sd}"
             ckpts[name] = str(run / ("last_model" if src else "model"))

@@ -70,25 +70,25 @@ ablations:                          # each point: the base row with these overri
     title: reward form
     base: rl_alone
     styles: [aggressive]
-    seeds: 2
+    seeds: 1
     points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
   reward_on:
     title: reward on
     base: rl_alone
     styles: [aggressive]
-    seeds: 2
+    seeds: 1
     points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
   std_floor:
     title: group std floor
     base: rl_alone
     styles: [aggressive]
-    seeds: 2
+    seeds: 1
     points: {"0.05": {grpo.adv_std_floor: 0.05}, "0": {grpo.adv_std_floor: 0.0}}
   regularizer:
     title: regulariser
     base: rl_alone
     styles: [aggressive]
-    seeds: 2
+    seeds: 1
     points:
       kl: {grpo.regularizer: kl}
       bc: {grpo.regularizer: bc}
@@ -96,13 +96,13 @@ ablations:                          # each point: the base row with these overri
     title: regulariser batch
     base: rl_alone
     styles: [aggressive]
-    seeds: 2
+    seeds: 1
     points: {"D_p + 16 normal": {grpo.regularizer_scenes: 16}, "D_p only": {grpo.regularizer_scenes: 0}}
   data_scale:
     title: data scale (share of D_p)
     base: rl_alone
     styles: [aggressive]
-    seeds: 2
+    seeds: 1
     plot: share of D_p (RL scenes and the reward model's pairs)
     points:                         # RL's half of D_p subset (data_fraction) and the reward model retrained on the
                                     # same share of its half (retrain_reward_model: the pipeline's reward-model
@@ -110,11 +110,22 @@ ablations:                          # each point: the base row with these overri
       "0.25": {data_fraction: 0.25, retrain_reward_model: {data_fraction: 0.25}}
       "0.5": {data_fraction: 0.5, retrain_reward_model: {data_fraction: 0.5}}
       "1.0": {}
+  settings:                         # the pipeline's finetune settings one at a time from the defaults (docs/pipeline.md)
+    title: "settings sweep: one finetune setting at a time from the defaults"
+    base: rl_alone
+    seeds: 1
+    points:
+      default: {}
+      lr 3e-4: {grpo.lr: 3.0e-4}
+      no lr warm-up: {grpo.lr_warmup: 0}
+      policy gradient on all 10 steps: {grpo.rl_steps: null}
+      160 iterations: {grpo.iterations: 160}
+      with the 50-step refresh: {refresh.steps: 50}   # the `RL + refresh` row's seed-0 runs
   paper:
     title: the paper's DPGRPO
     base: rl_alone
     styles: [aggressive]
-    seeds: 2
+    seeds: 1
     points:
       ours: {}
       paper: {grpo.regularizer: bc, grpo.alpha: 0.1, grpo.regularizer_scenes: 0, grpo.reward_on: sample,
@@ -123,8 +134,9 @@ closed_loop:                        # the rows' planners driven in closed loop, 
                                     # style oracle toward the target (docs/closed_loop.md); rows: [] skips it
   rows: [rl_alone, rl_safety, rl_rounds, sl, ppo, dpo]   # those of these rows the experiment runs (a last_of row
                                     # drives its last iterate)
-  safety_select: [wo_ft, rl_alone, rl_rounds]   # these rows drive again with safety selection of their samples
+  safety_select: [wo_ft, rl_rounds]   # these rows drive again with safety selection of their samples
                                     # (wo_ft: the pretrained planner; docs/safety.md)
+  seeds: {sl: 1, ppo: 1, dpo: 1}    # a row driven on its first N seeds only (the 2-core CPU's budget); others: all
   episodes: 50                      # per planner (about 1.2 min per planner on 2 workers)
   duration_s: 20.0
   suites: [highway]                 # highway | highway-dense | merge (envs/suites)

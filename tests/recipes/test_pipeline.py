@@ -174,6 +174,7 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "evaluate.max_scenes=4",
         "closed_loop.rows=[rl_alone, sl, rl_last, rl_rounds, ppo]",  # ppo: not a row here, left out
         "closed_loop.safety_select=[wo_ft, rl_alone]",
+        "closed_loop.seeds={sl: 1}",  # SL drives its first seed only
         "closed_loop.episodes=2",
         "closed_loop.duration_s=1.0",
     ]
@@ -182,6 +183,7 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     cl = res["closed_loop"]["aggressive"]["highway"]
     assert set(cl["groups"]) == {"rl_alone", "sl", "rl_last", "rl_rounds", "wo_ft+select", "rl_alone+select"}
     assert len(cl["groups"]["rl_alone"]) == len(cl["groups"]["rl_alone+select"]) == 2
+    assert cl["groups"]["sl"] == ["SL seed0"]
     assert set(cl["planners"]) == {"w/o FT", *[n for g in cl["groups"].values() for n in g]}
     sel = cl["planners"]["RL alone + safety selection seed1"]
     assert sel["safety_select"] and sel["checkpoint"] == cl["planners"]["RL alone seed1"]["checkpoint"]

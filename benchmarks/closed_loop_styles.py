@@ -142,9 +142,11 @@ def main(argv: list[str] | None = None) -> dict:
 
     others = [p.split("=", 1)[0] for p in args.planner]
     lines = [
-        f"Closed loop, {args.suite}, {args.episodes} episodes of {args.duration:g} s per planner; finetuned: the "
-        f"{', '.join(f'`{t}`' for t in args.tags)} runs, seeds 0-{args.seeds - 1}"
-        + (f", and {', '.join(f'`{n}`' for n in others)}" if others else "")
+        f"Closed loop, {args.suite}, {args.episodes} episodes of {args.duration:g} s per planner; finetuned: "
+        + "; ".join(
+            ([f"the {', '.join(f'`{t}`' for t in args.tags)} runs, seeds 0-{args.seeds - 1}"] if args.tags else [])
+            + ([", ".join(f"`{n}`" for n in others)] if others else [])
+        )
         + f"; baseline: {WO_FT}."
         + (f" With safety selection of the samples: {', '.join(f'`{n}`' for n in sorted(selected))}." * bool(selected)),
         "",

@@ -942,7 +942,7 @@ def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]
     _, target = style_entry(cfg, style)
     wo = res["planners"][WO_FT]["summary"]
     lines = [
-        f"### Closed loop ({suite}, {res['episodes']} episodes of {res['duration_s']:g} s per planner, every seed)",
+        f"### Closed loop ({suite}, {res['episodes']} episodes of {res['duration_s']:g} s per planner)",
         "",
         f"Every planner drives the same seeded episodes (docs/closed_loop.md); the style oracle moves from w/o FT "
         f"toward the `{target}` profile on the same episodes. w/o FT: PDMS {wo['pdms']:.3f}, at-fault collisions "
@@ -952,7 +952,8 @@ def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]
             f"{n} {p['mean_speed']:.2f} m/s, headway {p['headway_median']:.2f} s"
             for n, p in res["style"]["profiles"].items()
         )
-        + ".",
+        + ". Each row is the mean over the seeds it drives (`seeds`: every seed of the row, or the first N "
+        "of a row in `closed_loop.seeds`) with a 95 % interval.",
         "",
         "| model | seeds | PDMS | DAC | at-fault collision rate | off-road rate | mean speed - w/o FT (m/s) "
         "| median headway - w/o FT (s) | lane changes / episode | toward the style (speed and headway) "

@@ -223,7 +223,8 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     text = (tmp_path / "results.md").read_text()
     assert "Code version `" in text and "EM ADE" in text and "oracle wins" in text
     assert "### Ablation: floor (aggressive)" in text and "beta = 5.0" in text
-    assert "### Closed loop (highway, 2 episodes of 1 s per planner, every seed)" in text and "| RL last | 2 |" in text
+    assert "### Closed loop (highway, 2 episodes of 1 s per planner)" in text and "| RL last | 2 |" in text
+    assert "Each row is the mean over the seeds it drives" in text
     assert "| RL alone + safety selection | 2 |" in text and "| w/o FT + safety selection | 1 |" in text
     assert "1 safety rounds on the `RL alone` runs" in text
     assert (out / "figures" / "velocity_aggressive.png").is_file()

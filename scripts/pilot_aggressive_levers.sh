@@ -4,6 +4,7 @@
 # with its defaults must have run: runs/experiments/runs/aggressive/{rl_alone,alpha-0.4}/seed0).
 #   bash scripts/pilot_aggressive_levers.sh levers      # seed 0: rounds on alpha 0.4; rounds at collision 5, TTC 2
 #   bash scripts/pilot_aggressive_levers.sh alpha-seeds # alpha 0.4 + rounds on seeds 1 and 2, then seeds 0-2 driven
+#   bash scripts/pilot_aggressive_levers.sh open-loop   # open-loop metrics of w/o FT and both rounds recipes, 3 seeds
 # Every finetune takes the experiment's arguments of that run (its args.json); one torch thread per job.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -47,5 +48,40 @@ alpha-seeds)
       --safety-select "alpha 0.4 + rounds + selection" --episodes 50 --workers 2 \
       --out $OUT/closed_loop_alpha04_3seeds.json
   ;;
-*) echo "usage: $0 levers | alpha-seeds" >&2; exit 2 ;;
+open-loop)  # the style split and the normal-episode split (test, 150 scenes, K = 8) of w/o FT and both rounds recipes
+  D=runs/pipeline-aggressive/data
+  declare -A M=([w/o FT]=$P)
+  for SD in 0 1 2; do
+    M["default rounds seed$SD"]=$R/rl_rounds/seed$SD/model
+    M["alpha 0.4 + rounds seed$SD"]=$OUT/alpha04-seed$SD/round2/finetune/model
+  done
+  M["alpha 0.4 + rounds seed0"]=$OUT/alpha04/round2/finetune/model
+  for NAME in "${!M[@]}"; do
+    for SPLIT in aggressive normal; do
+      F="$OUT/open_loop/$(printf %s "$NAME" | tr ' /' '__')_$SPLIT.json"; mkdir -p "$OUT/open_loop"
+      [ -s "$F" ] || "$CLI" eval planner --checkpoint "${M[$NAME]}" --data $D/$SPLIT --split test --k 8 \
+          --max-scenes 150 --threads 1 --json --quiet > "$F" &
+      while [ "$(jobs -rp | wc -l)" -ge 2 ]; do sleep 1; done
+    done
+  done
+  wait
+  "$PY" - "$OUT/open_loop" <<'PYEOF' | tee "$OUT/open_loop/table.md"
+import json, math, statistics as st, sys
+d, T = sys.argv[1], {1: 12.706, 2: 4.303}
+def ci(v):
+    if len(v) == 1:
+        return f"{v[0]:.3f}"
+    return f"{st.mean(v):.3f} ± {T[len(v) - 1] * st.stdev(v) / math.sqrt(len(v)):.3f}"
+rows = {"w/o FT": ["w_o_FT"], "default rounds (alpha 0.2)": [f"default_rounds_seed{s}" for s in range(3)],
+        "alpha 0.4 + rounds": [f"alpha_0.4_+_rounds_seed{s}" for s in range(3)]}
+print("| planners | seeds | aggressive split EM ADE | minADE | meanADE | normal-episode minADE | EM ADE |")
+print("|---|---|---|---|---|---|---|")
+for n, fs in rows.items():
+    a = [json.load(open(f"{d}/{f}_aggressive.json"))["diffusion"] for f in fs]
+    b = [json.load(open(f"{d}/{f}_normal.json"))["diffusion"] for f in fs]
+    print(f"| {n} | {len(fs)} | {ci([x['em_ade'] for x in a])} | {ci([x['min_ade'] for x in a])} | "
+          f"{ci([x['mean_ade'] for x in a])} | {ci([x['min_ade'] for x in b])} | {ci([x['em_ade'] for x in b])} |")
+PYEOF
+  ;;
+*) echo "usage: $0 levers | alpha-seeds | open-loop" >&2; exit 2 ;;
 esac

@@ -266,6 +266,7 @@ def test_experiment_data_scale_point_retrains_the_reward_model_on_the_same_share
         "ablations={scale: {base: rl_alone, points: {'0.5': {data_fraction: 0.5, retrain_reward_model: "
         "{data_fraction: 0.5}}, '1.0': {}}}}",
         "dpo_beta_sweep=null",
+        "closed_loop.rows=[]",  # the experiment's default closed loop (50 episodes of 20 s) is not what this checks
         "evaluate.k=2",
         "evaluate.max_scenes=4",
     ]

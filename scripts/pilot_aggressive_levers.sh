@@ -66,12 +66,12 @@ open-loop)  # the style split and the normal-episode split (test, 150 scenes, K 
   done
   wait
   "$PY" - "$OUT/open_loop" <<'PYEOF' | tee "$OUT/open_loop/table.md"
-import json, math, statistics as st, sys
-d, T = sys.argv[1], {1: 12.706, 2: 4.303}
+import json, sys
+from trajhf_rl.training.recipes import load_recipe
+d, ci95 = sys.argv[1], load_recipe("pipeline/experiment").ci95  # the experiment's Student-t interval
 def ci(v):
-    if len(v) == 1:
-        return f"{v[0]:.3f}"
-    return f"{st.mean(v):.3f} ± {T[len(v) - 1] * st.stdev(v) / math.sqrt(len(v)):.3f}"
+    m, h = ci95(v)
+    return f"{m:.3f}" if h != h else f"{m:.3f} ± {h:.3f}"
 rows = {"w/o FT": ["w_o_FT"], "default rounds (alpha 0.2)": [f"default_rounds_seed{s}" for s in range(3)],
         "alpha 0.4 + rounds": [f"alpha_0.4_+_rounds_seed{s}" for s in range(3)]}
 print("| planners | seeds | aggressive split EM ADE | minADE | meanADE | normal-episode minADE | EM ADE |")

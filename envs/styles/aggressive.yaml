@@ -16,7 +16,9 @@ mobil:
   lane_change_max_braking_imposed: 3.0
   lane_change_delay: 0.5
 finetune:                         # the DPGRPO settings measured for this style (the pipeline's finetune keys; the
-                                  # command line wins): with the lr warm-up and the selection on the normal minADE
-                                  # within 1.5x, alpha 0.2 moved the EM plan 33 % on 2 seeds (0.3: 17 %); measured
-                                  # over 3 seeds in docs/results.md (docs/dpgrpo.md)
-  alpha: 0.2
+                                  # command line wins): alpha 0.2 moved the EM plan furthest open loop (33 % on 2
+                                  # seeds), but its safety-rounds planner still collided in 8.7 % of the closed-loop
+                                  # episodes (3 seeds); alpha 0.4 with the rounds met every closed-loop target
+                                  # (2.0 % collisions, PDMS 0.98; docs/closed_loop.md) and still moves the EM plan
+                                  # (docs/results.md)
+  alpha: 0.4

@@ -15,7 +15,7 @@ seeds: 3                            # rows and ablations may use fewer (their `s
 workers: 2                          # finetune/evaluation processes (one torch thread each)
 rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults;
                                     # a style file's `finetune` section (envs/styles) then sets what was measured for
-                                    # that style (aggressive: alpha 0.2, defensive 0.4), and a row's or point's `set`
+                                    # that style (alpha 0.4 for both), and a row's or point's `set`
                                     # comes last
   grpo:
     lr: 1.0e-4

@@ -51,6 +51,34 @@ def _met(value: float, op: str, threshold: float) -> bool:
     return {">=": value >= threshold, "<=": value <= threshold, "<": value < threshold, ">": value > threshold}[op]
 
 
+def check_targets(figs: dict, style: str) -> list[dict]:
+    """Each closed-loop target of ``style`` against a group's ``figs`` (``seed_figures``' output).
+
+    A dict per target: its text, the figure's key, mean and 95 % half-width (NaN for one seed), whether
+    the figure was measured (a planner without an oracle has no style deltas; NaN counts as not) and
+    whether it meets the threshold (never when not measured). A style without targets: an empty list.
+
+    >>> [c["met"] for c in check_targets({"pdms": {"mean": 0.91, "ci95": 0.01}}, "defensive")]
+    [False, False, False, True]
+    """
+    checks = []
+    for key, op, thr, text in TARGETS.get(style, []):
+        f = figs.get(key) or {}
+        mean, half = float(f.get("mean", float("nan"))), float(f.get("ci95", float("nan")))
+        measured = mean == mean
+        checks.append(
+            {
+                "target": text,
+                "figure": key,
+                "mean": mean,
+                "ci95": half,
+                "measured": measured,
+                "met": measured and _met(mean, op, thr),
+            }
+        )
+    return checks
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrained", required=True, help="the pretrained planner (the baseline)")
@@ -128,10 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
     by_style: dict = {}
     for (style, tag), names in groups.items():
         figs = seed_figures(res, names, ci95)
-        checks = [
-            {"target": text, "figure": key, "mean": figs[key]["mean"], "met": _met(figs[key]["mean"], op, thr)}
-            for key, op, thr, text in TARGETS.get(style, [])
-        ]
+        checks = check_targets(figs, style)
         if (style, tag) in planner_groups:
             key = tag  # a --planner group: its own name
         else:
@@ -176,7 +201,8 @@ def main(argv: list[str] | None = None) -> dict:
     lines.append("")
     for key, b in by_style.items():
         for c in b["targets"]:
-            lines.append(f"- {key}: {c['target']}: {c['mean']:.3f} -> {'met' if c['met'] else 'not met'}")
+            shown = f"{c['mean']:.3f} -> {'met' if c['met'] else 'not met'}" if c["measured"] else "not measured"
+            lines.append(f"- {key}: {c['target']}: {shown}")
     md = "\n".join(lines)
     print(md)
     if args.out:

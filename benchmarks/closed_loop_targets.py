@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from closed_loop_styles import TARGETS, _met  # noqa: E402
+from closed_loop_styles import TARGETS, check_targets  # noqa: E402
 
 from trajhf_rl.evaluation.closed_loop_eval import seed_figures  # noqa: E402
 from trajhf_rl.training.recipes import load_recipe  # noqa: E402
@@ -43,18 +43,16 @@ def targets_table(res: dict, style: str, ci95) -> list[str]:
     head = "| row | seeds | " + " | ".join(t[3] for t in targets) + " | all met |"
     lines = [head, "|" + "---|" * (len(targets) + 3)]
     for tag, names in res["groups"].items():
-        f = seed_figures(res, names, ci95)
-        cells, ok = [], True
-        for key, op, thr, _ in targets:
-            if key not in f or f[key]["mean"] != f[key]["mean"]:  # no oracle for this planner, or no value
+        checks = check_targets(seed_figures(res, names, ci95), style)
+        cells = []
+        for c in checks:
+            if not c["measured"]:  # no oracle for this planner, or no value
                 cells.append("- not measured")
-                ok = False
                 continue
-            m, h = f[key]["mean"], f[key]["ci95"]
-            met = _met(m, op, thr)
-            ok &= met
+            m, h = c["mean"], c["ci95"]
             shown = f"{m:.3f}" if h != h else f"{m:.3f} ± {h:.3f}"  # one seed: no interval
-            cells.append(f"{shown} {'met' if met else 'not met'}")
+            cells.append(f"{shown} {'met' if c['met'] else 'not met'}")
+        ok = all(c["met"] for c in checks)
         lines.append(
             f"| {row_label(tag, names)} | {len(names)} | " + " | ".join(cells) + f" | {'yes' if ok else 'no'} |"
         )

@@ -90,3 +90,30 @@ def test_main_reads_the_experiment_folder(tmp_path, capsys):
     assert "### aggressive, highway (50 episodes of 20 s per planner, code `abc1234`)" in text
     assert md.read_text().strip() == text.strip()
     assert "merge.json: not run" in capsys.readouterr().err
+
+
+def test_check_targets_thresholds_missing_and_nan():
+    """The shared check: each side of a threshold, a NaN figure and an absent one are not met."""
+    _load()
+    from closed_loop_styles import check_targets
+
+    figs = {
+        "delta_speed": {"mean": 1.0, "ci95": 0.2},  # exactly at the >= 1.0 threshold: met
+        "delta_headway": {"mean": -0.29, "ci95": 0.1},  # 0.29 s shorter: not the 0.3 s asked
+        "collision_rate": {"mean": float("nan"), "ci95": float("nan")},
+        "pdms": {"mean": 0.96, "ci95": float("nan")},
+    }  # offroad_rate absent
+    got = {c["figure"]: c for c in check_targets(figs, "aggressive")}
+    assert [got[k]["met"] for k in ("delta_speed", "delta_headway", "collision_rate", "offroad_rate", "pdms")] == [
+        True,
+        False,
+        False,
+        False,
+        True,
+    ]
+    assert not got["collision_rate"]["measured"] and not got["offroad_rate"]["measured"]
+    assert got["delta_headway"]["measured"] and got["delta_headway"]["ci95"] == 0.1
+    slower = check_targets({"delta_speed": {"mean": -0.5, "ci95": 0.1}}, "defensive")[0]
+    faster = check_targets({"delta_speed": {"mean": 0.5, "ci95": 0.1}}, "defensive")[0]
+    assert slower["met"] and not faster["met"]
+    assert check_targets(figs, "user-style") == []

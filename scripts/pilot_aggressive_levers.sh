@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The pilot of docs/closed_loop.md, "Towards the aggressive collision target": two levers on the
 # aggressive safety-rounds planners' collisions, on the experiment's runs (recipes/pipeline/experiment.py
-# with its defaults must have run: runs/experiments/runs/aggressive/{rl_alone,alpha-0.4}/seed0).
+# with the defaults of code 6429c90 must have run: runs/experiments/runs/aggressive/{rl_alone,alpha-0.4}/seed0).
 #   bash scripts/pilot_aggressive_levers.sh levers      # seed 0: rounds on alpha 0.4; rounds at collision 5, TTC 2
 #   bash scripts/pilot_aggressive_levers.sh alpha-seeds # alpha 0.4 + rounds on seeds 1 and 2, then seeds 0-2 driven
 #   bash scripts/pilot_aggressive_levers.sh open-loop   # open-loop metrics of w/o FT and both rounds recipes, 3 seeds
@@ -13,6 +13,18 @@ R=runs/experiments/runs/aggressive; OUT=${OUT:-runs/pilot}; P=runs/pipeline-aggr
 args() {  # the experiment's finetune arguments of a run, without out/progress (and seed, with a 2nd argument)
   "$PY" -c "import json,sys;drop=('out=','progress=')+(('seed=',) if len(sys.argv)>2 else ());print('\n'.join(a for a in json.load(open(sys.argv[1]))['args'] if not a.startswith(drop)))" "$@"
 }
+alpha_of() {  # the KL weight a run trained with (the last grpo.alpha in its args.json: the last one wins)
+  "$PY" -c "import json,sys;print([a for a in json.load(open(sys.argv[1]))['args'] if a.startswith('grpo.alpha=')][-1].split('=')[1])" "$1"
+}
+# The pilot compared against the default of its time, alpha 0.2 (`RL alone` = rl_alone at code 6429c90). Its
+# finding made 0.4 the aggressive default (aee5ccc): at that code rl_alone is alpha 0.4 and the default
+# rounds are the pilot's `alpha 0.4 + rounds`, so the comparison below no longer holds; refuse to relabel.
+if [ "${1:-}" != "" ] && [ -f $R/rl_alone/seed0/args.json ] && [ "$(alpha_of $R/rl_alone/seed0/args.json)" != "0.2" ]; then
+  echo "$R/rl_alone trained with alpha $(alpha_of $R/rl_alone/seed0/args.json): this pilot needs the experiment of code" \
+       "6429c90 (alpha 0.2 default; git checkout 6429c90 -- envs/styles/aggressive.yaml). Its figures:" \
+       "docs/figures/results/pilot_aggressive_*" >&2
+  exit 2
+fi
 ROUNDS=(--rounds 2 --episodes 100 --keep-passing 0.15 --share 0.5 --duration 20 --workers 1 --quiet)
 case "${1:-}" in
 levers)

@@ -19,8 +19,9 @@ alpha_of() {  # the KL weight a run trained with (the last grpo.alpha in its arg
 # The pilot compared against the default of its time, alpha 0.2 (`RL alone` = rl_alone at code 6429c90). Its
 # finding made 0.4 the aggressive default (aee5ccc): at that code rl_alone is alpha 0.4 and the default
 # rounds are the pilot's `alpha 0.4 + rounds`, so the comparison below no longer holds; refuse to relabel.
-if [ "${1:-}" != "" ] && [ -f $R/rl_alone/seed0/args.json ] && [ "$(alpha_of $R/rl_alone/seed0/args.json)" != "0.2" ]; then
-  echo "$R/rl_alone trained with alpha $(alpha_of $R/rl_alone/seed0/args.json): this pilot needs the experiment of code" \
+BASE_ALPHA=$([ -f $R/rl_alone/seed0/args.json ] && alpha_of $R/rl_alone/seed0/args.json || echo 0.2)
+if [ "${1:-}" != "" ] && [ "$BASE_ALPHA" != "0.2" ]; then
+  echo "$R/rl_alone trained with alpha $BASE_ALPHA: this pilot needs the experiment of code" \
        "6429c90 (alpha 0.2 default; git checkout 6429c90 -- envs/styles/aggressive.yaml). Its figures:" \
        "docs/figures/results/pilot_aggressive_*" >&2
   exit 2

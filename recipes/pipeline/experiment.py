@@ -902,7 +902,9 @@ def closed_loop_row_name(cfg: dict, tag: str) -> str:
 def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
     """:func:`~trajhf_rl.evaluation.closed_loop_eval.compare_closed_loop` of :func:`closed_loop_planners`
     on ``suite``, the oracle toward the target style against w/o FT; cached under OUT/closed_loop, keyed
-    by the code, the settings and each checkpoint's weights (a planner retrained drives again)."""
+    by the code, the settings and each checkpoint's weights (a planner retrained drives again); each
+    planner's and profile's episodes are kept under OUT/closed_loop/cache, so a config that adds a row
+    drives only that row's planners."""
     from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop
 
     clc = cfg["closed_loop"]
@@ -928,6 +930,8 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
         workers=int(cfg["workers"]),
         progress=False,
         safety_select=selected,
+        cache_dir=Path(cfg["out"]) / "closed_loop" / "cache",  # per planner: a row added drives only that row
+        cache_key=code_key(),
     )
     res = {**json.loads(jsonio.dumps(res)), "groups": groups, "record": record}
     f.parent.mkdir(parents=True, exist_ok=True)

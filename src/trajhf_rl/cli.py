@@ -308,6 +308,7 @@ def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=not args.quiet,
         safety_select=_safety_select(args.safety_select, named),
+        cache_dir=args.cache,
     )
     table = closed_loop_table({n: r["summary"] for n, r in out["planners"].items()})
     styled = style_table(out)
@@ -744,6 +745,13 @@ def build_parser() -> argparse.ArgumentParser:
         "the same folder under two names compares with and without",
     )
     cl.add_argument("--out", default=None, help="folder for closed_loop.json/.md and the distributions plot")
+    cl.add_argument(
+        "--cache",
+        default=None,
+        metavar="DIR",
+        help="keep each planner's and profile's episodes in DIR and reuse them when the checkpoint files, "
+        "settings and code are unchanged (a rerun with one planner more drives only that one)",
+    )
     cl.add_argument("--json", action="store_true")
     cl.add_argument("--quiet", action="store_true")
     cl.set_defaults(func=cmd_eval_closed_loop)

@@ -139,6 +139,8 @@ def test_cli_closed_loop(tiny_planner_dir, tmp_path):
             "aggressive",
             "--out",
             str(tmp_path / "cl"),
+            "--cache",
+            str(tmp_path / "cache"),
             "--json",
             "--quiet",
         ],
@@ -159,6 +161,9 @@ def test_cli_closed_loop(tiny_planner_dir, tmp_path):
     assert set(out["style"]["profiles"]) == {"normal", "aggressive"}
     assert out["style"]["profiles"]["aggressive"]["mean_speed"] > out["style"]["profiles"]["normal"]["mean_speed"]
     assert "Closed-loop style oracle" in (tmp_path / "cl" / "closed_loop.md").read_text()
+    # the episodes were kept: one planner, the normal and the aggressive profile
+    kept = sorted(f.name.split("-")[0] for f in (tmp_path / "cache").glob("*.pkl"))
+    assert kept == ["planner", "profile", "profile"]
     assert (tmp_path / "cl" / "closed_loop.md").is_file() and (
         tmp_path / "cl" / "closed_loop_distributions.png"
     ).is_file()

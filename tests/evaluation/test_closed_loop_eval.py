@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -98,3 +100,78 @@ def test_style_oracle_counts_lane_changes_toward_the_profile():
     # runs without lane tracks (older logs): speed and headway as before, no lane figures
     plain = style_oracle([ep(0, [24] * 20, [1.5] * 20)], [ep(0, [26] * 20, [1.0] * 20)], [ep(0, [22] * 20, [2.0] * 20)])
     assert np.isnan(plain["lane_changes"]) and plain["lane_change_episodes"] == 0 and plain["toward_all"] == 1.0
+
+
+def _fake_drivers(monkeypatch, calls):
+    """compare_closed_loop's planner and profile drivers replaced by counters: an episode's speed is
+    the checkpoint file's first byte, so a cached result can be told from a fresh one."""
+    from trajhf_rl.evaluation import closed_loop_eval as cle
+
+    def fake_eval(path, *, episodes, seed, name=None, safety_select=False, **kw):
+        calls.append(("planner", name, safety_select))
+        v = float((Path(path) / "model.safetensors").read_bytes()[0])
+        logs = [ep(seed + i, [v, v], [1.0, 1.0]) for i in range(episodes)]
+        return {"checkpoint": str(path), "safety_select": safety_select, "summary": {"mean_speed": v}, "logs": logs}
+
+    def fake_profile(name, *, episodes, seed, **kw):
+        calls.append(("profile", name))
+        return [ep(seed + i, [20.0, 20.0], [2.0, 2.0]) for i in range(episodes)]
+
+    monkeypatch.setattr(cle, "evaluate_closed_loop", fake_eval)
+    monkeypatch.setattr(cle, "profile_episodes", fake_profile)
+    return cle
+
+
+def _ckpt(root: Path, name: str, byte: int) -> Path:
+    d = root / name
+    d.mkdir(exist_ok=True)
+    (d / "model.safetensors").write_bytes(bytes([byte]))
+    return d
+
+
+def test_compare_closed_loop_cache_drives_only_what_changed(tmp_path, monkeypatch):
+    calls: list = []
+    cle = _fake_drivers(monkeypatch, calls)
+    a, b = _ckpt(tmp_path, "a", 20), _ckpt(tmp_path, "b", 25)
+    cache = tmp_path / "cache"
+    kw = {"style": {"b": "aggressive"}, "baseline": "a", "episodes": 3, "cache_dir": cache, "cache_key": "v1"}
+    r1, _, _ = cle.compare_closed_loop({"a": a, "b": b}, **kw)
+    assert sorted(c[:2] for c in calls) == [
+        ("planner", "a"),
+        ("planner", "b"),
+        ("profile", "aggressive"),
+        ("profile", "normal"),
+    ]
+    calls.clear()
+    c = _ckpt(tmp_path, "c", 30)  # one planner more, and b under a second name with safety selection
+    r2, _, _ = cle.compare_closed_loop({"a": a, "b": b, "b+sel": b, "c": c}, safety_select=["b+sel"], **kw)
+    assert sorted(calls) == [("planner", "b+sel", True), ("planner", "c", False)]
+    assert r2["planners"]["b"]["summary"] == r1["planners"]["b"]["summary"]
+    assert r2["planners"]["c"]["summary"]["mean_speed"] == 30.0
+    assert r2["planners"]["b+sel"]["checkpoint"] == str(b)
+    calls.clear()
+    _ckpt(tmp_path, "b", 40)  # b retrained: it drives again, and the cache gives its new figures
+    r3, _, _ = cle.compare_closed_loop({"a": a, "b": b}, **kw)
+    assert calls == [("planner", "b", False)]
+    assert r3["planners"]["b"]["summary"]["mean_speed"] == 40.0
+    calls.clear()
+    cle.compare_closed_loop({"a": a, "b": b}, **{**kw, "cache_key": "v2"})  # other code: everything again
+    assert len([c for c in calls if c[0] == "planner"]) == 2 and len(calls) == 4
+    calls.clear()
+    cle.compare_closed_loop({"a": a, "b": b}, **{**kw, "cache_dir": None})  # no cache: everything again
+    assert len(calls) == 4
+
+
+def test_checkpoint_digest_follows_the_files(tmp_path):
+    from trajhf_rl.evaluation.closed_loop_eval import checkpoint_digest
+
+    d = _ckpt(tmp_path, "m", 1)
+    first = checkpoint_digest(d)
+    assert checkpoint_digest(d) == first
+    (d / "config.json").write_text("{}")
+    second = checkpoint_digest(d)
+    assert second != first
+    _ckpt(tmp_path, "m", 2)
+    assert checkpoint_digest(d) not in (first, second)
+    with pytest.raises(FileNotFoundError, match="missing"):
+        checkpoint_digest(tmp_path / "missing")

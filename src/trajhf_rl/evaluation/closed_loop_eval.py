@@ -15,8 +15,11 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
-from collections.abc import Iterable
+import pickle
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -404,8 +407,15 @@ def compare_closed_loop(
     workers: int = 1,
     progress: bool = True,
     safety_select: Iterable[str] = (),
+    cache_dir: str | os.PathLike | None = None,
+    cache_key: str | None = None,
 ) -> tuple[dict, dict[str, list], dict[str, list[dict]]]:
     """Every planner on the same seeded episodes, and with ``style`` the closed-loop style oracle.
+
+    ``cache_dir``: each planner's episodes and each profile's are kept there (one pickle per planner
+    and per profile) and reused by a later call with the same checkpoint files, settings and
+    ``cache_key`` (default: :func:`code_fingerprint`, so editing the package or the suites and styles
+    drives again): adding a planner to a comparison drives only that planner.
 
     ``safety_select``: the planners (keys of ``checkpoints``) that drive with safety selection of their
     samples (:class:`trajhf_rl.modules.safety_select.SafetySelectedPlanner`); a checkpoint may appear
@@ -438,21 +448,31 @@ def compare_closed_loop(
     if unknown:
         raise ValueError(f"style names planners {unknown} that are not among {sorted(checkpoints)}")
     results: dict = {"suite": suite, "episodes": episodes, "replan_hz": replan_hz, "duration_s": duration_s}
+    if cache_dir is not None and cache_key is None:
+        cache_key = code_fingerprint()
+    settings = {"episodes": episodes, "suite": suite, "replan_hz": replan_hz, "duration_s": duration_s, "seed": seed}
     planners, runs = {}, {}
     for name, path in checkpoints.items():
-        r = evaluate_closed_loop(
-            path,
-            episodes=episodes,
-            suite=suite,
-            replan_hz=replan_hz,
-            duration_s=duration_s,
-            seed=seed,
-            k=k,
-            workers=workers,
-            progress=progress,
-            name=name,
-            safety_select=name in selected,
+        key = {"checkpoint": checkpoint_digest(path), "k": k, "safety_select": name in selected, **settings}
+        r = _cached(
+            cache_dir,
+            "planner",
+            {**key, "code": cache_key},
+            lambda path=path, name=name: evaluate_closed_loop(
+                path,
+                episodes=episodes,
+                suite=suite,
+                replan_hz=replan_hz,
+                duration_s=duration_s,
+                seed=seed,
+                k=k,
+                workers=workers,
+                progress=progress,
+                name=name,
+                safety_select=name in selected,
+            ),
         )
+        r = {**r, "checkpoint": str(path)}
         runs[name] = r.pop("logs")
         planners[name] = r
     results["planners"] = planners
@@ -462,7 +482,12 @@ def compare_closed_loop(
         kw = {"episodes": episodes, "suite": suite, "duration_s": duration_s, "seed": seed, "workers": workers}
         for name in ["normal", *dict.fromkeys(targets.values())]:
             if name not in profiles:
-                profiles[name] = profile_episodes(name, **kw)
+                profiles[name] = _cached(
+                    cache_dir,
+                    "profile",
+                    {"profile": name, **kw, "code": cache_key},
+                    lambda name=name: profile_episodes(name, **kw),
+                )
         base = runs[baseline] if baseline is not None else profiles["normal"]
         results["style"] = {
             "baseline": baseline or "the normal profile",
@@ -470,6 +495,61 @@ def compare_closed_loop(
             "profiles": {n: profile_summary(p) for n, p in profiles.items()},
         }
     return results, runs, profiles
+
+
+def checkpoint_digest(path: str | os.PathLike) -> str:
+    """A short SHA-256 of a checkpoint: a file's bytes, or a folder's files (names and bytes, sorted).
+
+    Example:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "model.safetensors").write_bytes(b"weights")
+        >>> len(checkpoint_digest(d))
+        16
+    """
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: checkpoint not found")
+    h = hashlib.sha256()
+    for f in [p] if p.is_file() else sorted(q for q in p.rglob("*") if q.is_file()):
+        h.update(str(f.relative_to(p) if f != p else f.name).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def code_fingerprint() -> str:
+    """A short SHA-256 of what closed-loop episodes depend on besides the checkpoint: the package's
+    Python sources and the suite and style files (``envs/``)."""
+    from trajhf_rl.data.profiles import envs_dir
+
+    pkg = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for root, pattern in ((pkg, "*.py"), (envs_dir(), "*.yaml")):
+        for f in sorted(root.rglob(pattern)):
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _cached(cache_dir: str | os.PathLike | None, kind: str, key: dict, compute: Callable[[], object]):
+    """``compute()``, kept in ``cache_dir/KIND-HASH.pkl`` under the hash of ``key`` (None: no cache).
+    Written through a temporary file, so an interrupted run leaves no half-written entry."""
+    if cache_dir is None:
+        return compute()
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:20]
+    f = Path(cache_dir) / f"{kind}-{digest}.pkl"
+    if f.is_file():
+        with open(f, "rb") as fh:
+            entry = pickle.load(fh)
+        if entry.get("key") == json.loads(json.dumps(key, sort_keys=True, default=str)):
+            return entry["value"]
+    value = compute()
+    f.parent.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_suffix(f".tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        pickle.dump({"key": json.loads(json.dumps(key, sort_keys=True, default=str)), "value": value}, fh)
+    os.replace(tmp, f)
+    return value
 
 
 SEED_SUMMARY_KEYS = (

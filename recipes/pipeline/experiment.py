@@ -659,7 +659,15 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
-    for name in cfg["styles"]:
+    run_styles = list(cfg.get("run_styles") or cfg["styles"])
+    unknown = [s for s in run_styles if s not in cfg["styles"]]
+    if unknown:
+        raise ValueError(f"run_styles: {unknown} are not among styles {list(cfg['styles'])}")
+    loaded = {name: load_record(cfg, name) for name in cfg["styles"] if name not in run_styles}
+    missing = [name for name, rec in loaded.items() if rec is None]  # not run yet: left out of the report
+    loaded = {name: rec for name, rec in loaded.items() if rec is not None}
+    shown_styles = [name for name in cfg["styles"] if name not in missing]
+    for name in run_styles:
         base, style = style_entry(cfg, name)
         for need in ("pretrain/model", "dp", "reward_model/model", f"data/{style}", "data/normal"):
             if not (Path(base) / need).exists():
@@ -670,7 +678,7 @@ def main(argv: list[str] | None = None) -> dict:
     figs = Path(cfg["figures"] or out / "figures")
     code_version(), code_key()  # the code the runs start with (the report's header names it)
     t0 = time.perf_counter()
-    jobs = build_jobs(cfg)
+    jobs = [j for j in build_jobs(cfg) if j["style"] in run_styles]
     workers = int(cfg["workers"])
     timings = []
     rm_jobs = {json.dumps([j["style"], j["rm"]], sort_keys=True): (j["style"], j["rm"]) for j in jobs if j.get("rm")}
@@ -689,7 +697,7 @@ def main(argv: list[str] | None = None) -> dict:
             print(
                 f"[experiment] {i}/{len(jobs)} {r['style']}/{r['tag']}/seed{r['seed']} {r['seconds']:.0f} s", flush=True
             )
-    round_jobs = build_round_jobs(cfg)
+    round_jobs = [j for j in build_round_jobs(cfg) if j["style"] in run_styles]
     if round_jobs:  # the safety rounds on their rows' finished runs
         print(f"[experiment] {len(round_jobs)} safety-rounds runs, {workers} workers", flush=True)
         with ThreadPoolExecutor(workers) as ex:
@@ -699,12 +707,12 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"[experiment] rounds {r['style']}/{r['tag']}/seed{r['seed']} {r['seconds']:.0f} s", flush=True)
     # evaluation (w/o FT once per style and seed)
     seeds = range(int(cfg["seeds"]))
-    ev_jobs = {(s, "wo_ft", sd) for s in cfg["styles"] for sd in seeds}
+    ev_jobs = {(s, "wo_ft", sd) for s in run_styles for sd in seeds}
     ev_jobs |= {(j["style"], j["tag"], j["seed"]) for j in jobs + round_jobs}
     for tag in cfg["rows"]:  # the last_of rows: the last iterate of their source rows' runs
         if last_of(cfg, tag):
             r = row_spec(cfg, tag)
-            ev_jobs |= {(s, tag, sd) for s in r["styles"] for sd in range(r["seeds"])}
+            ev_jobs |= {(s, tag, sd) for s in r["styles"] if s in run_styles for sd in range(r["seeds"])}
     evals: dict = {}
     with ThreadPoolExecutor(workers) as ex:  # finetunes are subprocesses; evaluation releases the GIL in torch
         order = sorted(ev_jobs, key=lambda k: (k[1] != "wo_ft", k))  # the references first: the others wait on them
@@ -712,12 +720,34 @@ def main(argv: list[str] | None = None) -> dict:
         for f in as_completed(futs):
             evals[futs[f]] = f.result()
     print(f"[experiment] evaluated {len(evals)} models", flush=True)
+    clc = cfg.get("closed_loop") or {}
+    cl_suites = list(clc.get("suites") or []) if clc.get("rows") and int(clc.get("episodes", 0)) > 0 else []
+    store: dict = {}  # per style: what the report reads besides the evaluations (computed here or from a record)
+    for style in run_styles:
+        folder = style_entry(cfg, style)[0]
+        st = {"closed_loop": {su: run_closed_loop(cfg, style, su) for su in cl_suites}, "folder": str(folder)}
+        st["rm_lines"] = {"pipeline": reward_model_lines(folder)}
+        for ab_name, ab in (cfg.get("ablations") or {}).items():
+            retrained = retrained_reward_models(cfg, style, ab) if style in ablation_styles(cfg, ab) else {}
+            if retrained:  # the points' own reward models (their RL reward), beside the pipeline's
+                st["rm_lines"][ab_name] = reward_model_lines(folder, retrained)
+        store[style] = st
+        if cfg.get("records"):  # this style's raw results, for a report that merges styles run apart
+            write_record(
+                cfg,
+                style,
+                st,
+                [e for k, e in evals.items() if k[0] == style],
+                [t for t in timings if t["style"] == style],
+            )
+    for style, rec in loaded.items():
+        store[style] = {k: rec[k] for k in ("closed_loop", "rm_lines", "folder")}
+        evals.update({(e["style"], e["tag"], e["seed"]): e for e in rec["evals"]})
+        timings += rec["timings"]
 
     def group(style, tag, n=None):
         return [evals[(style, tag, sd)] for sd in seeds if (style, tag, sd) in evals and (n is None or sd < n)]
 
-    clc = cfg.get("closed_loop") or {}
-    cl_suites = list(clc.get("suites") or []) if clc.get("rows") and int(clc.get("episodes", 0)) > 0 else []
     results: dict = {"config": cfg, "code_version": code_version(), "styles": {}, "ablations": {}}
     results["config_hash"] = config_hash(cfg)
     md = [
@@ -726,7 +756,18 @@ def main(argv: list[str] | None = None) -> dict:
         f"Code version `{results['code_version']}`, config hash `{results['config_hash']}` (every run and "
         "evaluation cache is keyed by the code, its arguments and a hash of the pipeline folder's planner, reward "
         "models and data cards, so every figure below comes from this code). Written by "
-        f"`recipes/pipeline/experiment.py` from the runs in `{out}`; every figure is the mean over {len(seeds)} "
+        f"`recipes/pipeline/experiment.py` from the runs in `{out}`"
+        + "".join(
+            f"; the {s} style's from its record `{Path(cfg['records']) / f'{s}.json'}` (written {r['written']} "
+            f"by a run of the same code and config, pipeline inputs `{r['inputs']}`)"
+            for s, r in loaded.items()
+        )
+        + (
+            f" (no record yet, so not in this report: {', '.join(missing)}; run_styles=[...] runs them)"
+            if missing
+            else ""
+        )
+        + f"; every figure is the mean over {len(seeds)} "
         "seeds with a 95 % Student-t interval (± half-width). BOE is against w/o FT on the same scenes: "
         "BOE = wins + ties, with both shares "
         "beside it. `KL to ref` and `group reward std` are the means over the last 10 RL iterations.",
@@ -734,7 +775,7 @@ def main(argv: list[str] | None = None) -> dict:
         "Rows: " + "; ".join(f"`{row_spec(cfg, t)['name']}` ({row_doc(cfg, t)})" for t in cfg["rows"]) + ".",
         "",
     ]
-    for style in cfg["styles"]:
+    for style in shown_styles:
         folder, target = style_entry(cfg, style)
         tags = ["wo_ft", *[t for t in cfg["rows"] if style in row_spec(cfg, t)["styles"]]]
         names = {"wo_ft": WO_FT}
@@ -750,8 +791,8 @@ def main(argv: list[str] | None = None) -> dict:
         for split, _ in splits:
             st[split] = {names[t]: aggregate(group(style, t), split) for t in tags}
         results["styles"][style] = st
-        md += [f"## {style}", "", f"Pipeline folder: `{folder}`; target style `{target}`.", ""]
-        md += reward_model_lines(folder) + [""]
+        md += [f"## {style}", "", f"Pipeline folder: `{store[style]['folder']}`; target style `{target}`.", ""]
+        md += store[style]["rm_lines"]["pipeline"] + [""]
         for split, label in splits:
             md += [f"### {label} test split", "", *table(st[split], "model"), ""]
         base = st["style"][WO_FT]
@@ -779,15 +820,14 @@ def main(argv: list[str] | None = None) -> dict:
         velocity_plot(by_row, target, fig)
         md += [f"Velocity distributions ({target} split, EM plans): ![velocity]({_rel(fig, cfg)})", ""]
         md += wasserstein_table(by_row) + [""]
-        for suite in cl_suites:
-            res_cl = run_closed_loop(cfg, style, suite)
+        for suite, res_cl in store[style]["closed_loop"].items():
             results.setdefault("closed_loop", {}).setdefault(style, {})[suite] = res_cl
             md += closed_loop_lines(cfg, style, suite, res_cl) + [""]
 
     for ab_name, ab in (cfg.get("ablations") or {}).items():
         results["ablations"][ab_name] = {}
         base_name = row_spec(cfg, ab["base"])["name"]
-        for style in ablation_styles(cfg, ab):
+        for style in [s for s in ablation_styles(cfg, ab) if s in shown_styles]:
             rows, numeric = {}, []
             for label in ab["points"]:
                 tag = point_tag(cfg, ab_name, ab, label, style)
@@ -818,19 +858,15 @@ def main(argv: list[str] | None = None) -> dict:
                 ],
                 "",
             ]
-            retrained = {}
-            for label, ov in ab["points"].items():
-                if (ov or {}).get(RETRAIN_RM):
-                    retrained[f"{label}: retrained {flatten(ov[RETRAIN_RM])}"] = rm_job_dir(cfg, style, ov[RETRAIN_RM])
-            if retrained:  # the points' own reward models (their RL reward), beside the pipeline's
+            if ab_name in store[style]["rm_lines"]:  # the points' own reward models (their RL reward)
                 md += ["The reward models of the points (the pipeline's first):", ""]
-                md += reward_model_lines(style_entry(cfg, style)[0], retrained) + [""]
+                md += store[style]["rm_lines"][ab_name] + [""]
             if numeric:
                 fig = figs / f"ablation_{ab_name}_{style.replace('@', '_')}.png"
                 ablation_plot(sorted(numeric, key=lambda p: p[0]), ab["plot"], fig, logx=bool(ab.get("logx")))
                 md += [f"![{ab.get('title', ab_name)}]({_rel(fig, cfg)})", ""]
     bs = cfg.get("dpo_beta_sweep")
-    if bs and bs["style"] in cfg["styles"]:
+    if bs and bs["style"] in shown_styles:
         s = bs["style"]
         rows = {}
         for b in bs["values"]:
@@ -1115,9 +1151,77 @@ def inputs_fingerprint(base: str) -> str:
     return h.hexdigest()[:16]
 
 
+# the keys that say where things go, which styles and how many processes run them, not how each style is
+# measured (a style's jobs do not depend on the other styles; its folder's contents: inputs_fingerprint)
+PLACEMENT_KEYS = ("styles", "out", "docs", "figures", "records", "run_styles", "workers")
+
+
 def config_hash(cfg: dict) -> str:
-    """A short hash of the experiment's resolved config (the report's header names it)."""
-    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    """A short hash of how the experiment measures a style: its resolved config without the placement
+    keys (``PLACEMENT_KEYS``); the report's header names it, and records of styles run apart must share
+    it."""
+    c = {k: v for k, v in cfg.items() if k not in PLACEMENT_KEYS}
+    return hashlib.sha256(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def retrained_reward_models(cfg: dict, style: str, ab: dict) -> dict[str, Path]:
+    """The reward models an ablation's points retrain (``retrain_reward_model``): {shown name: run folder}."""
+    return {
+        f"{label}: retrained {flatten(ov[RETRAIN_RM])}": rm_job_dir(cfg, style, ov[RETRAIN_RM])
+        for label, ov in ab["points"].items()
+        if (ov or {}).get(RETRAIN_RM)
+    }
+
+
+def record_path(cfg: dict, style: str) -> Path:
+    return Path(cfg["records"]) / f"{style.replace('@', '_')}.json"
+
+
+def write_record(cfg: dict, style: str, st: dict, evals: list[dict], timings: list[dict]) -> Path:
+    """One style's raw results (its evaluations, closed-loop results, reward-model lines and run
+    times) in ``records/STYLE.json``, with the code and config they come from: a later run of the same
+    code and config with ``run_styles`` leaving this style out reports it from here (a style per
+    session on a small machine, or per machine)."""
+    folder = style_entry(cfg, style)[0]
+    rec = {
+        "style": style,
+        "code_version": code_version(),
+        "code_key": code_key(),
+        "config_hash": config_hash(cfg),
+        "inputs": inputs_fingerprint(str(folder)),
+        "written": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "evals": evals,
+        "timings": timings,
+        **st,
+    }
+    f = record_path(cfg, style)
+    f.parent.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_suffix(".tmp")
+    tmp.write_text(jsonio.dumps(rec, indent=1))
+    tmp.replace(f)
+    return f
+
+
+def load_record(cfg: dict, style: str) -> dict | None:
+    """A style's record (:func:`write_record`), refused unless it comes from this code and config;
+    None when there is none yet (the report leaves the style out and says so)."""
+    if not cfg.get("records"):
+        raise ValueError(
+            f"run_styles leaves out {style!r} but records is not set: give records=DIR, the folder holding "
+            f"{style}.json from a run with run_styles=[{style}]"
+        )
+    f = record_path(cfg, style)
+    if not f.is_file():
+        print(f"[experiment] {f}: no record of style {style!r} yet, left out of the report", flush=True)
+        return None
+    rec = json.loads(f.read_text())
+    for key, now in (("code_key", code_key()), ("config_hash", config_hash(cfg))):
+        if rec.get(key) != now:
+            raise ValueError(
+                f"{f}: {key} is {rec.get(key)!r}, this run's is {now!r}: a report mixes no code versions or "
+                f"configs; run {style!r} again with run_styles=[{style}]"
+            )
+    return rec
 
 
 def _rel(path: Path, cfg: dict) -> str:

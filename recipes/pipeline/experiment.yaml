@@ -13,6 +13,10 @@ docs: null                          # e.g. docs/results.md: where the Markdown r
 figures: null                       # e.g. docs/figures/experiments (default: OUT/figures)
 seeds: 3                            # rows and ablations may use fewer (their `seeds`): the 2-core CPU's budget
 workers: 2                          # finetune/evaluation processes (one torch thread each)
+run_styles: null                    # the styles this invocation runs (null: all); the others are read from
+                                    # their records (same code and config), e.g. one style per session
+records: null                       # e.g. docs/figures/results/experiment: each run style's raw results
+                                    # (STYLE.json: evaluations, closed loop, reward-model lines, run times)
 rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults;
                                     # a style file's `finetune` section (envs/styles) then sets what was measured for
                                     # that style (alpha 0.4 for both), and a row's or point's `set`

@@ -422,3 +422,62 @@ def test_an_unknown_safety_weight_fails_before_any_stage(tmp_path):
     with pytest.raises(ValueError, match=r"safety_rounds.weights: unknown safety term\(s\) \['speed'\]"):
         _recipe().main(["style=aggressive", f"out={out}", "safety_rounds.weights={speed: 1}"])
     assert not out.exists()
+
+
+def test_experiment_styles_run_apart_merge_through_records(tiny_run, tmp_path, monkeypatch):
+    """Two styles run in two invocations (run_styles) report together through the first one's record;
+    a record of other code or another config, or a missing one, is refused before anything runs."""
+    base = tiny_run[0]
+    rec = tmp_path / "records"
+    common = [
+        f"styles={{aggressive: {base}, aggressive@b: {{folder: {base}, style: aggressive}}}}",
+        f"records={rec}",
+        "seeds=1",
+        "workers=1",
+        "rows={rl_alone: {name: RL alone}}",
+        "rl.grpo.iterations=1",
+        "rl.grpo.num_scenes=2",
+        "rl.grpo.group_size=2",
+        "rl.grpo.regularizer_scenes=2",
+        "ablations={}",
+        "dpo_beta_sweep=null",
+        "closed_loop.rows=[rl_alone]",
+        "closed_loop.safety_select=[]",
+        "closed_loop.episodes=1",
+        "closed_loop.duration_s=1.0",
+        "evaluate.k=2",
+        "evaluate.max_scenes=4",
+    ]
+    exp = load_recipe("pipeline/experiment")
+    with pytest.raises(ValueError, match=r"run_styles: \['sporty'\] are not among styles"):
+        exp.main([*common, f"out={tmp_path / 'x'}", "run_styles=[sporty]"])
+    # the first style alone: the other has no record yet, so the report leaves it out and says so
+    first = exp.main(
+        [*common, f"out={tmp_path / 'a'}", "run_styles=[aggressive]", "styles.aggressive@b.folder=/nowhere"]
+    )
+    assert set(first["styles"]) == {"aggressive"} and first["closed_loop"]["aggressive"]["highway"]["planners"]
+    assert "no record yet, so not in this report: aggressive@b" in (tmp_path / "a" / "results.md").read_text()
+    record = json.loads((rec / "aggressive.json").read_text())
+    assert record["config_hash"] == first["config_hash"] and {e["tag"] for e in record["evals"]} == {
+        "wo_ft",
+        "rl_alone",
+    }
+    docs = tmp_path / "results.md"
+    both = exp.main([*common, f"out={tmp_path / 'b'}", "run_styles=[aggressive@b]", f"docs={docs}"])
+    assert both["config_hash"] == first["config_hash"]  # where things go is not what is measured
+    same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # noqa: E731 (NaN intervals)
+    assert same(both["styles"]["aggressive"], first["styles"]["aggressive"])  # the record's figures, as measured
+    assert same(both["closed_loop"]["aggressive"], first["closed_loop"]["aggressive"])
+    assert set(both["styles"]) == {"aggressive", "aggressive@b"}
+    assert (
+        "aggressive/rl_alone/seed0" in both["finetune_seconds"]
+        and "aggressive@b/rl_alone/seed0" in both["finetune_seconds"]
+    )
+    text = docs.read_text()
+    assert "the aggressive style's from its record" in text and "## aggressive@b" in text
+    assert text.count("### Closed loop (highway") == 2
+    with pytest.raises(ValueError, match="config_hash is .* a report mixes no code versions or configs"):
+        exp.main([*common, f"out={tmp_path / 'b'}", "run_styles=[aggressive@b]", "evaluate.k=3"])
+    monkeypatch.setattr(exp, "code_key", lambda: "another-code-version")
+    with pytest.raises(ValueError, match="code_key is .*'another-code-version'"):
+        exp.main([*common, f"out={tmp_path / 'b'}", "run_styles=[aggressive@b]"])

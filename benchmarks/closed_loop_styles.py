@@ -15,7 +15,7 @@ seeds of one configuration when it ends in ``seedN``) drive the same episodes.
 Usage:
     python benchmarks/closed_loop_styles.py --pretrained runs/pipeline-aggressive/pretrain/model \
         --runs runs/experiments/runs --tags rl_alone --styles aggressive defensive --seeds 3 \
-        --episodes 50 --workers 2 --out docs/figures/results/closed_loop_seeds.json
+        --episodes 50 --workers 2 --out docs/figures/results/closed_loop_seeds.json [--cache DIR]
 """
 
 from __future__ import annotations
@@ -107,6 +107,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="JSON file for the results (a Markdown twin beside it)")
+    ap.add_argument(
+        "--cache",
+        default=None,
+        metavar="DIR",
+        help="keep each planner's episodes in DIR (compare_closed_loop's cache): a rerun, or one with another "
+        "suite's planners added, drives only what is not there",
+    )
     args = ap.parse_args(argv)
     ci95 = load_recipe("pipeline/experiment").ci95
 
@@ -152,6 +159,7 @@ def main(argv: list[str] | None = None) -> dict:
         suite=args.suite,
         duration_s=args.duration,
         workers=args.workers,
+        cache_dir=args.cache,
     )
     by_style: dict = {}
     for (style, tag), names in groups.items():

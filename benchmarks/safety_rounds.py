@@ -42,10 +42,26 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--episodes", type=int, default=100, help="closed-loop episodes per round")
     ap.add_argument("--keep-passing", type=float, default=0.15)
     ap.add_argument("--share", type=float, default=0.5, help="share of every RL batch from the hard states")
+    ap.add_argument(
+        "--weight",
+        action="append",
+        default=[],
+        metavar="NAME=W",
+        help="a safety term's weight (repeat; default: the rounds' own, collision=2 ttc=1 drivable_area=1)",
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    weights = {}
+    for item in args.weight:
+        name, eq, w = item.partition("=")
+        try:
+            weights[name] = float(w)
+        except ValueError:
+            raise SystemExit(f"--weight {item!r}: expected NAME=W with a number W") from None
+        if not eq:
+            raise SystemExit(f"--weight {item!r}: expected NAME=W")
     out = Path(args.out)
     from trajhf_rl.training.recipes import load_recipe
 
@@ -67,6 +83,7 @@ def main(argv: list[str] | None = None) -> dict:
                 share=args.share,
                 workers=args.workers,
                 progress=False,
+                **({"weights": weights} if weights else {}),
             )
             res["seconds"] = time.perf_counter() - t
             summary["runs"][f"{style} seed{seed}"] = res

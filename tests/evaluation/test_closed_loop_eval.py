@@ -150,6 +150,8 @@ def test_compare_closed_loop_cache_drives_only_what_changed(tmp_path, monkeypatc
     assert r2["planners"]["c"]["summary"]["mean_speed"] == 30.0
     assert r2["planners"]["b+sel"]["checkpoint"] == str(b)
     calls.clear()
+    cle.compare_closed_loop({"a": a, "b": b}, workers=2, **kw)  # the worker count changes no episode
+    assert calls == []
     _ckpt(tmp_path, "b", 40)  # b retrained: it drives again, and the cache gives its new figures
     r3, _, _ = cle.compare_closed_loop({"a": a, "b": b}, **kw)
     assert calls == [("planner", "b", False)]

@@ -248,6 +248,18 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     assert all(v > 0 for v in redone["finetune_seconds"].values())
 
 
+# one seed of one RL-alone row with a tiny DPGRPO run: the experiments that check something else
+ONE_TINY_RL_ROW = [
+    "seeds=1",
+    "workers=1",
+    "rows={rl_alone: {name: RL alone}}",
+    "rl.grpo.iterations=1",
+    "rl.grpo.num_scenes=2",
+    "rl.grpo.group_size=2",
+    "rl.grpo.regularizer_scenes=2",
+]
+
+
 def test_experiment_data_scale_point_retrains_the_reward_model_on_the_same_share(tiny_run, tmp_path):
     """A point with retrain_reward_model trains its own reward model (the pipeline's recorded settings plus
     the point's), on that share of D_p's reward-model half, and its finetune is rewarded by it."""
@@ -256,13 +268,7 @@ def test_experiment_data_scale_point_retrains_the_reward_model_on_the_same_share
     args = [
         f"styles={{aggressive: {base}}}",
         f"out={out}",
-        "seeds=1",
-        "workers=1",
-        "rows={rl_alone: {name: RL alone}}",
-        "rl.grpo.iterations=1",
-        "rl.grpo.num_scenes=2",
-        "rl.grpo.group_size=2",
-        "rl.grpo.regularizer_scenes=2",
+        *ONE_TINY_RL_ROW,
         "ablations={scale: {base: rl_alone, points: {'0.5': {data_fraction: 0.5, retrain_reward_model: "
         "{data_fraction: 0.5}}, '1.0': {}}}}",
         "dpo_beta_sweep=null",
@@ -432,13 +438,7 @@ def test_experiment_styles_run_apart_merge_through_records(tiny_run, tmp_path, m
     common = [
         f"styles={{aggressive: {base}, aggressive@b: {{folder: {base}, style: aggressive}}}}",
         f"records={rec}",
-        "seeds=1",
-        "workers=1",
-        "rows={rl_alone: {name: RL alone}}",
-        "rl.grpo.iterations=1",
-        "rl.grpo.num_scenes=2",
-        "rl.grpo.group_size=2",
-        "rl.grpo.regularizer_scenes=2",
+        *ONE_TINY_RL_ROW,
         "ablations={}",
         "dpo_beta_sweep=null",
         "closed_loop.rows=[rl_alone]",

@@ -485,7 +485,7 @@ def compare_closed_loop(
                 profiles[name] = _cached(
                     cache_dir,
                     "profile",
-                    {"profile": name, **kw, "code": cache_key},
+                    {"profile": name, **{k: v for k, v in kw.items() if k != "workers"}, "code": cache_key},
                     lambda name=name: profile_episodes(name, **kw),
                 )
         base = runs[baseline] if baseline is not None else profiles["normal"]
@@ -536,18 +536,19 @@ def _cached(cache_dir: str | os.PathLike | None, kind: str, key: dict, compute: 
     Written through a temporary file, so an interrupted run leaves no half-written entry."""
     if cache_dir is None:
         return compute()
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:20]
+    key = json.loads(json.dumps(key, sort_keys=True, default=str))  # the form it is stored and compared in
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
     f = Path(cache_dir) / f"{kind}-{digest}.pkl"
     if f.is_file():
         with open(f, "rb") as fh:
             entry = pickle.load(fh)
-        if entry.get("key") == json.loads(json.dumps(key, sort_keys=True, default=str)):
+        if entry.get("key") == key:
             return entry["value"]
     value = compute()
     f.parent.mkdir(parents=True, exist_ok=True)
     tmp = f.with_suffix(f".tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
-        pickle.dump({"key": json.loads(json.dumps(key, sort_keys=True, default=str)), "value": value}, fh)
+        pickle.dump({"key": key, "value": value}, fh)
     os.replace(tmp, f)
     return value
 

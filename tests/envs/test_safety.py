@@ -11,6 +11,7 @@ from trajhf_rl.envs.safety import (
     ComfortTerm,
     DrivableAreaTerm,
     NoCollisionTerm,
+    SafeDistanceTerm,
     SafetyReward,
     TTCTerm,
     hard_states,
@@ -109,6 +110,35 @@ def test_ttc_catches_a_close_approach_that_does_not_collide() -> None:
     assert TTCTerm(max_distance=5.0)(td).tolist() == [1.0, 1.0, 1.0]
 
 
+# ----------------------------------------------------------------------------- safe distance
+
+
+def test_safe_distance_closed_form_margin() -> None:
+    # the ego at 20 m/s; reaction 0.5 s, braking 5 m/s^2: behind a car at its speed the margin is 10 m
+    plan = straight(20.0)
+    td = scenes(plan, plan, plan, plan, plan, plan)
+    add_agent(td, 0, 0, 14.0, 0.0, vx=20.0)  # bumper gap 9 m < 10 m: too close
+    add_agent(td, 1, 0, 16.0, 0.0, vx=20.0)  # 11 m: enough
+    # 15 m/s: the margin is 10 + (400 - 225) / 10 = 27.5 m; the gap 35 - 5 t drops to it at t = 1.5 s,
+    # while the plans' overlap and 0.9 s TTC checks still pass (15 m left at 4 s)
+    add_agent(td, 2, 0, 40.0, 0.0, vx=15.0)
+    add_agent(td, 3, 0, 60.0, 0.0, vx=15.0)  # 55 m: still 35 m at 4 s
+    add_agent(td, 4, 0, -8.0, 0.0, vx=20.0)  # close behind: not the ego's margin to keep
+    add_agent(td, 5, 0, 14.0, 4.0, vx=20.0)  # close, but in the next lane
+    assert SafeDistanceTerm(reaction=0.5, braking=5.0)(td).tolist() == [0.0, 1.0, 0.0, 1.0, 1.0, 1.0]
+    assert NoCollisionTerm()(td).tolist() == [1.0] * 6
+    assert TTCTerm()(td)[2].item() == 1.0
+    # the default 0.3 s of reaction leaves 6 m at equal speeds: the 9 m gap is enough
+    assert SafeDistanceTerm()(td)[0].item() == 1.0
+    # harder braking shrinks the closing part: 6 + 175 / 20 = 14.75 m, reached at t = 4.05 s
+    assert SafeDistanceTerm(braking=10.0)(td)[2].item() == 1.0
+
+
+def test_safe_distance_rejects_bad_parameters() -> None:
+    with pytest.raises(ValueError, match="braking > 0"):
+        SafeDistanceTerm(braking=0.0)
+
+
 # ----------------------------------------------------------------------------- comfort
 
 
@@ -153,8 +183,8 @@ def test_safety_reward_with_the_real_terms_penalises_the_collision() -> None:
     td = scenes(plan, plan)
     add_agent(td, 1, 0, 40.0, 0.0)
     r = SafetyReward(Const([0.7, 0.7]), dict.fromkeys(SAFETY_TERMS, 1.0))(td)
-    # scene 1 fails collision and TTC (the stopped car ahead), nothing else
-    assert torch.allclose(r, torch.tensor([0.7, 0.7 - 2.0]))
+    # scene 1 fails collision, TTC and the safe distance (the stopped car ahead), nothing else
+    assert torch.allclose(r, torch.tensor([0.7, 0.7 - 3.0]))
 
 
 def test_safety_reward_rejects_bad_weights() -> None:

@@ -9,7 +9,7 @@ from tensordict import TensorDict
 from trajhf_rl.data.schema import empty_scenes
 from trajhf_rl.keys import SCENE
 from trajhf_rl.modules.em import em_aggregate
-from trajhf_rl.modules.safety_select import SafetySelectedPlanner
+from trajhf_rl.modules.safety_select import SELECT_TERMS, SafetySelectedPlanner
 
 T = torch.arange(1, 9, dtype=torch.float32) * 0.5
 
@@ -57,10 +57,10 @@ def stopped_car(td, row: int, x: float, y: float = 0.0) -> None:
 def test_the_samples_that_pass_every_check_are_aggregated() -> None:
     plans = [straight(20.0), straight(20.0), straight(20.0), straight(7.0)]
     td = road(2)
-    stopped_car(td, 1, 40.0)  # scene 1: only the 7 m/s plan stops short of the car (it passes TTC too)
+    stopped_car(td, 1, 40.0)  # scene 1: only the 7 m/s plan stops short of the car
     out = SafetySelectedPlanner(Fixed(plans)).plan(td, 4)
     assert out["selected"].tolist() == [[True] * 4, [False, False, False, True]]
-    assert out["safety_passed"].shape == (2, 4, 3)
+    assert out["safety_passed"].shape == (2, 4, len(SELECT_TERMS))
     assert torch.allclose(out["plan"][1, :, :2], straight(7.0)[:, :2], atol=1e-4)  # the safe one
     # where every sample passes, the plan is the wrapped planner's own
     assert torch.allclose(out["plan"][0, :, :2], Fixed(plans).plan(td[:1], 4)["plan"][0], atol=1e-5)

@@ -14,6 +14,9 @@ lanes instead of an executed episode (docs/safety.md):
   the scene (its centreline polylines and widths);
 - :class:`TTCTerm` (TTC): at no waypoint does the ego, projected 0.3 / 0.6 / 0.9 s further at its
   planned velocity, overlap an agent ahead of it (within 60 m) projected the same way;
+- :class:`SafeDistanceTerm` (no PDMS counterpart): at no waypoint is an agent ahead closer than the
+  distance the ego needs to react and brake down to its speed (a look past the plan's horizon: a
+  fast approach on a slower leader fails it before any overlap or TTC check does);
 - :class:`ComfortTerm` (C): the plan's speed and heading profile (from the current speed and the
   waypoints, by finite differences) stays inside NAVSIM's comfort bounds.
 
@@ -219,11 +222,66 @@ class ComfortTerm(nn.Module):
         return geometry.comfortable(sig, self.bounds).float()
 
 
+class SafeDistanceTerm(nn.Module):
+    """1.0 if at no waypoint an agent ahead is closer than the ego's safe following distance.
+
+    At every waypoint the ego's box is extended forward by ``d = max(0, v * reaction + (v**2 - u**2) /
+    (2 * braking))``, with ``v`` the plan's speed there and ``u`` the agent's speed along the ego's
+    heading (its constant-velocity projection, clipped at 0): the distance the ego covers while it
+    reacts plus the extra distance it needs to brake down to the agent's speed at ``braking`` m/s²
+    (the longitudinal part of a responsibility-sensitive safe distance with equal braking). The term
+    fails when that extended box overlaps an agent whose centre is ahead of the ego's. It looks past
+    the plan's overlap checks: a plan that closes in fast on a slower leader without touching it
+    within the horizon leaves a state no plan can brake out of, and this term sees it coming
+    (docs/safety.md, "Safe distance").
+
+    Args:
+        reaction: seconds of travel at the plan's speed before the ego brakes (0.3 s: the closed-loop
+            pilot of 0.5 and 0.3 s in docs/safety.md).
+        braking: m/s² the ego can brake at (highway-env's IDM uses 5 as its comfortable limit).
+        dt: seconds between waypoints.
+        trajectory_key: where the plan is.
+    """
+
+    def __init__(
+        self, reaction: float = 0.3, braking: float = 5.0, dt: float = PLAN_DT, trajectory_key=TRAJECTORY_KEY
+    ) -> None:
+        super().__init__()
+        if reaction < 0 or braking <= 0:
+            raise ValueError(f"SafeDistanceTerm: reaction must be >= 0 and braking > 0, got {reaction}, {braking}")
+        self.reaction, self.braking = float(reaction), float(braking)
+        self.dt, self.trajectory_key = float(dt), trajectory_key
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        plan = _check_plan(td, self.trajectory_key)
+        times = torch.arange(1, plan.shape[1] + 1, device=plan.device) * self.dt
+        agents, mask = _agents_at(td, times, plan.dtype)  # [N, A, L, 3]
+        vel = td.get(SCENE.agents_velocity).to(plan.dtype)  # [N, A, 2]
+        asize = td.get(SCENE.agents_size).to(plan.dtype)
+        el, ew = _ego_size(td, plan)  # [N, L]
+        v = _plan_velocity(plan, self.dt).norm(dim=-1)  # [N, L]
+        c, s = torch.cos(plan[..., 2]), torch.sin(plan[..., 2])  # [N, L]
+        u = (vel[:, :, None, 0] * c[:, None] + vel[:, :, None, 1] * s[:, None]).clamp(min=0.0)  # [N, A, L]
+        d = (v[:, None] * self.reaction + (v[:, None] ** 2 - u**2) / (2 * self.braking)).clamp(min=0.0)
+        cx = plan[:, None, :, 0] + c[:, None] * d / 2
+        cy = plan[:, None, :, 1] + s[:, None] * d / 2
+        ego = geometry.box_corners(cx, cy, plan[:, None, :, 2], el[:, None] + d, ew[:, None])  # [N, A, L, 4, 2]
+        other = geometry.box_corners(
+            agents[..., 0], agents[..., 1], agents[..., 2], asize[:, :, None, 0], asize[:, :, None, 1]
+        )
+        rel = agents[..., :2] - plan[:, None, :, :2]
+        ahead = rel[..., 0] * c[:, None] + rel[..., 1] * s[:, None] > 0
+        close = geometry.boxes_intersect(ego, other) & ahead & mask[..., None]  # [N, A, L]
+        return (~close.flatten(1).any(1)).float()
+
+
 SAFETY_TERMS: dict[str, Callable[[], nn.Module]] = {
     "collision": NoCollisionTerm,
     "drivable_area": DrivableAreaTerm,
     "ttc": TTCTerm,
     "comfort": ComfortTerm,
+    "safe_distance": SafeDistanceTerm,
 }
 
 

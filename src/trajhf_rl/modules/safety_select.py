@@ -25,7 +25,7 @@ from trajhf_rl.diffusion.actions import with_heading
 from trajhf_rl.envs.safety import SAFETY_TERMS, samples_passed
 from trajhf_rl.modules.em import EMConfig, em_aggregate
 
-SELECT_TERMS = ("collision", "drivable_area", "ttc")
+SELECT_TERMS = ("collision", "drivable_area", "safe_distance", "ttc")
 
 
 class SafetySelectedPlanner(nn.Module):

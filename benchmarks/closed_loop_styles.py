@@ -21,11 +21,22 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
+
 from trajhf_rl import jsonio
-from trajhf_rl.evaluation.closed_loop_eval import closed_loop_table, compare_closed_loop, seed_figures, style_table
+from trajhf_rl.evaluation.closed_loop_eval import (
+    closed_loop_table,
+    compare_closed_loop,
+    profile_summary,
+    seed_figures,
+    style_oracle,
+    style_table,
+)
+from trajhf_rl.evaluation.pdms import summarize
 from trajhf_rl.training.recipes import load_recipe
 
 WO_FT = "w/o FT"
@@ -79,6 +90,68 @@ def check_targets(figs: dict, style: str) -> list[dict]:
     return checks
 
 
+def road_end(suite: str) -> float:
+    """Where the suite's road ends (x in metres; highway-env's straight roads: 10 km)."""
+    from trajhf_rl.data.highway import install_ego, make_env
+    from trajhf_rl.data.profiles import ScenarioSuite, StyleProfile
+    from trajhf_rl.envs.closed_loop import road_end_x
+
+    env = make_env(ScenarioSuite.load(suite), 0)
+    try:
+        road, _ = install_ego(env, StyleProfile.load("normal"))
+        return float(road_end_x(road))
+    finally:
+        env.close()
+
+
+def cut_frames(x: np.ndarray, end: float, view: float) -> int:
+    """How many frames to score: those before the first where the road's end lies within ``view`` metres
+    ahead of the ego (``x + view >= end``); every frame when it never does.
+
+    >>> cut_frames(np.array([300.0, 360.0, 375.0, 400.0]), 460.0, 90.0)
+    2
+    """
+    seen = np.nonzero(np.asarray(x, float) + view >= end)[0]
+    return int(seen[0]) if len(seen) else len(x)
+
+
+def until_end_in_view(run, end: float, view: float):
+    """An episode (an :class:`~trajhf_rl.envs.closed_loop.EpisodeLog`, or a profile's run: a dict of
+    per-frame arrays with ``x``) cut at :func:`cut_frames`: its per-frame arrays shortened, and a log's
+    planning steps (and plans) kept only where a step still has a frame after it."""
+    if isinstance(run, dict):
+        n = cut_frames(run["x"], end, view)
+        frames = len(run["x"])
+        return {k: v[:n] if isinstance(v, np.ndarray) and v.shape[:1] == (frames,) else v for k, v in run.items()}
+    frames, n = run.num_frames, cut_frames(run.ego[:, 0], end, view)
+    cut = {
+        f.name: getattr(run, f.name)[:n]
+        for f in dataclasses.fields(run)
+        if isinstance(getattr(run, f.name), np.ndarray) and getattr(run, f.name).shape[:1] == (frames,)
+    }
+    steps = [i for i, f in enumerate(run.plan_frames) if f < n - 1]
+    plans = [run.plans[i] for i in steps if i < len(run.plans)]
+    return dataclasses.replace(run, **cut, plan_frames=[run.plan_frames[i] for i in steps], plans=plans)
+
+
+def rescore_until_end_in_view(res: dict, runs: dict, profiles: dict, end: float, view: float, baseline: str) -> None:
+    """Score every planner's episodes and the style oracle again, each episode cut where the road's end
+    comes within ``view`` metres of the ego (:func:`until_end_in_view`); ``res`` is changed in place
+    and records the cut under ``scored_until_end_in_view``."""
+    runs = {n: [until_end_in_view(r, end, view) for r in rs] for n, rs in runs.items()}
+    profiles = {n: [until_end_in_view(r, end, view) for r in rs] for n, rs in profiles.items()}
+    for name, logs in runs.items():
+        res["planners"][name]["summary"] = summarize(logs)
+    if "style" in res:
+        style = res["style"]
+        style["oracle"] = {
+            n: {"target": o["target"], **style_oracle(runs[n], profiles[o["target"]], runs[baseline])}
+            for n, o in style["oracle"].items()
+        }
+        style["profiles"] = {n: profile_summary(p) for n, p in profiles.items()}
+    res["scored_until_end_in_view"] = {"road_end_x": end, "view_m": view}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrained", required=True, help="the pretrained planner (the baseline)")
@@ -113,6 +186,14 @@ def main(argv: list[str] | None = None) -> dict:
         metavar="DIR",
         help="keep each planner's episodes in DIR (compare_closed_loop's cache): a rerun, or one with another "
         "suite's planners added, drives only what is not there",
+    )
+    ap.add_argument(
+        "--until-end-in-view",
+        type=float,
+        default=None,
+        metavar="M",
+        help="score each episode only up to the frame where the road's end (merge: x = 460 m, where every "
+        "lane stops) comes within M metres ahead of the ego (90: the farthest a scene's lanes reach)",
     )
     args = ap.parse_args(argv)
     ci95 = load_recipe("pipeline/experiment").ci95
@@ -150,7 +231,7 @@ def main(argv: list[str] | None = None) -> dict:
         if not names:
             raise SystemExit(f"--safety-select {item}: no planner or group of that name ({sorted(checkpoints)})")
         selected.update(names)
-    res, _, _ = compare_closed_loop(
+    res, runs, profiles = compare_closed_loop(
         checkpoints,
         safety_select=sorted(selected),
         style=targets,
@@ -161,6 +242,9 @@ def main(argv: list[str] | None = None) -> dict:
         workers=args.workers,
         cache_dir=args.cache,
     )
+    end = road_end(args.suite) if args.until_end_in_view is not None else None
+    if end is not None:
+        rescore_until_end_in_view(res, runs, profiles, end, args.until_end_in_view, WO_FT)
     by_style: dict = {}
     for (style, tag), names in groups.items():
         figs = seed_figures(res, names, ci95)
@@ -181,7 +265,12 @@ def main(argv: list[str] | None = None) -> dict:
             + ([", ".join(f"`{n}`" for n in others)] if others else [])
         )
         + f"; baseline: {WO_FT}."
-        + (f" With safety selection of the samples: {', '.join(f'`{n}`' for n in sorted(selected))}." * bool(selected)),
+        + (f" With safety selection of the samples: {', '.join(f'`{n}`' for n in sorted(selected))}." * bool(selected))
+        + (
+            f" Scored until the road's end (x = {end:g} m) comes within {args.until_end_in_view:g} m ahead of the "
+            "ego: every episode (planners and profiles) cut at that frame."
+        )
+        * (end is not None),
         "",
         closed_loop_table({n: r["summary"] for n, r in res["planners"].items()}),
         "",

@@ -1,0 +1,83 @@
+"""benchmarks/closed_loop_styles.py: scoring episodes only until the road's end comes into view."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trajhf_rl.envs.closed_loop import EpisodeLog
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _load():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("closed_loop_styles", ROOT / "benchmarks" / "closed_loop_styles.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _log(x: np.ndarray, offroad_from: int | None, seed: int = 0) -> EpisodeLog:
+    """An episode at 10 Hz along ``x``; off the road from frame ``offroad_from`` (None: never)."""
+    f = len(x)
+    ego = np.zeros((f, 5))
+    ego[:, 0], ego[:, 3] = x, 20.0
+    off = np.zeros(f, bool)
+    if offroad_from is not None:
+        off[offroad_from:] = True
+    return EpisodeLog(
+        seed=seed,
+        suite="merge",
+        dt=0.1,
+        start_frame=5,
+        plan_frames=list(range(5, f - 1, 5)),
+        ego=ego,
+        offroad=off,
+        ttc_violation=np.zeros(f, bool),
+        collision=np.zeros(f, bool),
+        collision_any=np.zeros(f, bool),
+        headway=np.full(f, 2.0),
+        reference_x=x.copy(),
+        plans=[np.zeros((8, 3)) for _ in range(5, f - 1, 5)],
+        lane=np.zeros(f, int),
+    )
+
+
+def test_cut_frames_at_the_first_frame_with_the_end_in_view():
+    mod = _load()
+    x = np.arange(0.0, 100.0, 2.0)  # 50 frames, 2 m apart
+    assert mod.cut_frames(x, end=100.0, view=30.0) == 35  # x = 70 is the first with x + 30 >= 100
+    assert mod.cut_frames(x, end=10_000.0, view=90.0) == 50  # a road that never ends in view: all frames
+
+
+def test_until_end_in_view_shortens_a_log_and_its_planning_steps():
+    mod = _load()
+    log = _log(np.arange(0.0, 100.0, 2.0), offroad_from=40)
+    cut = mod.until_end_in_view(log, 100.0, 30.0)
+    assert cut.num_frames == 35 and cut.offroad.shape == (35,) and cut.lane.shape == (35,)
+    assert cut.plan_frames == [5, 10, 15, 20, 25, 30] and len(cut.plans) == 6
+    assert not cut.offroad.any() and log.offroad.any()  # the original is left as it was
+    prof = {"seed": 0, "start_frame": 5, "x": np.arange(0.0, 100.0, 2.0), "speed": np.ones(50), "headway": np.ones(50)}
+    cp = mod.until_end_in_view(prof, 100.0, 30.0)
+    assert len(cp["speed"]) == len(cp["x"]) == 35 and cp["seed"] == 0
+
+
+def test_rescore_drops_offroad_frames_past_the_cut_and_keeps_those_before():
+    mod = _load()
+    x = np.arange(0.0, 100.0, 2.0)
+    runs = {"w/o FT": [_log(x, None)], "late": [_log(x, 40)], "early": [_log(x, 20)]}
+    res = {"planners": {n: {"summary": {}} for n in runs}}
+    mod.rescore_until_end_in_view(res, runs, {}, end=100.0, view=30.0, baseline="w/o FT")
+    assert res["planners"]["late"]["summary"]["offroad_rate"] == 0.0  # off the road only with the end in view
+    assert res["planners"]["early"]["summary"]["offroad_rate"] == 1.0
+    assert res["planners"]["early"]["summary"]["dac"] < 1.0 == res["planners"]["late"]["summary"]["dac"]
+    assert res["scored_until_end_in_view"] == {"road_end_x": 100.0, "view_m": 30.0}
+
+
+def test_merge_road_end_is_460_m():
+    assert _load().road_end("merge") == pytest.approx(460.0)

@@ -267,10 +267,11 @@ def main(argv: list[str] | None = None) -> dict:
         + f"; baseline: {WO_FT}."
         + (f" With safety selection of the samples: {', '.join(f'`{n}`' for n in sorted(selected))}." * bool(selected))
         + (
-            f" Scored until the road's end (x = {end:g} m) comes within {args.until_end_in_view:g} m ahead of the "
-            "ego: every episode (planners and profiles) cut at that frame."
-        )
-        * (end is not None),
+            ""
+            if end is None
+            else f" Scored until the road's end (x = {end:g} m) comes within {args.until_end_in_view:g} m ahead of "
+            "the ego: every episode (planners and profiles) cut at that frame."
+        ),
         "",
         closed_loop_table({n: r["summary"] for n, r in res["planners"].items()}),
         "",

@@ -81,3 +81,47 @@ def test_rescore_drops_offroad_frames_past_the_cut_and_keeps_those_before():
 
 def test_merge_road_end_is_460_m():
     assert _load().road_end("merge") == pytest.approx(460.0)
+
+
+@pytest.mark.parametrize("view", [None, 30.0])
+def test_main_reports_with_and_without_the_cut(tmp_path, monkeypatch, view):
+    """The whole report on fake episodes: the cut is stated in the header and changes the off-road rate."""
+    from trajhf_rl.evaluation.closed_loop_eval import profile_summary, style_oracle
+    from trajhf_rl.evaluation.pdms import summarize
+
+    mod = _load()
+    x = np.arange(0.0, 100.0, 2.0)
+    prof = [{"seed": 0, "start_frame": 5, "x": x, "speed": np.full(50, 25.0), "headway": np.ones(50), "lane": None}]
+    ckpts = {}
+    for name in ("pre", "ft"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text("{}")
+        ckpts[name] = str(tmp_path / name)
+
+    def fake_compare(checkpoints, **kw):
+        runs = {"w/o FT": [_log(x, None)], "late seed0": [_log(x, 40)]}
+        profiles = {"normal": prof, "aggressive": prof}
+        oracle = style_oracle(runs["late seed0"], prof, runs["w/o FT"])
+        res = {
+            "suite": kw["suite"],
+            "planners": {n: {"summary": summarize(r)} for n, r in runs.items()},
+            "style": {
+                "baseline": "w/o FT",
+                "oracle": {"late seed0": {"target": "aggressive", **oracle}},
+                "profiles": {n: profile_summary(p) for n, p in profiles.items()},
+            },
+        }
+        return res, runs, profiles
+
+    monkeypatch.setattr(mod, "compare_closed_loop", fake_compare)
+    monkeypatch.setattr(mod, "road_end", lambda suite: 100.0)
+    out = tmp_path / "r.json"
+    argv = ["--pretrained", ckpts["pre"], "--tags", "--planner", f"late seed0=aggressive={ckpts['ft']}"]
+    argv += ["--styles", "aggressive", "--suite", "merge", "--out", str(out)]
+    res = mod.main(argv + ([] if view is None else ["--until-end-in-view", str(view)]))
+    md = out.with_suffix(".md").read_text()
+    off = res["planners"]["late seed0"]["summary"]["offroad_rate"]
+    if view is None:
+        assert off == 1.0 and "Scored until" not in md and "scored_until_end_in_view" not in res
+    else:
+        assert off == 0.0 and "Scored until the road's end (x = 100 m) comes within 30 m" in md

@@ -138,6 +138,7 @@ def rescore_until_end_in_view(res: dict, runs: dict, profiles: dict, end: float,
     """Score every planner's episodes and the style oracle again, each episode cut where the road's end
     comes within ``view`` metres of the ego (:func:`until_end_in_view`); ``res`` is changed in place
     and records the cut under ``scored_until_end_in_view``."""
+    first = {n: first_offroad(rs) for n, rs in runs.items()}
     runs = {n: [until_end_in_view(r, end, view) for r in rs] for n, rs in runs.items()}
     profiles = {n: [until_end_in_view(r, end, view) for r in rs] for n, rs in profiles.items()}
     for name, logs in runs.items():
@@ -149,7 +150,30 @@ def rescore_until_end_in_view(res: dict, runs: dict, profiles: dict, end: float,
             for n, o in style["oracle"].items()
         }
         style["profiles"] = {n: profile_summary(p) for n, p in profiles.items()}
-    res["scored_until_end_in_view"] = {"road_end_x": end, "view_m": view}
+    res["scored_until_end_in_view"] = {
+        "road_end_x": end,
+        "view_m": view,
+        "first_offroad": {  # before the cut: where each off-road episode first left the road
+            n: {
+                "episodes": len(runs[n]),
+                "offroad": len(f),
+                "with_end_in_view": sum(x + view >= end for x, _ in f),
+                "positions": [[round(x, 1), round(y, 2)] for x, y in f],
+            }
+            for n, f in first.items()
+        },
+    }
+
+
+def first_offroad(logs: list) -> list[tuple[float, float]]:
+    """The ego's (x, y) at the first off-road frame the planner drove, for each episode that has one."""
+    out = []
+    for log in logs:
+        off = np.nonzero(np.asarray(log.offroad)[log.start_frame :])[0]
+        if len(off):
+            f = log.start_frame + int(off[0])
+            out.append((float(log.ego[f, 0]), float(log.ego[f, 1])))
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -297,6 +321,17 @@ def main(argv: list[str] | None = None) -> dict:
             f"{cell(f, 'lane_changes', 2)} | {cell(f, 'toward_both', 2)} | {cell(f, 'toward_all', 2)} |"
         )
     lines.append("")
+    if end is not None:
+        lines += [
+            f"Off-road episodes before the cut, and those whose first off-road frame had the road's end within "
+            f"{args.until_end_in_view:g} m ahead:",
+            "",
+            "| planner | episodes | off-road | with the end in view |",
+            "|---|---|---|---|",
+        ]
+        for n, f in res["scored_until_end_in_view"]["first_offroad"].items():
+            lines.append(f"| {n} | {f['episodes']} | {f['offroad']} | {f['with_end_in_view']} |")
+        lines.append("")
     for key, b in by_style.items():
         for c in b["targets"]:
             shown = f"{c['mean']:.3f} -> {'met' if c['met'] else 'not met'}" if c["measured"] else "not measured"

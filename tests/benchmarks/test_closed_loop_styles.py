@@ -76,7 +76,12 @@ def test_rescore_drops_offroad_frames_past_the_cut_and_keeps_those_before():
     assert res["planners"]["late"]["summary"]["offroad_rate"] == 0.0  # off the road only with the end in view
     assert res["planners"]["early"]["summary"]["offroad_rate"] == 1.0
     assert res["planners"]["early"]["summary"]["dac"] < 1.0 == res["planners"]["late"]["summary"]["dac"]
-    assert res["scored_until_end_in_view"] == {"road_end_x": 100.0, "view_m": 30.0}
+    rec = res["scored_until_end_in_view"]
+    assert (rec["road_end_x"], rec["view_m"]) == (100.0, 30.0)
+    late, early = rec["first_offroad"]["late"], rec["first_offroad"]["early"]
+    assert (late["offroad"], late["with_end_in_view"], late["positions"]) == (1, 1, [[80.0, 0.0]])
+    assert (early["offroad"], early["with_end_in_view"], early["positions"]) == (1, 0, [[40.0, 0.0]])
+    assert rec["first_offroad"]["w/o FT"]["offroad"] == 0
 
 
 def test_merge_road_end_is_460_m():
@@ -125,3 +130,4 @@ def test_main_reports_with_and_without_the_cut(tmp_path, monkeypatch, view):
         assert off == 1.0 and "Scored until" not in md and "scored_until_end_in_view" not in res
     else:
         assert off == 0.0 and "Scored until the road's end (x = 100 m) comes within 30 m" in md
+        assert "| late seed0 | 1 | 1 | 1 |" in md

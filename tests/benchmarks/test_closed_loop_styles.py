@@ -2,24 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from trajhf_rl.envs.closed_loop import EpisodeLog
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _load():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("closed_loop_styles", ROOT / "benchmarks" / "closed_loop_styles.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from . import load_benchmark
 
 
 def _log(x: np.ndarray, offroad_from: int | None, seed: int = 0) -> EpisodeLog:
@@ -49,14 +37,14 @@ def _log(x: np.ndarray, offroad_from: int | None, seed: int = 0) -> EpisodeLog:
 
 
 def test_cut_frames_at_the_first_frame_with_the_end_in_view():
-    mod = _load()
+    mod = load_benchmark("closed_loop_styles")
     x = np.arange(0.0, 100.0, 2.0)  # 50 frames, 2 m apart
     assert mod.cut_frames(x, end=100.0, view=30.0) == 35  # x = 70 is the first with x + 30 >= 100
     assert mod.cut_frames(x, end=10_000.0, view=90.0) == 50  # a road that never ends in view: all frames
 
 
 def test_until_end_in_view_shortens_a_log_and_its_planning_steps():
-    mod = _load()
+    mod = load_benchmark("closed_loop_styles")
     log = _log(np.arange(0.0, 100.0, 2.0), offroad_from=40)
     cut = mod.until_end_in_view(log, 100.0, 30.0)
     assert cut.num_frames == 35 and cut.offroad.shape == (35,) and cut.lane.shape == (35,)
@@ -68,7 +56,7 @@ def test_until_end_in_view_shortens_a_log_and_its_planning_steps():
 
 
 def test_rescore_drops_offroad_frames_past_the_cut_and_keeps_those_before():
-    mod = _load()
+    mod = load_benchmark("closed_loop_styles")
     x = np.arange(0.0, 100.0, 2.0)
     runs = {"w/o FT": [_log(x, None)], "late": [_log(x, 40)], "early": [_log(x, 20)]}
     res = {"planners": {n: {"summary": {}} for n in runs}}
@@ -85,7 +73,7 @@ def test_rescore_drops_offroad_frames_past_the_cut_and_keeps_those_before():
 
 
 def test_merge_road_end_is_460_m():
-    assert _load().road_end("merge") == pytest.approx(460.0)
+    assert load_benchmark("closed_loop_styles").road_end("merge") == pytest.approx(460.0)
 
 
 @pytest.mark.parametrize("view", [None, 30.0])
@@ -94,7 +82,7 @@ def test_main_reports_with_and_without_the_cut(tmp_path, monkeypatch, view):
     from trajhf_rl.evaluation.closed_loop_eval import profile_summary, style_oracle
     from trajhf_rl.evaluation.pdms import summarize
 
-    mod = _load()
+    mod = load_benchmark("closed_loop_styles")
     x = np.arange(0.0, 100.0, 2.0)
     prof = [{"seed": 0, "start_frame": 5, "x": x, "speed": np.full(50, 25.0), "headway": np.ones(50), "lane": None}]
     ckpts = {}

@@ -2,22 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _load():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("closed_loop_targets", ROOT / "benchmarks" / "closed_loop_targets.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from . import load_benchmark
 
 
 def _summary(pdms: float, coll: float, off: float) -> dict:
@@ -42,7 +31,7 @@ def _result() -> dict:
 
 
 def test_targets_table_means_over_seeds_and_thresholds():
-    mod = _load()
+    mod = load_benchmark("closed_loop_targets")
 
     def ci95(vals):
         v = [x for x in vals if x is not None]
@@ -65,7 +54,7 @@ def test_targets_table_means_over_seeds_and_thresholds():
 
 
 def test_targets_unknown_style_and_missing_oracle(tmp_path):
-    mod = _load()
+    mod = load_benchmark("closed_loop_targets")
 
     def ci95(vals):
         return float(vals[0]) if vals[0] is not None else float("nan"), float("nan")
@@ -79,7 +68,7 @@ def test_targets_unknown_style_and_missing_oracle(tmp_path):
 
 
 def test_main_reads_the_experiment_folder(tmp_path, capsys):
-    mod = _load()
+    mod = load_benchmark("closed_loop_targets")
     f = tmp_path / "closed_loop" / "aggressive" / "highway.json"
     f.parent.mkdir(parents=True)
     f.write_text(json.dumps({**_result(), "record": {"code": "abc1234"}}))
@@ -94,7 +83,7 @@ def test_main_reads_the_experiment_folder(tmp_path, capsys):
 
 def test_check_targets_thresholds_missing_and_nan():
     """The shared check: each side of a threshold, a NaN figure and an absent one are not met."""
-    _load()
+    load_benchmark("closed_loop_targets")
     from closed_loop_styles import check_targets
 
     figs = {

@@ -2,22 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _load():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("suite_round", ROOT / "benchmarks" / "suite_round.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from . import load_benchmark
 
 
 def _rounds_run(root: Path, style: str, seed: int) -> Path:
@@ -62,7 +52,7 @@ def fakes(monkeypatch):
 
 
 def test_round_collects_every_suite_and_trains_on_all_states(tmp_path, fakes):
-    mod = _load()
+    mod = load_benchmark("suite_round")
     run = _rounds_run(tmp_path / "runs", "aggressive", 0)
     out = tmp_path / "out"
     argv = ["--runs", str(tmp_path / "runs"), "--styles", "aggressive", "--seeds", "1", "--out", str(out)]
@@ -94,6 +84,6 @@ def test_round_collects_every_suite_and_trains_on_all_states(tmp_path, fakes):
 
 
 def test_missing_rounds_run_names_the_folder(tmp_path, fakes):
-    mod = _load()
+    mod = load_benchmark("suite_round")
     with pytest.raises(FileNotFoundError, match="defensive/rl_rounds/seed0"):
         mod.main(["--runs", str(tmp_path), "--styles", "defensive", "--seeds", "1", "--out", str(tmp_path / "o")])

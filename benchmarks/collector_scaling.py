@@ -20,8 +20,8 @@ from torchrl.collectors.distributed import DistributedCollector
 
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.envs.denoising import denoising_env_factory, make_policy
-from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.modules.scene_cache import SceneCache
 
 
 def rate(collector, frames_per_batch: int, batches: int) -> float:

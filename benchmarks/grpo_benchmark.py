@@ -26,9 +26,9 @@ from torchrl.collectors import Collector
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.envs.denoising import DenoisingEnv, SceneSource, make_policy
 from trajhf_rl.envs.rewards import NegativeADEReward
-from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.policy import planner_step
+from trajhf_rl.modules.scene_cache import SceneCache
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 from trajhf_rl.training.loop import optimizer_step, total_loss
 

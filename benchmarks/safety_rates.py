@@ -21,9 +21,9 @@ import torch
 from tensordict import TensorDict
 
 from trajhf_rl.data.dataset import SceneDataset
-from trajhf_rl.envs.safety import SAFETY_TERMS
 from trajhf_rl.keys import SCENE, TRAJECTORY_KEY
 from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.safety import SAFETY_TERMS
 
 
 def pass_rates(scenes: TensorDict, plans: torch.Tensor) -> dict[str, float]:

@@ -1,4 +1,4 @@
-"""Compose a TorchRL collector with the DPGRPO loss by hand (the finetune recipe does the same).
+"""Compose a TorchRL collector with the DPGRPO loss by hand (the finetune entry point does the same).
 
 python examples/compose_collector_and_loss.py CHECKPOINT DATASET [iterations]
 """
@@ -11,9 +11,9 @@ from torchrl.collectors import Collector
 from trajhf_rl.data.dataset import SceneDataset
 from trajhf_rl.envs.denoising import DenoisingEnv
 from trajhf_rl.envs.rewards import NegativeADEReward
-from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.policy import make_policy
+from trajhf_rl.modules.scene_cache import SceneCache
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 
 checkpoint, data = sys.argv[1], sys.argv[2]
@@ -25,13 +25,14 @@ for p in planner.encoder.parameters():  # finetune the denoiser only
     p.requires_grad_(False)
 scenes = SceneDataset(data).split("train")  # memmap: read one batch at a time
 cache = SceneCache(store=scenes)  # conditions encoded once per scene
-env = DenoisingEnv(planner, scenes, NegativeADEReward(), num_scenes=16, group_size=8, cache=cache)
+B, K = min(16, scenes.batch_size[0]), 8  # scenes per batch, samples per scene
+env = DenoisingEnv(planner, scenes, NegativeADEReward(), num_scenes=B, group_size=K, cache=cache)
 policy = make_policy(planner, cache, std_floor=0.1, spec=env.action_spec)  # ProbabilisticActor
 collector = Collector(
     env,
     policy,
-    frames_per_batch=16 * 8 * env.T,
-    total_frames=16 * 8 * env.T * iterations,
+    frames_per_batch=B * K * env.T,
+    total_frames=B * K * env.T * iterations,
     auto_register_policy_transforms=False,
 )
 advantage = GroupRelativeAdvantage(gamma=0.99)

@@ -4,6 +4,7 @@ import sys
 
 import pytest
 
+from trajhf_rl import cli
 from trajhf_rl.cli import main
 
 
@@ -76,3 +77,20 @@ def test_prefs_normal_refuses_generated_data(tmp_path):
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0
     assert "card source 'commonroad'" in r.stderr and "got source 'highway'" in r.stderr
     assert not (tmp_path / "n").exists()
+
+
+def test_overrides_on_both_sides_of_an_option_and_their_sources(capsys):
+    """``key=value`` overrides may stand before, between and after options; --print-config says where
+    each value came from (default, preset, style file, caller); a stray argument is still an error."""
+    argv = ["pipeline", "--style", "aggressive", "source=commonroad", "--out", "x", "preset=fast"]
+    assert cli.main([*argv, "safety_rounds.rounds=0", "--print-config"]) == 0
+    out = capsys.readouterr().out
+    assert "source: commonroad  # caller" in out and "  rounds: 0  # caller" in out
+    assert "  steps: 1500  # preset fast" in out  # pretrain.steps
+    assert "  alpha: 0.4  # style file aggressive" in out  # the style file's measured setting
+    assert "seed: 0  # default (pipeline.yaml)" in out
+    with pytest.raises(SystemExit):
+        cli.main([*argv, "--bogus"])
+    assert "unrecognized arguments: --bogus" in capsys.readouterr().err
+    assert cli.main(["pipeline", "--style", "aggressive", "preset=nope", "--print-config"]) == 2
+    assert "no such preset (presets: fast, full)" in capsys.readouterr().err

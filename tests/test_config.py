@@ -20,12 +20,31 @@ def test_strict_overrides_name_the_key(tmp_path):
         load_config(tmp_path / "nope.yaml")
 
 
-def test_load_recipe_names_the_missing_file():
-    from trajhf_rl.training.recipes import load_recipe
+def test_entry_points_name_a_missing_config_and_an_unknown_entry():
+    from trajhf_rl.training.entrypoints import config_path, entry_module
 
-    assert hasattr(load_recipe("pretrain/pretrain"), "main")
-    with pytest.raises(FileNotFoundError, match="no such recipe"):
-        load_recipe("nope/nope")
+    assert callable(entry_module("pretrain").pretrain)
+    with pytest.raises(FileNotFoundError, match="no such config"):
+        config_path("nope")
+    with pytest.raises(ValueError, match="entry point must be one of pretrain, finetune, reward-model"):
+        entry_module("nope")
+
+
+def test_settings_mapping_is_checked_like_overrides(tmp_path):
+    from trajhf_rl.training.config import ConfigError, resolve_config
+
+    p = tmp_path / "c.yaml"
+    p.write_text("seed: 0\ntrain:\n  lr: 0.001\n  steps: 10\n  tags: [a]\n")
+    cfg = resolve_config(p, {"train": {"steps": 20}, "seed": 3, "train.tags": ["b", "c"]})
+    assert cfg == {"seed": 3, "train": {"lr": 0.001, "steps": 20, "tags": ["b", "c"]}}
+    assert resolve_config(p, ["train.steps=5"])["train"]["steps"] == 5
+    assert resolve_config(p) == resolve_config(p, {})
+    with pytest.raises(ConfigError, match="unknown key 'train.lrr'"):
+        resolve_config(p, {"train.lrr": 1})
+    with pytest.raises(ConfigError, match="expected an integer"):
+        resolve_config(p, {"train": {"steps": "many"}})
+    with pytest.raises(ConfigError, match="expected a list of key=value overrides or a mapping"):
+        resolve_config(p, "train.steps=5")
 
 
 def test_open_sections_take_new_keys_but_check_known_ones(tmp_path):

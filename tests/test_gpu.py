@@ -10,7 +10,9 @@ from tests.conftest import tiny_planner
 from trajhf_rl.data.dataset import stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.modules.planner import load_planner
-from trajhf_rl.training.recipes import load_recipe
+from trajhf_rl.training import pretrain as pretrain_module
+from trajhf_rl.training.finetune import finetune
+from trajhf_rl.training.reward_model import train_reward_model
 
 REPO = Path(__file__).resolve().parents[1]
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -30,7 +32,7 @@ TINY = [
 
 
 def _recipe():
-    return load_recipe("pretrain/pretrain")
+    return pretrain_module
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +59,7 @@ def test_bf16_autocast_keeps_losses_and_log_probs_float32(highway_scenes):
 
 
 def test_pretrain_recipe_with_bf16_on_cpu(dataset, tmp_path):
-    _recipe().main([f"data={dataset}", f"out={tmp_path / 'bf16'}", "train.amp=bf16", *TINY])
+    _recipe().pretrain([f"data={dataset}", f"out={tmp_path / 'bf16'}", "train.amp=bf16", *TINY])
     assert load_planner(tmp_path / "bf16" / "model").num_parameters() > 0
 
 
@@ -65,7 +67,7 @@ def test_cuda_device_is_refused_without_cuda(dataset, tmp_path):
     if torch.cuda.is_available():
         pytest.skip("CUDA is present")
     with pytest.raises(RuntimeError, match="CUDA is not available"):
-        _recipe().main([f"data={dataset}", f"out={tmp_path / 'x'}", "train.device=cuda", *TINY])
+        _recipe().pretrain([f"data={dataset}", f"out={tmp_path / 'x'}", "train.device=cuda", *TINY])
 
 
 @pytest.mark.gpu
@@ -80,7 +82,7 @@ def test_planner_samples_on_cuda(highway_scenes):
 @pytest.mark.gpu
 @cuda
 def test_pretrain_recipe_on_cuda_bf16_compiled(dataset, tmp_path):
-    _recipe().main(
+    _recipe().pretrain(
         [
             f"data={dataset}",
             f"out={tmp_path / 'cuda'}",
@@ -161,26 +163,25 @@ def test_policy_under_bf16_returns_float32_distribution(tiny_run):
 
 @pytest.mark.parametrize("objective", ["grpo", "dpo"])
 def test_finetune_recipe_with_bf16_on_cpu(tiny_run, tmp_path, objective):
-    s = load_recipe("finetune/finetune").main(
+    s = finetune(
         _ft_args(tiny_run, tmp_path / objective, f"objective={objective}", "amp=bf16")
     )
     assert all(torch.isfinite(torch.tensor(v)) for k, v in s["after"].items() if k.endswith("min_ade"))
 
 
 def test_reward_model_recipe_with_bf16_on_cpu(tiny_run, tmp_path):
-    res = load_recipe("reward_model/train").main(_rm_args(tiny_run, tmp_path / "rm", "amp=bf16"))
+    res = train_reward_model(_rm_args(tiny_run, tmp_path / "rm", "amp=bf16"))
     assert 0.0 <= res["test_accuracy"] <= 1.0
 
 
 def test_bad_device_and_amp_values_are_refused(tiny_run, tmp_path):
-    ft = load_recipe("finetune/finetune")
     with pytest.raises(ValueError, match="amp must be one of"):
-        ft.main(_ft_args(tiny_run, tmp_path / "a", "amp=fp8"))
+        finetune(_ft_args(tiny_run, tmp_path / "a", "amp=fp8"))
     with pytest.raises(ValueError, match="device must be"):
-        ft.main(_ft_args(tiny_run, tmp_path / "b", "device=tpu"))
+        finetune(_ft_args(tiny_run, tmp_path / "b", "device=tpu"))
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="CUDA is not available"):
-            load_recipe("reward_model/train").main(_rm_args(tiny_run, tmp_path / "c", "device=cuda"))
+            train_reward_model(_rm_args(tiny_run, tmp_path / "c", "device=cuda"))
 
 
 @pytest.mark.gpu
@@ -205,8 +206,8 @@ def test_denoising_env_specs_on_cuda(tiny_run):
 @cuda
 @pytest.mark.parametrize("objective", ["grpo", "ppo", "dpo", "sl"])
 def test_reward_model_then_finetune_on_cuda_bf16(tiny_run, tmp_path, objective):
-    load_recipe("reward_model/train").main(_rm_args(tiny_run, tmp_path / "rm", "device=cuda", "amp=bf16"))
-    s = load_recipe("finetune/finetune").main(
+    train_reward_model(_rm_args(tiny_run, tmp_path / "rm", "device=cuda", "amp=bf16"))
+    s = finetune(
         _ft_args(
             tiny_run,
             tmp_path / "ft",

@@ -134,22 +134,22 @@ def test_recipe_errors_are_one_line_without_traceback(tmp_path):
 
 
 def test_pretraining_refuses_an_empty_val_split(tmp_path, highway_scenes):
-    from trajhf_rl.training.recipes import load_recipe
+    from trajhf_rl.training.pretrain import pretrain
 
     td = stack_scenes(highway_scenes[0], SceneSchema())[:4]  # one recording: val and test stay empty
     td["recording_id"][:] = 0
     write_dataset(tmp_path / "ds", td, schema=SceneSchema(), meta={})
     assert SceneDataset(tmp_path / "ds").card["splits"]["val"] == 0
     with pytest.raises(Exception, match="split 'val' is empty"):
-        load_recipe("pretrain/pretrain").main([f"data={tmp_path / 'ds'}", f"out={tmp_path / 'run'}"])
+        pretrain([f"data={tmp_path / 'ds'}", f"out={tmp_path / 'run'}"])
 
 
 def test_pipeline_refuses_an_unknown_style_before_any_stage(tmp_path):
     from trajhf_rl.data.profiles import ProfileError
-    from trajhf_rl.training.recipes import load_recipe
+    from trajhf_rl.pipeline import run_pipeline
 
     with pytest.raises(ProfileError, match="unknown style 'bogus'"):
-        load_recipe("pipeline/pipeline").main(["style=bogus", f"out={tmp_path / 'p'}"])
+        run_pipeline(["style=bogus", f"out={tmp_path / 'p'}"])
     assert not (tmp_path / "p" / "data").exists()
 
 
@@ -177,12 +177,11 @@ def test_label_commands_on_careless_folders(tmp_path, highway_scenes, capsys):
 
 
 def test_resume_with_another_config_is_refused_unless_forced(tmp_path, highway_scenes):
-    from trajhf_rl.training.recipes import load_recipe
+    from trajhf_rl.training import pretrain as pre
     from trajhf_rl.training.state import ResumeError
 
     td = stack_scenes(highway_scenes[0], SceneSchema())
     write_dataset(tmp_path / "ds", td, schema=SceneSchema(), meta={})
-    pre = load_recipe("pretrain/pretrain")
     base = [
         f"data={tmp_path / 'ds'}",
         f"out={tmp_path / 'run'}",
@@ -192,10 +191,10 @@ def test_resume_with_another_config_is_refused_unless_forced(tmp_path, highway_s
         "eval.every=100",
         "progress=false",
     ]
-    pre.main(base)
+    pre.pretrain(base)
     with pytest.raises(ResumeError, match=r"train.lr: 0.001 -> 0.003"):
-        pre.main([*base, "train.lr=3e-3"])
-    pre.main([*base, "train.lr=3e-3", "force_resume=true"])
+        pre.pretrain([*base, "train.lr=3e-3"])
+    pre.pretrain([*base, "train.lr=3e-3", "force_resume=true"])
     rec = json.loads((tmp_path / "run" / "config.resolved.json").read_text())
     assert rec["train"]["lr"] == 3e-3 and rec["resumed_from"][0]["train"]["lr"] == 1e-3
-    pre.main([*base, "train.lr=3e-3", "train.num_threads=1"])  # threads cannot change the result: no refusal
+    pre.pretrain([*base, "train.lr=3e-3", "train.num_threads=1"])  # threads cannot change the result: no refusal

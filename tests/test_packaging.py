@@ -1,6 +1,6 @@
-"""The package as a user installs it: the wheel ships the recipes and style profiles, an installed copy
-(not the checkout) runs them, the command line answers --help/--version without importing torch,
-and results JSON is standard JSON."""
+"""The package as a user installs it: the wheel ships the default configs and style profiles, an
+installed copy (not the checkout) runs the entry points, the command line answers --help/--version
+without importing torch, and results JSON is standard JSON."""
 
 from __future__ import annotations
 
@@ -18,18 +18,15 @@ from trajhf_rl import jsonio
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_pyproject_lists_every_package_and_recipe_folder():
+def test_pyproject_lists_every_package_and_envs_folder():
     cfg = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
     listed = set(cfg["packages"])
     src = {
         ".".join(p.parent.relative_to(REPO / "src").parts) for p in (REPO / "src" / "trajhf_rl").rglob("__init__.py")
     }
-    recipes = {"trajhf_rl._recipes"} | {
-        f"trajhf_rl._recipes.{d.name}" for d in (REPO / "recipes").iterdir() if d.is_dir() and d.name != "__pycache__"
-    }
     envs = {"trajhf_rl._envs"} | {f"trajhf_rl._envs.{d.name}" for d in (REPO / "envs").iterdir() if d.is_dir()}
-    assert listed == src | recipes | envs, (
-        f"pyproject [tool.setuptools] packages is out of date: {listed ^ (src | recipes | envs)}"
+    assert listed == src | envs, (
+        f"pyproject [tool.setuptools] packages is out of date: {listed ^ (src | envs)}"
     )
 
 
@@ -47,9 +44,10 @@ def installed(tmp_path_factory) -> Path:
     (whl,) = out.glob("*.whl")
     names = zipfile.ZipFile(whl).namelist()
     for need in (
-        "trajhf_rl/_recipes/finetune/finetune.py",
-        "trajhf_rl/_recipes/finetune/config.yaml",
-        "trajhf_rl/_recipes/pipeline/config.yaml",
+        "trajhf_rl/training/finetune.py",
+        "trajhf_rl/configs/finetune.yaml",
+        "trajhf_rl/configs/pipeline.yaml",
+        "trajhf_rl/configs/presets/fast.yaml",
         "trajhf_rl/_envs/styles/aggressive.yaml",
         "trajhf_rl/_envs/suites/highway.yaml",
         "trajhf_rl/py.typed",
@@ -65,14 +63,14 @@ def _run_installed(site: Path, code: str, cwd: Path) -> subprocess.CompletedProc
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
 
 
-def test_installed_copy_finds_its_recipes_and_styles(installed, tmp_path):
+def test_installed_copy_finds_its_configs_and_styles(installed, tmp_path):
     code = (
         "import trajhf_rl, sys\n"
-        "from trajhf_rl.training.recipes import RECIPES_DIR, load_recipe\n"
+        "from trajhf_rl.training.entrypoints import CONFIGS_DIR, entry_module\n"
         "from trajhf_rl.data.profiles import StyleProfile, envs_dir\n"
-        "print(trajhf_rl.__file__); print(RECIPES_DIR); print(envs_dir())\n"
+        "print(trajhf_rl.__file__); print(CONFIGS_DIR); print(envs_dir())\n"
         "print(StyleProfile.load('aggressive').name)\n"
-        "print(load_recipe('finetune/finetune').DEFAULT_CONFIG.is_file())\n"
+        "print(entry_module('finetune').DEFAULT_CONFIG.is_file())\n"
     )
     r = _run_installed(installed, code, tmp_path)
     assert r.returncode == 0, r.stderr

@@ -20,5 +20,5 @@ finetune:                         # the DPGRPO settings measured for this style 
                                   # seeds), but its safety-rounds planner still collided in 8.7 % of the closed-loop
                                   # episodes (3 seeds); alpha 0.4 with the rounds met every closed-loop target
                                   # (2.0 % collisions, PDMS 0.98; docs/closed_loop.md) and still moves the EM plan
-                                  # (docs/results.md)
+                                  # (docs/results/experiment.md)
   alpha: 0.4

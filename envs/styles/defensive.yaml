@@ -17,7 +17,7 @@ mobil:
   lane_change_delay: 2.0
 finetune:                         # the DPGRPO settings measured for this style (docs/dpgrpo.md): with the lr
                                   # warm-up and the selection on the normal minADE within 1.5x, alpha 0.4 moved the
-                                  # EM plan 31 % on 2 seeds (0.5: 20 % on one); 3 seeds in docs/results.md
+                                  # EM plan 31 % on 2 seeds (0.5: 20 % on one); 3 seeds in docs/results/experiment.md
   alpha: 0.4
 reward_model:                     # the reward-model settings measured for this style (docs/reward_model.md):
   raw_negatives: true             # without them its reward model ranks held-out x_c above the raw planner

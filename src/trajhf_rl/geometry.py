@@ -2,7 +2,7 @@
 
 One implementation of each check, used in two places: :mod:`trajhf_rl.evaluation.pdms` and
 :mod:`trajhf_rl.envs.closed_loop` score an executed episode with them (numpy in, numpy out through
-thin wrappers), and :mod:`trajhf_rl.envs.safety` scores a planned trajectory against a scene's
+thin wrappers), and :mod:`trajhf_rl.safety` scores a planned trajectory against a scene's
 agents and lanes with them (tensors, batched over plans). The definitions follow NAVSIM's PDMS
 (docs/method.md section 8, docs/closed_loop.md):
 
@@ -15,7 +15,7 @@ agents and lanes with them (tensors, batched over plans). The definitions follow
   filter them (Savitzky-Golay fits, :func:`savgol`), and NAVSIM's comfort bounds
   (:func:`motion_signals`, :func:`comfortable`).
 
-Example:
+Examples:
     >>> import torch
     >>> a = box_corners(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(0.0), 4.0, 2.0)
     >>> b = box_corners(torch.tensor([3.0, 5.0]), torch.zeros(2), torch.zeros(2), 4.0, 2.0)
@@ -98,7 +98,7 @@ def ttc_violation(
     Shapes: the ego's ``xy`` / ``velocity`` / ``size`` [..., 2] and ``heading`` [...]; the agents' the same
     with an agent dim before them ([..., A, 2], [..., A]; any of them broadcast). Returns [...] bool.
 
-    Example:
+    Examples:
         >>> import torch
         >>> z, one = torch.zeros(2), torch.ones(1, dtype=torch.bool)
         >>> size = torch.tensor([5.0, 2.0])
@@ -147,7 +147,7 @@ def on_any_lane(
         [B, M] bool: on a lane when, for some valid segment of some lane, the point's projection falls
         on the segment (the end segments extended by ``end_margin``) and lies within half the width.
 
-    Example:
+    Examples:
         >>> import torch
         >>> lane = torch.stack([torch.linspace(0, 100, 11), torch.zeros(11)], -1)[None, None]   # y = 0
         >>> pts = torch.tensor([[[50.0, 1.9], [50.0, 2.1], [103.0, 0.0], [106.0, 0.0]]])
@@ -190,7 +190,7 @@ def on_any_lane(
 def unwrap(angle: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Angles with the 2 pi jumps along ``dim`` removed (``np.unwrap`` with its default discontinuity pi).
 
-    Example:
+    Examples:
         >>> import math, torch
         >>> unwrap(torch.tensor([3.0, -3.0, 3.1])).sub(torch.tensor([3.0, 2 * math.pi - 3.0, 3.1])).abs().max() < 1e-6
         tensor(True)
@@ -235,7 +235,7 @@ def savgol(values: torch.Tensor, window: int, poly: int, deriv: int = 0, dt: flo
     the signal is one global fit). Odd windows match ``scipy.signal.savgol_filter``; an even window is
     centred one half-frame later (frames ``i - (w-1)//2 .. i + w//2``) and evaluated at the frame itself.
 
-    Example:
+    Examples:
         >>> import torch
         >>> t = torch.arange(10, dtype=torch.float64) * 0.1
         >>> torch.allclose(savgol(3 * t**2, 5, 2, deriv=1, dt=0.1), 6 * t)   # quadratics are kept exactly
@@ -267,7 +267,7 @@ def motion_signals(heading: torch.Tensor, speed: torch.Tensor, dt: float) -> dic
     - ``yaw_rate``, ``yaw_acc``: the first derivative (quadratic) and second derivative (cubic) of the
       heading over :data:`YAW_WINDOW` frames.
 
-    Example:
+    Examples:
         >>> import torch
         >>> f = torch.arange(20) * 0.1
         >>> round(float(motion_signals(0 * f, 10 + 1.0 * f, 0.1)["lon_acc"][5]), 3)   # 1 m/s^2, straight

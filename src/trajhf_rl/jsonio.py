@@ -1,7 +1,7 @@
 """JSON for results files and printed results: NaN and infinities become ``null`` (standard JSON, which
 ``json.dumps`` does not write by default), numpy and torch scalars become numbers.
 
-Example:
+Examples:
     >>> dumps({"minADE": float("nan"), "n": 3})
     '{"minADE": null, "n": 3}'
 """

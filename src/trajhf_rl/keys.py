@@ -20,7 +20,7 @@ NestedKey = str | tuple[str, ...]
 class SceneKeys:
     """Keys of one scene (or a batch of scenes) in a TensorDict.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.keys import SCENE
         >>> SCENE.future
         'future'
@@ -61,7 +61,7 @@ SCENE = SceneKeys()
 class PreferenceKeys:
     """Keys added by preference mining and pair building (optional, outside the base schema).
 
-    Example:
+    Examples:
         >>> PREF.counterfactual
         ('pref', 'counterfactual_future')
     """
@@ -86,7 +86,7 @@ STYLE_WEIGHT_KEY: NestedKey = "style_weight"  # [] float32: 1 where the style re
 class EnvKeys:
     """Keys of the denoising environment and its actor (docs/dpgrpo.md has the specs).
 
-    Example:
+    Examples:
         >>> ENV.x_t, ENV.action_log_prob, ENV.reward
         ('x_t', 'action_log_prob', ('next', 'reward'))
     """

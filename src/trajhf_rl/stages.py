@@ -3,7 +3,7 @@ driving from recordings, preference mining, and the training recipes. The ``traj
 line and the one-command pipeline both call these functions; each writes its output folder
 atomically and returns the dataset card (or the recipe's result).
 
-Example:
+Examples:
     >>> from trajhf_rl.stages import MIXTURE, train
     >>> MIXTURE
     'normal:0.7,aggressive:0.15,defensive:0.15'
@@ -16,13 +16,6 @@ from pathlib import Path
 
 MIXTURE = "normal:0.7,aggressive:0.15,defensive:0.15"  # the pretraining mixture (docs/method.md section 10)
 
-# the recipes that `trajhf-rl train NAME` and :func:`train` run (recipes/<path>.py)
-TRAIN_RECIPES = {
-    "pretrain": "pretrain/pretrain",
-    "finetune": "finetune/finetune",
-    "reward-model": "reward_model/train",
-    "experiment": "pipeline/experiment",
-}
 
 
 def highway_datasets(jobs: list[tuple], workers: int, progress: bool, done: str | Path | None = None) -> None:
@@ -115,15 +108,15 @@ def closed_loop_states_dataset(
 
     With ``hard`` (a fraction in [0, 1]), only the *hard states* are kept: the scenes where not all
     of the planner's ``k`` samples pass the collision, TTC and drivable-area checks
-    (:func:`trajhf_rl.envs.safety.safety_pass_share`), plus that fraction of the others; the card's
+    (:func:`trajhf_rl.safety.safety_pass_share`), plus that fraction of the others; the card's
     ``hard_states`` says how many of each there were."""
     import torch
 
     from trajhf_rl.data.dataset import check_output_dir, write_dataset
-    from trajhf_rl.envs.safety import HARD_STATE_TERMS, hard_states, safety_pass_share
     from trajhf_rl.evaluation.closed_loop_eval import closed_loop_states
     from trajhf_rl.keys import SCENE
     from trajhf_rl.modules.planner import load_planner
+    from trajhf_rl.safety import HARD_STATE_TERMS, hard_states, safety_pass_share
 
     out = Path(out)
     check_output_dir(out, overwrite=overwrite)
@@ -211,14 +204,14 @@ def safety_rounds(
     whose outputs exist is not redone. Returns ``{"model": the last round's model, "rounds": [...]}``,
     each round with its states' ``hard_states`` counts and the collecting planner's closed-loop summary.
 
-    Example:
+    Examples:
         >>> safety_rounds("runs/p/safety", "runs/p/finetune/model",  # doctest: +SKIP
         ...               ["pretrained=runs/p/pretrain/model", "data=runs/p/dp_rl", "reward=rm",
         ...                "reward_model=runs/p/reward_model/model"], rounds=2)["model"]
         'runs/p/safety/round2/finetune/model'
     """
     from trajhf_rl.data.dataset import CARD, SceneDataset
-    from trajhf_rl.envs.safety import SAFETY_TERMS
+    from trajhf_rl.safety import SAFETY_TERMS
 
     if rounds < 1 or episodes < 1:
         raise ValueError(f"safety rounds need rounds >= 1 and episodes >= 1, got {rounds} and {episodes}")
@@ -388,11 +381,9 @@ def overrides(settings: dict | list[str] | None) -> list[str]:
     return [f"{k}={'null' if v is None else v}" for k, v in flatten_config(settings).items()]
 
 
-def train(recipe: str, settings: dict | list[str] | None = None) -> dict:
-    """Run a training recipe (``pretrain``, ``finetune``, ``reward-model``, ``experiment``) with overrides
-    of its config (a dict of dotted keys or a ``key=value`` list); the recipe's result."""
-    from trajhf_rl.training.recipes import load_recipe
+def train(entry: str, settings: dict | list[str] | None = None) -> dict:
+    """Run a training entry point (``pretrain``, ``finetune``, ``reward-model``) with overrides of its
+    config (a dict of dotted keys or nested sections, or a ``key=value`` list); its result."""
+    from trajhf_rl.training.entrypoints import run_entry
 
-    if recipe not in TRAIN_RECIPES:
-        raise ValueError(f"recipe must be one of {', '.join(TRAIN_RECIPES)}, got {recipe!r}")
-    return load_recipe(TRAIN_RECIPES[recipe]).main(overrides(settings))
+    return run_entry(entry, settings if isinstance(settings, dict) else overrides(settings))

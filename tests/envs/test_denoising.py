@@ -9,7 +9,7 @@ from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.diffusion.schedule import gaussian_log_prob
 from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
 from trajhf_rl.envs.rewards import NegativeADEReward, StyleRuleReward
-from trajhf_rl.envs.scene_cache import SceneCache
+from trajhf_rl.modules.scene_cache import SceneCache
 
 
 @pytest.fixture(scope="module")
@@ -171,7 +171,7 @@ def test_mixed_rl_scenes_get_the_style_reward_on_the_primary_scenes_only(scenes)
     """RL scenes beyond D_p: the extra scenes' terminal reward is the safety terms' alone (0 when they pass)."""
     from trajhf_rl.data.source import MixedSceneSource
     from trajhf_rl.envs.rewards import SceneWeightedReward
-    from trajhf_rl.envs.safety import SafetyReward
+    from trajhf_rl.safety import SafetyReward
 
     planner = tiny_planner(scenes)
     cache = SceneCache()

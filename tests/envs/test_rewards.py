@@ -4,7 +4,7 @@ from tensordict import TensorDict
 
 from trajhf_rl.data.schema import empty_scenes
 from trajhf_rl.envs.rewards import AnchoredReward, NegativeADEReward
-from trajhf_rl.envs.scene_cache import SceneCache
+from trajhf_rl.modules.scene_cache import SceneCache
 
 
 class CountingReward(torch.nn.Module):

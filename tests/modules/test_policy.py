@@ -7,7 +7,6 @@ from tests.conftest import tiny_planner
 
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.schema import SceneSchema
-from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.policy import (
     PlannerStep,
     TrajectoryNormal,
@@ -17,6 +16,7 @@ from trajhf_rl.modules.policy import (
     planner_step,
     reference_mean,
 )
+from trajhf_rl.modules.scene_cache import SceneCache
 
 
 @pytest.fixture(scope="module")

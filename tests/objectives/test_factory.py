@@ -5,9 +5,9 @@ from tests.conftest import tiny_planner
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.envs.denoising import make_policy
-from trajhf_rl.envs.scene_cache import SceneCache
+from trajhf_rl.modules.scene_cache import SceneCache
 from trajhf_rl.objectives.factory import ObjectiveContext, make_objective
-from trajhf_rl.training.recipes import recipes_dir
+from trajhf_rl.training.entrypoints import config_path
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +16,7 @@ def scenes(highway_scenes):
 
 
 def _cfg(**grpo):
-    cfg = yaml.safe_load((recipes_dir() / "finetune" / "config.yaml").read_text())
+    cfg = yaml.safe_load(config_path("finetune").read_text())
     cfg["grpo"].update(grpo)
     return cfg
 
@@ -32,3 +32,48 @@ def test_grpo_objective_carries_the_config(scenes, regularizer):
     assert obj.estimator.std_floor == 0.05 and obj.estimator.rl_steps == 4
     cfg = _cfg(rl_steps=None)
     assert make_objective("grpo", ObjectiveContext(cfg, planner, scenes, policy)).estimator.rl_steps is None
+
+
+def test_a_registered_objective_is_told_what_the_loop_needs(scenes):
+    """A builder that returns an online Objective without an estimator, or an offline one without data,
+    is refused at build time with the missing piece named; so is a loss output without loss_* scalars."""
+    import torch
+    from tensordict import TensorDict
+
+    from trajhf_rl.objectives.factory import (
+        OBJECTIVES,
+        Objective,
+        check_losses,
+        register_objective,
+    )
+
+    planner = tiny_planner(scenes)
+    policy = make_policy(planner, SceneCache())
+    ctx = ObjectiveContext(_cfg(), planner, scenes, policy)
+    params = [p for p in planner.parameters() if p.requires_grad]
+
+    def no_estimator(c):
+        return Objective("mine", lambda b: b, True, params)
+
+    def no_data(c):
+        return Objective("mine2", lambda b: b, False, params)
+
+    try:
+        register_objective("mine", no_estimator, online=True)
+        register_objective("mine2", no_data, online=False)
+        with pytest.raises(ValueError, match="objective 'mine' lacks what the finetune loop needs: estimator"):
+            make_objective("mine", ctx)
+        with pytest.raises(ValueError, match="objective 'mine2' lacks .*data: the TensorDict of training rows"):
+            make_objective("mine2", ctx)
+        with pytest.raises(ValueError, match="registered already"):
+            register_objective("mine", no_estimator, online=True)
+        register_objective("mine", lambda c: make_objective("grpo", c), online=True, replace=True)
+        assert make_objective("mine", ctx).online
+    finally:
+        OBJECTIVES.pop("mine", None)
+        OBJECTIVES.pop("mine2", None)
+    with pytest.raises(ValueError, match="no loss_\\* entry"):
+        check_losses("x", TensorDict({"kl_ref": torch.tensor(0.0)}, []))
+    with pytest.raises(ValueError, match="must be scalar tensors"):
+        check_losses("x", TensorDict({"loss_a": torch.zeros(3)}, []))
+    check_losses("x", TensorDict({"loss_a": torch.tensor(1.0)}, []))

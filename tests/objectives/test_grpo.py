@@ -7,7 +7,7 @@ from tests.conftest import tiny_planner
 from trajhf_rl.data.dataset import stack_scenes
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.envs.denoising import DenoisingEnv, make_policy
-from trajhf_rl.envs.scene_cache import SceneCache
+from trajhf_rl.modules.scene_cache import SceneCache
 from trajhf_rl.objectives.grpo import DPGRPOLoss, GroupRelativeAdvantage
 
 

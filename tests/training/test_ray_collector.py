@@ -10,8 +10,8 @@ from tests.conftest import tiny_planner
 from trajhf_rl.data.dataset import SceneDataset, stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.envs.denoising import denoising_env_factory
-from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.policy import make_policy
+from trajhf_rl.modules.scene_cache import SceneCache
 
 ray = pytest.importorskip("ray")
 pytestmark = pytest.mark.slow

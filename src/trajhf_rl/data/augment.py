@@ -31,7 +31,7 @@ _XY: tuple[NestedKey, ...] = (SCENE.agents_velocity, SCENE.agents_future, SCENE.
 def mirror_scenes(td: TensorDict) -> TensorDict:
     """The lateral mirror of a batch of scenes (and of any pairs or trajectories they carry).
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> td = empty_scenes(1)
         >>> td["future"][0, :, 1] = 1.0

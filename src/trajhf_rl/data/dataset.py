@@ -40,7 +40,7 @@ def counterfactual_scenes(scenes: TensorDict, where: str = "scenes") -> TensorDi
     split's normal history followed by what the normal profile does from the fork (``pref.counterfactual_future``)
     instead of the styled continuation. The normal-driving check on exactly the style split's scenes.
 
-    Example:
+    Examples:
         >>> cf = {"counterfactual_future": torch.zeros(2, 8, 3)}
         >>> td = TensorDict({"future": torch.ones(2, 8, 3), "pref": cf}, [2])
         >>> counterfactual_scenes(td).get("future").sum().item(), td.get("future").sum().item()
@@ -85,7 +85,7 @@ def split_by_recording(
 ) -> dict[str, torch.Tensor]:
     """Indices of each split; every recording lands in exactly one split.
 
-    Example:
+    Examples:
         >>> ids = torch.tensor([0, 0, 1, 1, 2, 3, 4, 5, 6, 7, 8, 9])
         >>> s = split_by_recording(ids)
         >>> sum(len(v) for v in s.values())
@@ -276,7 +276,7 @@ def check_memmaps(folder: Path) -> int:
 class SceneDataset:
     """A dataset folder: its card and lazily memory-mapped splits.
 
-    Example:
+    Examples:
         >>> ds = SceneDataset("data/highway-normal")  # doctest: +SKIP
         >>> batch = next(iter(ds.dataloader("train", batch_size=32)))  # doctest: +SKIP
         >>> batch["future"].shape  # doctest: +SKIP

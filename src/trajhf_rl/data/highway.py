@@ -254,7 +254,7 @@ def split_switch(name: str) -> tuple[str | None, str]:
     """``"normal>aggressive"`` -> ("normal", "aggressive") (history profile, future profile); ``"aggressive"`` ->
     (None, "aggressive").
 
-    Example:
+    Examples:
         >>> split_switch("normal>aggressive"), split_switch("defensive")
         (('normal', 'aggressive'), (None, 'defensive'))
     """

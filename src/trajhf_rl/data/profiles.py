@@ -65,7 +65,7 @@ def style_settings(name: str, section: str = "finetune") -> dict:
     user's overrides by the pipeline and the experiment script. Empty when the file has none (a user
     style).
 
-    Example:
+    Examples:
         >>> style_settings("aggressive", "finetune")["alpha"] > 0
         True
     """
@@ -85,7 +85,7 @@ def style_settings(name: str, section: str = "finetune") -> dict:
 class StyleProfile:
     """IDM/MOBIL parameters that define a driving style.
 
-    Example:
+    Examples:
         >>> p = StyleProfile.load("aggressive")
         >>> p.target_speed > StyleProfile.load("defensive").target_speed
         True
@@ -171,7 +171,7 @@ class StyleProfile:
 class ScenarioSuite:
     """A highway-env scenario and how scenes are cut from its episodes.
 
-    Example:
+    Examples:
         >>> ScenarioSuite.load("highway").env_id
         'highway-v0'
     """

@@ -36,7 +36,7 @@ class RasterConfig:
     ``rows`` cells along +x from ``x_max`` down to ``x_max - rows * resolution``; ``cols``
     cells along y centred on the ego.
 
-    Example:
+    Examples:
         >>> RasterConfig().extent
         (-20.0, 80.0, -20.0, 20.0)
     """
@@ -59,7 +59,7 @@ class RasterConfig:
 class SceneSchema:
     """Sizes of the variable dimensions of a scene.
 
-    Example:
+    Examples:
         >>> schema = SceneSchema()
         >>> schema.shapes()["future"]
         (8, 3)
@@ -173,7 +173,7 @@ def validate(td: TensorDict, schema: SceneSchema | None = None, *, where: str = 
     Raises :class:`SchemaError` naming the key, the offending index and what was expected for a
     missing key, a wrong shape or dtype, NaN/inf, or an out-of-range value.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes, validate
         >>> td = empty_scenes(2)
         >>> _ = validate(td)
@@ -235,7 +235,7 @@ def validate(td: TensorDict, schema: SceneSchema | None = None, *, where: str = 
 def empty_scenes(batch: int, schema: SceneSchema | None = None) -> TensorDict:
     """A batch of ``batch`` all-zero scenes with every key of the schema (masks False).
 
-    Example:
+    Examples:
         >>> empty_scenes(3)["future"].shape
         torch.Size([3, 8, 3])
     """

@@ -50,7 +50,7 @@ class MixedSceneSource(SceneSource):
     are left out); the extra scenes must have every scene key (``trajhf_rl.keys.SCENE``) the
     primary ones have.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> src = MixedSceneSource(empty_scenes(10), empty_scenes(5), share=0.25,
         ...                        generator=torch.Generator().manual_seed(0))

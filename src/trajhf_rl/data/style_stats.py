@@ -58,7 +58,7 @@ def style_statistics(
     ground-truth future). ``agent_futures``: ``"recorded"`` (the scenes' neighbour futures) or
     ``"constant_velocity"`` (projected from t = 0). Returns a TensorDict of [B] (or [B, K]) tensors.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> td = empty_scenes(1)
         >>> td["future"][0, :, 0] = torch.arange(1, 9) * 10.0  # 20 m/s straight ahead
@@ -158,7 +158,7 @@ def plan_features(scenes: TensorDict, traj: torch.Tensor, *, cap: float = 6.0) -
     ``traj`` [B, L, 2|3] in the ego frame; the neighbours are projected at constant
     velocity, so only what is known at t = 0 is used. The reward model's style-statistics input.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> td = empty_scenes(1)
         >>> td["ego", "state"][0, 0] = 20.0

@@ -11,7 +11,7 @@ import torch
 def trajectory_to_actions(traj: torch.Tensor) -> torch.Tensor:
     """Waypoints [..., L, >=2] -> deltas [..., L, 2] (the first delta is from the origin).
 
-    Example:
+    Examples:
         >>> t = torch.tensor([[1.0, 0.0], [3.0, 1.0]])
         >>> trajectory_to_actions(t).tolist()
         [[1.0, 0.0], [2.0, 1.0]]
@@ -49,7 +49,7 @@ class ActionNormalizer(torch.nn.Module):
     ``normalize(a) = (a - mean) / std`` with mean and std of shape [L, 2]. The statistics are
     buffers, so they are saved with the checkpoint and travel with the model.
 
-    Example:
+    Examples:
         >>> a = torch.randn(100, 8, 2) * 3 + 1
         >>> n = ActionNormalizer.fit(a)
         >>> torch.allclose(n.denormalize(n.normalize(a)), a, atol=1e-5)

@@ -38,7 +38,7 @@ def gaussian_log_prob(
 ) -> torch.Tensor:
     """Diagonal Gaussian log-density, reduced over the last ``event_dims`` dims (``sum`` or ``mean``).
 
-    Example:
+    Examples:
         >>> x = torch.zeros(1, 8, 2)
         >>> lp = gaussian_log_prob(x, x, torch.ones(1, 8, 2))
         >>> round(lp.item(), 4) == round(-16 * 0.5 * math.log(2 * math.pi), 4)
@@ -57,7 +57,7 @@ def gaussian_log_prob(
 class DDPMSchedule(torch.nn.Module):
     """DDPM noise schedule with T steps (default 10, cosine).
 
-    Example:
+    Examples:
         >>> s = DDPMSchedule(T=10)
         >>> x0 = torch.zeros(2, 8, 2); eps = torch.randn(2, 8, 2); t = torch.tensor([1, 10])
         >>> xt = s.q_sample(x0, t, eps)

@@ -47,7 +47,7 @@ def boxes_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Separating-axis test between oriented rectangles a [4, 2] and b [N, 4, 2] -> [N] bool
     (numpy; :func:`trajhf_rl.geometry.boxes_intersect`).
 
-    Example:
+    Examples:
         >>> a = box_corners(0.0, 0.0, 0.0, 4.0, 2.0)
         >>> b = box_corners(np.array([3.0, 5.0]), np.zeros(2), np.zeros(2), 4.0, 2.0)
         >>> boxes_intersect(a, b).tolist()
@@ -70,7 +70,7 @@ class PlanTracker:
     beta = atan(tan(delta) / 2)); acceleration = ``kp`` * (planned speed - speed), clipped to
     [``acc_min``, ``acc_max``] and rate-limited (``jerk_up`` when rising, ``jerk_down`` when falling).
 
-    Example:
+    Examples:
         >>> tr = PlanTracker()
         >>> plan = np.stack([np.arange(1, 9) * 10.0, np.zeros(8), np.zeros(8)], 1)  # 20 m/s straight
         >>> tr.set_plan(plan, np.zeros(2), 0.0, 0.0)
@@ -184,7 +184,7 @@ def lane_changes(lane: np.ndarray, min_frames: int = 5) -> int:
     hold one lane for at least ``min_frames`` frames (a box straddling a lane line flickers between
     two indices; a change only counts once the ego stays in the new lane).
 
-    Example:
+    Examples:
         >>> lane_changes(np.array([0] * 10 + [1, 0, 1] + [1] * 10 + [2] * 8))
         2
         >>> lane_changes(np.array([0] * 10 + [1, 0] + [0] * 10))
@@ -274,7 +274,7 @@ class ClosedLoopDriving:
         duration_s: planner-driven seconds per episode (after the warm-up).
         warmup_profile: the IDM/MOBIL profile that drives the warm-up and the reference.
 
-    Example:
+    Examples:
         >>> env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=1.0)  # doctest: +SKIP
         >>> scene = env.reset(seed=0)  # a [1] scene TensorDict  # doctest: +SKIP
         >>> while not env.done:  # doctest: +SKIP
@@ -486,7 +486,7 @@ def profile_rollout(
     place): the closed-loop style oracle compares a planner with it on the same traffic. After a
     crash the ego is held (position, speed 0, headway NaN).
 
-    Example:
+    Examples:
         >>> suite = ScenarioSuite.load("highway")  # doctest: +SKIP
         >>> normal = StyleProfile.load("normal")  # doctest: +SKIP
         >>> aggressive = StyleProfile.load("aggressive")  # doctest: +SKIP

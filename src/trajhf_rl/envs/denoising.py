@@ -41,9 +41,9 @@ from torchrl.envs import EnvBase
 
 from trajhf_rl.data.source import SceneSource
 from trajhf_rl.envs.rewards import SCENE_UID_KEY, TRAJECTORY_KEY
-from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.planner import DiffusionPlanner
 from trajhf_rl.modules.policy import PlannerStep, TrajectoryNormal, make_policy
+from trajhf_rl.modules.scene_cache import SceneCache
 
 __all__ = ["DenoisingEnv", "SceneSource", "PlannerStep", "TrajectoryNormal", "make_policy", "denoising_env_factory"]
 
@@ -51,7 +51,7 @@ __all__ = ["DenoisingEnv", "SceneSource", "PlannerStep", "TrajectoryNormal", "ma
 class DenoisingEnv(EnvBase):
     """The T-step denoising MDP over B scenes x K samples (batched TorchRL env).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torchrl.envs.utils import check_env_specs
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
@@ -205,7 +205,7 @@ def denoising_env_factory(
     Every worker loads the planner checkpoint and opens the memmap split itself; scene ids are
     row indices of that split, so the main process (and the loss) can find the same scenes.
 
-    Example:
+    Examples:
         >>> from torchrl.collectors import MultiSyncCollector  # doctest: +SKIP
         >>> make_env = denoising_env_factory("runs/pretrain/model", "data/highway-aggressive",
         ...                                  num_scenes=8)  # doctest: +SKIP

@@ -23,7 +23,7 @@ class NegativeADEReward(nn.Module):
 
     Finetuning with it on a style split pulls the planner toward that style's ground truth.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> td = empty_scenes(2); td["trajectory"] = td["future"].clone(); td["trajectory"][1, :, 1] += 2
         >>> NegativeADEReward()(td).tolist()
@@ -49,7 +49,7 @@ class StyleRuleReward(nn.Module):
     weight times the RMS jerk (m/s^3) for both styles. References default to the normal
     highway profile's medians (docs/data.md).
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> td = empty_scenes(2); td["ego", "state"][:, 0] = 20.0
         >>> t = torch.arange(1, 9.0) * 0.5
@@ -104,7 +104,7 @@ class AnchoredReward(nn.Module):
     The anchor is ``anchor_key`` of the scene (default its recorded ``future``: in D_p, the
     style trajectory x_c). Rows sharing ``scene_uid`` are anchored once per scene.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> td = empty_scenes(2); td["trajectory"] = td["future"].clone(); td["trajectory"][1, :, 1] += 2
         >>> r = AnchoredReward(NegativeADEReward(), form="sigmoid", temperature=1.0)(td)
@@ -199,12 +199,12 @@ class SceneWeightedReward(nn.Module):
 
     The RL batch beyond D_p (:class:`trajhf_rl.data.source.MixedSceneSource`) marks its extra scenes
     with weight 0: the style reward, fitted on D_p, is not asked about them, and only the terms
-    added around it (the safety terms of :class:`trajhf_rl.envs.safety.SafetyReward`) score them.
+    added around it (the safety terms of :class:`trajhf_rl.safety.SafetyReward`) score them.
     Rows of weight 0 are not passed to the wrapped reward at all. A constant reward within a group of
     samples of one scene gives no group-relative advantage, so the extra scenes' gradient comes from
     the safety terms alone.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> td = empty_scenes(3); td["trajectory"] = td["future"].clone(); td["trajectory"][:, :, 1] += 1
         >>> td["style_weight"] = torch.tensor([1.0, 0.0, 0.5])

@@ -23,7 +23,7 @@ def boe(judgments: torch.Tensor) -> dict:
     the shares of strict wins and of ties beside it (``boe = wins + ties``: a model identical to its
     reference scores BOE 1 with no wins).
 
-    Example:
+    Examples:
         >>> r = boe(torch.tensor([[1, 0, -1, 1], [1, 1, 1, -1]]))
         >>> r["boe"], r["wins"], r["ties"]
         (0.75, 0.625, 0.125)

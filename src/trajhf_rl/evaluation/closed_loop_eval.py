@@ -6,7 +6,7 @@ warm-up (:func:`profile_episodes`), and an episode counts when the planner's mea
 median time headway both move from a baseline's (the normal profile, or another planner on the
 same seeds) toward the profile's (docs/closed_loop.md).
 
-Example:
+Examples:
     >>> res = evaluate_closed_loop("runs/pretrain/model", episodes=50)  # doctest: +SKIP
     >>> res["summary"]["pdms"], res["summary"]["mean_speed"]  # doctest: +SKIP
     >>> prof = profile_episodes("aggressive", episodes=50)  # doctest: +SKIP
@@ -115,7 +115,7 @@ def closed_loop_states(
     none in closed loop): only rewards that do not read it (the safety terms) apply. Returns
     ``(scenes, summary)``, the summary being the episodes' closed-loop score.
 
-    Example:
+    Examples:
         >>> scenes, summary = closed_loop_states("runs/pretrain/model", episodes=4)  # doctest: +SKIP
         >>> scenes.batch_size, summary["pdms"]  # doctest: +SKIP
     """
@@ -273,7 +273,7 @@ def style_oracle(
     (``lane_changes``, ``baseline_lane_changes``, ``style_lane_changes``); ``toward_all`` asks for
     speed, headway and, where the profile changed lanes differently, lane changes.
 
-    Example:
+    Examples:
         >>> ep = lambda v, h: {"seed": 0, "start_frame": 0, "speed": np.full(5, v), "headway": np.full(5, h)}
         >>> r = style_oracle([ep(24.0, 1.5)], [ep(28.0, 1.0)], [ep(22.0, 2.0)])
         >>> r["toward_speed"], r["toward_headway"], r["toward_both"], r["delta_speed"]
@@ -429,7 +429,7 @@ def compare_closed_loop(
     planner and the profiles' summaries), the episode logs per planner and the profiles' runs (for
     :func:`save_closed_loop_plot`).
 
-    Example:
+    Examples:
         >>> res, runs, prof = compare_closed_loop(  # doctest: +SKIP
         ...     {"w/o FT": "runs/pipeline-aggressive/pretrain/model",
         ...      "aggressive": "runs/pipeline-aggressive/finetune/model"},
@@ -500,7 +500,7 @@ def compare_closed_loop(
 def checkpoint_digest(path: str | os.PathLike) -> str:
     """A short SHA-256 of a checkpoint: a file's bytes, or a folder's files (names and bytes, sorted).
 
-    Example:
+    Examples:
         >>> import tempfile
         >>> d = Path(tempfile.mkdtemp())
         >>> _ = (d / "model.safetensors").write_bytes(b"weights")

@@ -2,7 +2,7 @@
 
 Shared by the pipeline report and the experiment script, so both compute every figure the same way.
 
-Example:
+Examples:
     >>> rows, plans = compare_planners({"w/o FT": pre, "RL": rl}, test, reference="w/o FT")  # doctest: +SKIP
     >>> rows["RL"]["min_ade"], rows["RL"]["boe_oracle"]  # doctest: +SKIP
 """
@@ -60,7 +60,7 @@ def compare_planners(
 def wasserstein_1d(a, b) -> float:
     """Wasserstein-1 distance between two empirical 1-D distributions (same units as the samples).
 
-    Example:
+    Examples:
         >>> wasserstein_1d([0.0, 1.0], [1.0, 2.0])
         1.0
     """

@@ -36,7 +36,7 @@ def _check(pred: torch.Tensor, gt: torch.Tensor) -> None:
 def displacement_metrics(pred: torch.Tensor, gt: torch.Tensor) -> TensorDict:
     """minADE, meanADE, minFDE, meanFDE per scene ([B] each).
 
-    Example:
+    Examples:
         >>> gt = torch.zeros(1, 8, 2)
         >>> pred = torch.zeros(1, 2, 8, 2); pred[0, 1, :, 1] = 2.0
         >>> m = displacement_metrics(pred, gt)
@@ -102,7 +102,7 @@ def diversity(
 ) -> torch.Tensor:
     """DiffusionDrive diversity per scene ([B]) of predictions [B, K, L, D] (see module doc).
 
-    Example:
+    Examples:
         >>> a = torch.zeros(1, 2, 8, 2); a[..., 0] = torch.arange(1, 9.0)
         >>> diversity(a).item()
         0.0

@@ -38,7 +38,7 @@ def motion_signals(ego: np.ndarray, dt: float) -> dict[str, np.ndarray]:
     """Kinematic signals [F] of an ego track [F, >=4] (x, y, heading, speed) by finite differences
     (numpy; :func:`trajhf_rl.geometry.motion_signals`, the plan-level comfort term uses the same).
 
-    Example:
+    Examples:
         >>> f = np.arange(20) * 0.1
         >>> ego = np.stack([10 * f, 0 * f, 0 * f, 10 + 1.0 * f], 1)  # 1 m/s^2, straight
         >>> round(float(motion_signals(ego, 0.1)["lon_acc"][5]), 6)
@@ -56,7 +56,7 @@ def comfortable(sig: dict[str, np.ndarray], bounds: dict = COMFORT_BOUNDS) -> bo
 def ego_progress(x_ego_delta: float, x_ref_delta: float, min_progress: float = EP_MIN_PROGRESS) -> float:
     """NAVSIM's EP: ego progress / max(reference, ego); 1 when both are under ``min_progress`` m.
 
-    Example:
+    Examples:
         >>> ego_progress(50.0, 100.0), ego_progress(120.0, 100.0), ego_progress(2.0, 4.0)
         (0.5, 1.0, 1.0)
     """
@@ -69,7 +69,7 @@ def ego_progress(x_ego_delta: float, x_ref_delta: float, min_progress: float = E
 def pdms_combine(nc, dac, ep, ttc, c):
     """``NC x DAC x (5 EP + 5 TTC + 2 C) / 12`` (elementwise).
 
-    Example:
+    Examples:
         >>> pdms_combine(1, 1, 1, 1, 1), pdms_combine(1, 1, 0.5, 1, 0), pdms_combine(0, 1, 1, 1, 1)
         (1.0, 0.625, 0.0)
     """

@@ -38,7 +38,7 @@ def plan_speed(plan: np.ndarray, dt: float = 0.5) -> float:
 def scene_svg(scene: TensorDict, plan_a: np.ndarray, plan_b: np.ndarray, colour_a: str, colour_b: str) -> str:
     """One scene (unbatched TensorDict) with plan A and plan B ([L, >=2] m, ego frame).
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> svg = scene_svg(empty_scenes(1)[0], np.ones((8, 2)), np.zeros((8, 2)), "#0072B2", "#D55E00")
         >>> svg.startswith("<svg") and "plan-a" in svg and "plan-b" in svg

@@ -105,7 +105,7 @@ def create_study(
 ) -> dict[str, str]:
     """Write a study folder; return ``{annotator: token}`` (also in ``tokens.json``, mode 600).
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> import tempfile
         >>> d = tempfile.mkdtemp()

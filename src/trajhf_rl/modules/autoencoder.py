@@ -21,7 +21,7 @@ POS_SCALE = 50.0
 class TrajectoryAutoencoder(nn.Module):
     """f_eta: trajectories [B, L, 2] (metres) -> reconstructed trajectories [B, L, 2].
 
-    Example:
+    Examples:
         >>> ae = TrajectoryAutoencoder()
         >>> ae(torch.zeros(4, 8, 2)).shape
         torch.Size([4, 8, 2])

@@ -91,7 +91,7 @@ class MCDBlock(nn.Module):
 class MultiConditionalDenoiser(nn.Module):
     """eps_theta(x_t, t, conditions).
 
-    Example:
+    Examples:
         >>> net = MultiConditionalDenoiser(DenoiserConfig(dim=32, depth=1))
         >>> eps = net(torch.randn(2, 3, 8, 2), torch.ones(2, 3, dtype=torch.long),
         ...           torch.randn(2, 5, 32), torch.zeros(2, 5, dtype=torch.bool), torch.randn(2, 32))

@@ -47,7 +47,7 @@ def em_aggregate(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Aggregate samples [B, K, L, >=2] into plans [B, L, 2] and cluster weights [B, M].
 
-    Example:
+    Examples:
         >>> s = torch.zeros(1, 5, 8, 2); s[0, :4, :, 0] = torch.arange(1, 9.0); s[0, 4, :, 1] = 9.0
         >>> plan, w = em_aggregate(s)
         >>> torch.allclose(plan[0, :, 0], torch.arange(1, 9.0), atol=1e-3), round(w.max().item(), 2)

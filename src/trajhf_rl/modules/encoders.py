@@ -143,7 +143,7 @@ class EgoEncoder(nn.Module):
 class SceneEncoder(nn.Module):
     """All condition encoders: scenes [B] -> TensorDict(tokens [B, M, D], mask [B, M], ego [B, D]).
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> enc = SceneEncoder(SceneSchema(), EncoderConfig(dim=32))
         >>> cond = enc(empty_scenes(2))

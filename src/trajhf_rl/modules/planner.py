@@ -114,7 +114,7 @@ class _PlannerBase(nn.Module):
 class DiffusionPlanner(_PlannerBase):
     """DDPM planner in action space with a multi-conditional denoiser.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
         >>> from trajhf_rl.diffusion.actions import ActionNormalizer
@@ -241,7 +241,7 @@ class RegressionPlanner(_PlannerBase):
 
     The network sees x_t = 0 and t = 0 and its output is read as the normalised actions.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
         >>> from trajhf_rl.diffusion.actions import ActionNormalizer

@@ -11,7 +11,7 @@
 
 The objectives depend on this module, not on the environment (``trajhf_rl.envs``).
 
-Example:
+Examples:
     >>> import torch
     >>> loc = torch.zeros(3, 4, 2)
     >>> d = TrajectoryNormal(loc, torch.ones_like(loc))
@@ -30,12 +30,12 @@ from tensordict.nn import TensorDictModule, TensorDictParams
 from torch import nn
 from torchrl.modules import ProbabilisticActor
 
+from trajhf_rl.device import autocast, check_amp
 from trajhf_rl.keys import ENV
 from trajhf_rl.modules.planner import DiffusionPlanner
-from trajhf_rl.training.device import autocast, check_amp
 
 if TYPE_CHECKING:
-    from trajhf_rl.envs.scene_cache import SceneCache
+    from trajhf_rl.modules.scene_cache import SceneCache
 
 
 class TrajectoryNormal(D.Independent):

@@ -41,7 +41,7 @@ class RewardModelConfig:
 class RewardModel(nn.Module):
     """r_phi: (scenes [B], trajectories [B, L, >=2] metres) -> rewards [B].
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
         >>> rm = RewardModel(SceneSchema(), RewardModelConfig(dim=32, heads=2))
         >>> rm(empty_scenes(3), torch.zeros(3, 8, 3)).shape

@@ -1,7 +1,7 @@
 """Safety selection at inference: the K samples are checked before the EM aggregation.
 
 :class:`SafetySelectedPlanner` wraps any planner with a ``sample`` method. It draws the K samples,
-checks each against the plan-level safety terms of :mod:`trajhf_rl.envs.safety` (the same checks
+checks each against the plan-level safety terms of :mod:`trajhf_rl.safety` (the same checks
 the reward's safety terms and the closed-loop score use: no at-fault overlap with constant-velocity
 agents, every corner on a lane, no TTC violation), and EM-aggregates only the samples with the best
 pass pattern: every sample that passes every check when there is one; otherwise the ones that pass
@@ -22,8 +22,8 @@ from tensordict import TensorDict
 from torch import nn
 
 from trajhf_rl.diffusion.actions import with_heading
-from trajhf_rl.envs.safety import SAFETY_TERMS, samples_passed
 from trajhf_rl.modules.em import EMConfig, em_aggregate
+from trajhf_rl.safety import SAFETY_TERMS, samples_passed
 
 SELECT_TERMS = ("collision", "drivable_area", "safe_distance", "ttc")
 
@@ -33,12 +33,12 @@ class SafetySelectedPlanner(nn.Module):
 
     Args:
         planner: the planner (anything with ``sample(scenes, k, **kw)`` -> ``samples`` [B, K, L, 3]).
-        terms: the checks, most important first (names of :data:`trajhf_rl.envs.safety.SAFETY_TERMS`).
+        terms: the checks, most important first (names of :data:`trajhf_rl.safety.SAFETY_TERMS`).
 
     ``plan`` returns what the planner's ``plan`` returns (``samples``, ``plan``, ``cluster_weights``),
     plus ``safety_passed`` [B, K, len(terms)] (bool) and ``selected`` [B, K] (the samples aggregated).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> class TwoSpeeds(torch.nn.Module):  # a stand-in planner: 3 samples at 20 m/s, 1 at 8 m/s

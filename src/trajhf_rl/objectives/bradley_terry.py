@@ -25,7 +25,7 @@ class BradleyTerryLoss(LossModule):
     is not run: with a frozen encoder the conditions of a training set are computed once, not in
     every epoch.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
         >>> from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
         >>> rm = RewardModel(SceneSchema(), RewardModelConfig(dim=32, heads=2))
@@ -82,7 +82,7 @@ def with_conditions(encoder, pairs: TensorDictBase, batch_size: int = 256, key=P
     whose output does not change during training: :class:`BradleyTerryLoss` then reads it instead
     of re-encoding every batch; indexing the pairs indexes the conditions with them).
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
         >>> from trajhf_rl.modules.reward_model import RewardModel, RewardModelConfig
         >>> rm = RewardModel(SceneSchema(), RewardModelConfig(dim=32, heads=2))

@@ -14,7 +14,7 @@ from trajhf_rl.keys import SCENE, NestedKey
 class DDPMLoss(LossModule):
     """``loss_objective = mean ||eps - eps_theta(x_t, t, o)||^2`` with t ~ U{1..T}, over a scene batch.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from trajhf_rl.data.schema import SceneSchema, empty_scenes
         >>> from trajhf_rl.diffusion.actions import ActionNormalizer

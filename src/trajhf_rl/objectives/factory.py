@@ -7,7 +7,7 @@ batch, the parameters the optimiser holds (PPO adds its critic's), the training 
 objective, and the state a checkpoint keeps (RNGs, the critic). Each loss is built only when its
 objective is asked for, so a recipe never branches on the objective's name.
 
-Example:
+Examples:
     >>> sorted(OBJECTIVES)
     ['dpo', 'grpo', 'ppo', 'sl']
     >>> objective_spec("ppo").online, objective_spec("sl").online
@@ -16,7 +16,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -25,7 +25,14 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from trajhf_rl.modules.policy import planner_step
-from trajhf_rl.training.loop import total_loss
+
+
+def total_loss(losses: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    """The sum of a loss output's ``loss_*`` entries (TorchRL's convention; diagnostics are skipped)."""
+    terms = [v for k, v in losses.items() if str(k).startswith("loss_")]
+    if not terms:
+        raise ValueError(f"no loss_* entry among {sorted(map(str, losses.keys()))}")
+    return sum(terms[1:], terms[0])
 
 
 @dataclass
@@ -180,15 +187,77 @@ OBJECTIVES: dict[str, ObjectiveSpec] = {
 }
 
 
-def register_objective(name: str, build: Callable[[ObjectiveContext], Objective], *, online: bool, doc: str = ""):
-    """Add an objective (``objective=NAME`` in the finetune recipe then builds it)."""
-    OBJECTIVES[name] = ObjectiveSpec(build, online, doc)
+def register_objective(
+    name: str, build: Callable[[ObjectiveContext], Objective], *, online: bool, doc: str = "", replace: bool = False
+) -> None:
+    """Add an objective: ``objective=NAME`` in the finetune config then builds it with ``build(ctx)``.
+
+    What the finetune loop needs from the :class:`Objective` that ``build`` returns (checked when it is
+    built, and on the first loss output, each a ``ValueError`` naming the objective):
+
+    - ``loss(batch)``: a TensorDict whose ``loss_*`` entries are scalars (their sum is minimised;
+      other entries, such as ``kl_ref``, are logged as diagnostics);
+    - ``params``: the parameters the optimiser holds (at least one);
+    - online objectives (``online=True``, trained from collected denoising chains): ``estimator(batch)``,
+      which writes the advantages the loss reads onto a collected batch;
+    - offline objectives: ``data``, the TensorDict of training rows the loop batches.
+
+    Examples:
+        >>> def build(ctx):
+        ...     obj = make_objective("sl", ctx)
+        ...     obj.name = "my-sl"
+        ...     return obj
+        >>> register_objective("my-sl", build, online=False, doc="SL under another name")
+        >>> objective_spec("my-sl").online
+        False
+        >>> del OBJECTIVES["my-sl"]
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"an objective's name must be a non-empty string, got {name!r}")
+    if not callable(build):
+        raise ValueError(f"register_objective({name!r}): build must be callable, got {type(build).__name__}")
+    if name in OBJECTIVES and not replace:
+        raise ValueError(f"objective {name!r} is registered already (replace=True to replace it)")
+    OBJECTIVES[name] = ObjectiveSpec(build, bool(online), doc)
 
 
 def objective_spec(name: str) -> ObjectiveSpec:
     if name not in OBJECTIVES:
         raise ValueError(f"objective must be one of {', '.join(sorted(OBJECTIVES))}, got {name!r}")
     return OBJECTIVES[name]
+
+
+def check_objective(name: str, obj: object, online: bool) -> Objective:
+    """``obj`` as what the finetune loop needs from objective ``name`` (see :func:`register_objective`)."""
+    if not isinstance(obj, Objective):
+        raise ValueError(f"objective {name!r}: its builder returned {type(obj).__name__}, expected an Objective")
+    need = []
+    if not callable(obj.loss):
+        need.append("loss: a callable batch -> TensorDict of loss_* scalars")
+    if not list(obj.params):
+        need.append("params: the parameters the optimiser holds (none given)")
+    if online and not callable(obj.estimator):
+        need.append("estimator: a callable that writes advantages on a collected batch (online objectives)")
+    if not online and obj.data is None:
+        need.append("data: the TensorDict of training rows (offline objectives)")
+    if bool(obj.online) != bool(online):
+        need.append(f"online={online} as registered (the Objective says online={obj.online})")
+    if need:
+        raise ValueError(f"objective {name!r} lacks what the finetune loop needs: " + "; ".join(need))
+    return obj
+
+
+def check_losses(name: str, losses: object) -> None:
+    """The first loss output of objective ``name``: a mapping with scalar ``loss_*`` entries."""
+    keys = [str(k) for k in losses.keys()] if hasattr(losses, "keys") else None
+    if keys is None:
+        raise ValueError(f"objective {name!r}: loss(batch) returned {type(losses).__name__}, expected a TensorDict")
+    terms = [k for k in keys if k.startswith("loss_")]
+    if not terms:
+        raise ValueError(f"objective {name!r}: loss(batch) has no loss_* entry (it has {sorted(keys)})")
+    bad = [k for k in terms if not (isinstance(losses[k], torch.Tensor) and losses[k].numel() == 1)]
+    if bad:
+        raise ValueError(f"objective {name!r}: loss(batch) entries {bad} must be scalar tensors")
 
 
 def make_objective(name: str, ctx: ObjectiveContext) -> Objective:
@@ -198,4 +267,4 @@ def make_objective(name: str, ctx: ObjectiveContext) -> Objective:
         if ctx.policy is None:
             raise ValueError(f"objective {name!r} trains from collected chains: it needs the policy (make_policy)")
         planner_step(ctx.policy)  # a TypeError for a policy that is not the planner step
-    return spec.build(ctx)
+    return check_objective(name, spec.build(ctx), spec.online)

@@ -74,7 +74,7 @@ class GroupRelativeAdvantage(nn.Module):
     ``group_id``. The advantage of step t is ``gamma^(T-1-t) * A`` for t < ``rl_steps`` (all T
     steps when None) and 0 after.
 
-    Example:
+    Examples:
         >>> reward = torch.tensor([[0., 1.], [0., 3.], [0., 2.], [0., 2.]])[..., None]
         >>> groups = torch.tensor([[0, 0], [0, 0], [1, 1], [1, 1]])
         >>> td = TensorDict({"group_id": groups, "next": {"reward": reward}}, batch_size=[4, 2])
@@ -191,7 +191,7 @@ class DPGRPOLoss(LossModule):
     ``ratio``, ``advantage_mean``, ``advantage_std``, ``reward_mean``, ``reward_std``, ``log_prob`` and
     ``reward_group_std`` (the mean within-group reward std, from :class:`GroupRelativeAdvantage`).
 
-    Example:
+    Examples:
         >>> # see tests/objectives/test_grpo.py and docs/dpgrpo.md for a full collector + loss loop
     """
 

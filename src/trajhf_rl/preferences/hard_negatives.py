@@ -81,7 +81,7 @@ def hard_negative_pairs(scenes: TensorDict, *, seed: int = 0, min_change: float 
     hard negative as ``pref.rejected`` (``pref.raw`` is the same negative); ``pref.kind`` int64
     indexes :data:`KINDS`. Rows are ordered by kind.
 
-    Example:
+    Examples:
         >>> from trajhf_rl.data.schema import empty_scenes
         >>> s = empty_scenes(2); s["ego", "state"][:, 0] = 20.0
         >>> s["future"][..., 0] = 24.0 * 0.5 * torch.arange(1, 9.0)  # faster than its current 20 m/s

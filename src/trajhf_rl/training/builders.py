@@ -2,7 +2,7 @@
 the regulariser's scene source and the collector (the objective comes from
 :func:`trajhf_rl.objectives.factory.make_objective`).
 
-Example:
+Examples:
     >>> cfg = {"grpo": {"num_scenes": 2, "group_size": 4, "shared_noise": True, "std_floor": 0.1,
     ...                 "train_encoder": False}}
     >>> env_kwargs(cfg)["num_scenes"], env_kwargs(cfg)["group_size"]
@@ -20,8 +20,8 @@ from torchrl.collectors import Collector
 
 from trajhf_rl.data.source import MixedSceneSource, SceneSource
 from trajhf_rl.envs.denoising import DenoisingEnv
-from trajhf_rl.envs.scene_cache import SceneCache
 from trajhf_rl.modules.policy import make_policy
+from trajhf_rl.modules.scene_cache import SceneCache
 
 
 def env_kwargs(cfg: dict) -> dict:

@@ -1,6 +1,6 @@
 """YAML configs with dotted ``key=value`` overrides (Hydra-style command lines, no Hydra needed).
 
-Example:
+Examples:
     >>> cfg = apply_overrides({"train": {"lr": 1e-3}}, ["train.lr=5e-4", "seed=3"])
     >>> cfg["train"]["lr"], cfg["seed"]
     (0.0005, 3)
@@ -9,6 +9,7 @@ Example:
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import yaml
@@ -45,22 +46,43 @@ def apply_overrides(
         if "=" not in ov:
             raise ConfigError(f"override {ov!r} is not of the form key=value")
         key, raw = ov.split("=", 1)
-        parts = key.strip().split(".")
-        strict_here = strict and not (len(parts) > 1 and parts[0] in open_sections)
-        node = cfg
-        for p in parts[:-1]:
-            if p not in node or not isinstance(node[p], dict):
-                if strict_here:
-                    raise ConfigError(f"override {ov!r}: no section '{p}'")
-                node[p] = {}
-            node = node[p]
-        if strict_here and parts[-1] not in node:
-            raise ConfigError(f"override {ov!r}: unknown key '{key}'")
-        value = parse_value(raw, ov)
-        if strict and parts[-1] in node:
-            value = _check_type(key.strip(), node[parts[-1]], value)
-        node[parts[-1]] = value
+        _set(cfg, key.strip(), parse_value(raw, ov), strict=strict, open_sections=open_sections, where=ov)
     return cfg
+
+
+def apply_settings(
+    cfg: dict, settings: Mapping, *, strict: bool = True, open_sections: tuple[str, ...] = ()
+) -> dict:
+    """Return a copy of ``cfg`` with ``settings`` applied: a mapping of dotted keys or nested sections
+    with Python values (no YAML parsing), checked as :func:`apply_overrides` checks its overrides.
+
+    Examples:
+        >>> apply_settings({"train": {"lr": 1e-3, "steps": 10}}, {"train": {"steps": 20}})["train"]
+        {'lr': 0.001, 'steps': 20}
+    """
+    from trajhf_rl.training.state import flatten_config
+
+    cfg = copy.deepcopy(cfg)
+    for key, value in flatten_config(dict(settings)).items():
+        _set(cfg, key, value, strict=strict, open_sections=open_sections, where=f"{key}={value!r}")
+    return cfg
+
+
+def _set(cfg: dict, key: str, value: object, *, strict: bool, open_sections: tuple[str, ...], where: str) -> None:
+    parts = key.split(".")
+    strict_here = strict and not (len(parts) > 1 and parts[0] in open_sections)
+    node = cfg
+    for p in parts[:-1]:
+        if p not in node or not isinstance(node[p], dict):
+            if strict_here:
+                raise ConfigError(f"override {where!r}: no section '{p}'")
+            node[p] = {}
+        node = node[p]
+    if strict_here and parts[-1] not in node:
+        raise ConfigError(f"override {where!r}: unknown key '{key}'")
+    if strict and parts[-1] in node:
+        value = _check_type(key, node[parts[-1]], value)
+    node[parts[-1]] = value
 
 
 def _check_type(key: str, default: object, value: object) -> object:
@@ -104,3 +126,24 @@ def load_config(path: str | Path, overrides: list[str] | None = None, open_secti
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML ({e})") from e
     return apply_overrides(cfg, overrides or [], strict=True, open_sections=tuple(open_sections))
+
+
+def resolve_config(
+    path: str | Path, cfg: Mapping | Sequence[str] | None = None, open_sections: tuple[str, ...] = ()
+) -> dict:
+    """The config a training entry point runs with: the defaults at ``path`` with ``cfg`` on top, where
+    ``cfg`` is ``None`` (the defaults), a list of ``key=value`` overrides (a command line) or a mapping
+    of dotted keys or nested sections (Python values). Unknown keys and values of the wrong type are a
+    :class:`ConfigError` naming the key.
+
+    Examples:
+        >>> from trajhf_rl.training.entrypoints import config_path
+        >>> resolve_config(config_path("pretrain"), {"train.steps": 7})["train"]["steps"]
+        7
+    """
+    if cfg is None or isinstance(cfg, Mapping):
+        base = load_config(path, [], open_sections=open_sections)
+        return apply_settings(base, cfg or {}, open_sections=tuple(open_sections))
+    if isinstance(cfg, str):
+        raise ConfigError(f"expected a list of key=value overrides or a mapping, got the string {cfg!r}")
+    return load_config(path, [str(a) for a in cfg], open_sections=open_sections)

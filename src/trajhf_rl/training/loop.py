@@ -1,6 +1,6 @@
 """The one optimisation step every recipe takes (pretraining, reward model, SL/DPO, RL, refresh).
 
-Example:
+Examples:
     >>> import torch
     >>> w = torch.nn.Parameter(torch.tensor([1.0]))
     >>> opt = torch.optim.SGD([w], lr=0.5)
@@ -11,19 +11,12 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 
 import torch
 
+from trajhf_rl.objectives.factory import total_loss  # noqa: F401  (the loss a step minimises)
 from trajhf_rl.training.distributed import DistInfo, average_gradients
-
-
-def total_loss(losses: Mapping[str, torch.Tensor]) -> torch.Tensor:
-    """The sum of a loss output's ``loss_*`` entries (TorchRL's convention; diagnostics are skipped)."""
-    terms = [v for k, v in losses.items() if str(k).startswith("loss_")]
-    if not terms:
-        raise ValueError(f"no loss_* entry among {sorted(map(str, losses.keys()))}")
-    return sum(terms[1:], terms[0])
 
 
 def optimizer_step(

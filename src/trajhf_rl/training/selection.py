@@ -9,7 +9,7 @@ pretrained weights themselves are the first candidate, so a run whose every chec
 bound exports the pretrained planner and says so (``selected_iteration`` 0). Model selection on
 validation data only; the test splits are scored after it (docs/dpgrpo.md, "Checkpoint selection").
 
-Example:
+Examples:
     >>> import torch
     >>> m = torch.nn.Linear(2, 1)
     >>> sel = CheckpointSelector(max_ratio=1.3)

@@ -14,7 +14,7 @@ import torch
 def unique_parameters(params) -> list[torch.nn.Parameter]:
     """``params`` as a list, refusing a parameter that appears twice (it would take two optimiser steps).
 
-    Example:
+    Examples:
         >>> lin = torch.nn.Linear(2, 2)
         >>> len(unique_parameters(lin.parameters()))
         2
@@ -97,7 +97,7 @@ def make_logger(kind: str, log_dir: str | Path, name: str = "logs"):
     """A TorchRL logger (``torchrl.record.loggers.get_logger``): ``csv`` (default), ``tensorboard``,
     ``wandb``, ``mlflow`` or ``trackio``; a missing backend is a one-line error with its install command.
 
-    Example:
+    Examples:
         >>> import tempfile
         >>> make_logger("csv", tempfile.mkdtemp()).__class__.__name__
         'CSVLogger'
@@ -132,7 +132,7 @@ class ResumeError(ValueError):
 def flatten_config(d: dict, prefix: str = "") -> dict:
     """Nested sections to dotted keys: ``{"grpo": {"lr": 1}}`` -> ``{"grpo.lr": 1}`` (dotted keys pass through).
 
-    Example:
+    Examples:
         >>> flatten_config({"grpo": {"lr": 1, "ppo.kl": 2}, "seed": 0})
         {'grpo.lr': 1, 'grpo.ppo.kl': 2, 'seed': 0}
     """
@@ -151,7 +151,7 @@ def record_config(out: str | Path, cfg: dict, *, force: bool = False) -> None:
     ``force``: then the run resumes and the file records both, the earlier configurations under
     ``"resumed_from"``. Keys that cannot change the result (threads, progress, logger) are ignored.
 
-    Example:
+    Examples:
         >>> import tempfile
         >>> d = Path(tempfile.mkdtemp()); record_config(d, {"lr": 1.0}); (d / "ckpt").mkdir()
         >>> (d / "ckpt" / "last.pt").write_bytes(b"")

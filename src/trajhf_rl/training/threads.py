@@ -9,7 +9,7 @@ run (the pipeline's own stages side by side, a user's browser, a CI neighbour).
 :class:`ThreadTuner` therefore times a few training steps with one thread and with all cores,
 keeps the faster for the next ``every`` steps, and probes again.
 
-Example:
+Examples:
     >>> from trajhf_rl.training.threads import apply_threads
     >>> apply_threads(1) is None  # a number: that many threads, nothing to tune
     True
@@ -48,7 +48,7 @@ class ThreadTuner:
     previous choice the interval doubles (up to ``8 * every``): on a steadily busy machine the probe
     of the slow setting, a few steps at several times the step time, is paid ever more rarely.
 
-    Example:
+    Examples:
         >>> clock = iter(float(t) for t in range(100))
         >>> chosen = []
         >>> tuner = ThreadTuner(2, every=5, probe=2, clock=lambda: next(clock), set_threads=chosen.append)

@@ -1,0 +1,127 @@
+"""``trajhf-rl train``, ``pipeline`` and ``safety-rounds``: the training entry points."""
+
+from __future__ import annotations
+
+import argparse
+
+from trajhf_rl import stages
+from trajhf_rl.cli.common import FRACTION, POS_FLOAT, POS_INT
+from trajhf_rl.training.entrypoints import ENTRY_POINTS
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Run a training entry point: ``trajhf-rl train finetune [key=value ...]`` (``--help``, ``--print-config``)."""
+    from trajhf_rl.training.entrypoints import entry_module, recipe_flags, run_entry, show_result
+
+    if recipe_flags(entry_module(args.recipe), args.overrides, prog=f"trajhf-rl train {args.recipe}"):
+        return 0
+    res = run_entry(args.recipe, list(args.overrides))
+    show_result({k: v for k, v in res.items() if k != "calibration"} if isinstance(res, dict) else res)
+    return 0
+
+
+def cmd_pipeline(args: argparse.Namespace) -> int:
+    from trajhf_rl import pipeline
+    from trajhf_rl.training.entrypoints import recipe_flags, show_logs
+
+    out = args.out or f"runs/pipeline-{args.style}"
+    argv = [f"style={args.style}", f"out={out}", *args.overrides]
+    if args.print_config:
+        recipe_flags(pipeline, ["--print-config", *argv])
+        return 0
+    show_logs()
+    pipeline.run_pipeline(argv)
+    return 0
+
+
+def _weights(items: list[str] | None) -> dict[str, float] | None:
+    """``--weight NAME=W`` items as {name: w} (None: the rounds' default weights)."""
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        name, eq, w = item.partition("=")
+        try:
+            out[name] = float(w)
+        except ValueError:
+            raise ValueError(f"--weight {item}: expected NAME=NUMBER, e.g. collision=2") from None
+        if not eq or not name:
+            raise ValueError(f"--weight {item}: expected NAME=NUMBER, e.g. collision=2")
+    return out
+
+
+def cmd_safety_rounds(args: argparse.Namespace) -> int:
+    res = stages.safety_rounds(
+        args.out,
+        args.base,
+        list(args.finetune_args),
+        rounds=args.rounds,
+        episodes=args.episodes,
+        keep_passing=args.keep_passing,
+        share=args.share,
+        weights=_weights(args.weight),
+        first_seed=args.seed,
+        suite=args.suite,
+        duration_s=args.duration,
+        k=args.k,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    for r in res["rounds"]:
+        h = r["hard_states"] or {}
+        print(
+            f"round {r['round']}: {h.get('kept')} hard states of {h.get('collected')} from {r['collected_with']} "
+            f"-> {r['finetune']}"
+        )
+    print(f"final planner: {res['model']}")
+    return 0
+
+
+def add_train_commands(sub) -> None:
+    pl = sub.add_parser("pipeline", help="the whole pipeline for one style (data .. finetuning .. report)")
+    pl.add_argument("--style", required=True)
+    pl.add_argument("--out", default=None, help="run folder (default runs/pipeline-STYLE)")
+    pl.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    pl.add_argument("overrides", nargs="*", help="config overrides key=value (trajhf_rl/configs/pipeline.yaml)")
+    pl.set_defaults(func=cmd_pipeline)
+
+    sr = sub.add_parser(
+        "safety-rounds",
+        help="closed-loop hardening of a finetuned planner: hard states, then finetunes that see them (docs/safety.md)",
+        description="Round r drives the planner of round r-1 (round 0: --base) in closed loop, keeps its hard states "
+        "(the scenes where not all K samples pass the collision / drivable-area / TTC checks, plus --keep-passing "
+        "of the rest) and runs the finetune recipe with FINETUNE_ARGS (key=value: the pretrained planner, data, "
+        "reward, ...), the safety terms and every round's hard states at --share of each RL batch.",
+    )
+    sr.add_argument("--base", required=True, help="the round-0 planner checkpoint (e.g. the DPGRPO finetune's model)")
+    sr.add_argument("--out", required=True, help="folder of the rounds (OUT/round{r}/states, OUT/round{r}/finetune)")
+    sr.add_argument("--rounds", type=POS_INT, default=2)
+    sr.add_argument("--episodes", type=POS_INT, default=100, help="closed-loop episodes per round")
+    sr.add_argument("--keep-passing", type=FRACTION, default=0.15)
+    sr.add_argument("--share", type=FRACTION, default=0.5, help="share of every RL batch drawn from the hard states")
+    sr.add_argument(
+        "--weight",
+        action="append",
+        default=[],
+        metavar="NAME=W",
+        help="a safety term's weight (repeat; default collision=2 ttc=1 drivable_area=1)",
+    )
+    sr.add_argument("--seed", type=int, default=100_000, help="first episode seed (round r: seed + (r-1) x episodes)")
+    sr.add_argument("--suite", default="highway")
+    sr.add_argument("--duration", type=POS_FLOAT, default=20.0)
+    sr.add_argument("--k", type=POS_INT, default=8)
+    sr.add_argument("--workers", type=POS_INT, default=1)
+    sr.add_argument("--quiet", action="store_true")
+    sr.add_argument("finetune_args", nargs="*", metavar="FINETUNE_ARGS", help="key=value of the finetune config")
+    sr.set_defaults(func=cmd_safety_rounds)
+
+    tr = sub.add_parser(
+        "train",
+        help="run a training entry point: pretrain | finetune | reward-model",
+        description="Run a training recipe with key=value overrides of its config. "
+        "`trajhf-rl train NAME --help` lists the recipe's keys and defaults; --print-config prints the "
+        "resolved config.",
+    )
+    tr.add_argument("recipe", choices=tuple(ENTRY_POINTS), help="which entry point")
+    tr.add_argument("overrides", nargs=argparse.REMAINDER, help="key=value overrides, --help, --print-config")
+    tr.set_defaults(func=cmd_train)

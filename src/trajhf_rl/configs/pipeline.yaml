@@ -1,0 +1,96 @@
+# The whole TrajHF pipeline for one driving style on generated highway data:
+#   trajhf-rl pipeline --style aggressive [--out DIR] [key=value ...]
+# Stages (each resumes; a finished stage is not redone): data, pretrain, mine, reward_model,
+# judge_model, finetune, evaluate, report.
+style: aggressive                   # aggressive | defensive | a user style in envs/styles (the target)
+out: runs/pipeline-aggressive
+seed: 0
+preset: null                        # a named budget from configs/presets (fast: the main job's; full: these defaults)
+until: null                         # stop after this stage (data | pretrain | mine | reward_model | judge_model | finetune)
+threads: auto                       # torch threads of every stage: auto times steps with 1 thread and with all cores
+                                    # and keeps the faster, again and again (trajhf_rl.training.threads): 2 threads
+                                    # alone, 1 beside another stage or a competing program (docs/pipeline.md)
+parallel: true                      # run independent stages side by side in a second process: the style and normal
+                                    # splits beside pretraining, the judge beside the reward model and finetuning
+device: cpu                         # every training stage (pretrain, reward models, finetune): cpu | cuda | auto
+amp: none                           # every training stage: none | bf16
+logger: csv                         # every training stage: csv | tensorboard | wandb | mlflow | trackio
+progress: true                      # the stages' progress bars (false: one line per stage)
+source: highway                     # highway (generated) | commonroad (recorded driving, e.g. NGSIM)
+commonroad_dir: ../shared/data/ngsim-commonroad   # for source=commonroad: a folder of CommonRoad XML files
+data:
+  setting: switch                   # switch: the paper's setting (docs/pipeline.md): the pretraining set mixes
+                                    # normal driving (70 %) with scenes whose ego drives normal through the history
+                                    # and aggressive / defensive after the key frame (15 % each), labels hidden; the
+                                    # style split has the same normal history with the target style's future.
+                                    # normal: normal driving only, the style split whole style episodes.
+                                    # mixture: whole episodes of each profile (the 2 s history gives the style away)
+  mixture: null                     # an explicit pretraining mixture (overrides the setting's), e.g. normal:1.0
+  commonroad_pretrain: normal       # source=commonroad: pretrain on the recorded scenes no style's rules select
+                                    # (normal), or on all recorded driving (all; the planner then already reads
+                                    # the style from the history, and D_p barely differs from its samples)
+  mixture_scenes: 3000              # pretraining set size
+  style_scenes: 2000                # target-style scenes (with the normal counterfactual, for mining)
+  normal_scenes: 1500               # normal driving: the regulariser's normal scenes (train), the checkpoint selection's
+                                    # normal figure (val) and the normal-episode test split (~150 scenes; with 500 its
+                                    # 52 test scenes let one lost scene move the minADE by 1.1x: docs/dpgrpo.md)
+  workers: 2
+pretrain:                           # any key of trajhf_rl/configs/pretrain.yaml: bare for its train section
+  steps: 2500                       # (steps -> train.steps), with its section otherwise (model.dim), or top-level
+  eval: {every: 1250}               # validations (100 scenes x 8 samples): two, the last on the exported model
+mine:
+  reject_below: 0.3                 # model rejection: drop scenes the planner covers (minADE@8, m)
+  split: all                        # source=commonroad: which split of the recordings to mine (all: the data are few)
+reward_model:                       # disjoint and q are the pipeline's; any other key goes to recipes/reward_model
+                                    # (bare for its reward_model section: epochs -> reward_model.epochs; autoencoder.epochs)
+  disjoint: true                    # fit the reward model on one half of D_p's recordings (OUT/dp_rm) and finetune
+                                    # on the other (OUT/dp_rl): RL rewards are out of sample (false: both on D_p)
+  epochs: 20                        # highway: validation accuracy is at 0.99-1.00 from the first epochs and only the
+                                    # validation loss still falls (early stopping ran 34-50 epochs); 20 keeps the main
+                                    # job within 10 minutes (docs/pipeline.md)
+  q:                                # planner samples x_raw per preference scene, by source
+    highway: 3                      # the paper's q
+    commonroad: 5                   # ~100 NGSIM preference scenes: 5 lifts the CV accuracy (docs/reward_model.md)
+judge_model:                        # the reward model's settings, then these (same keys)
+  epochs: 15                        # the judge only scores BOE; its validation accuracy plateaus within ~10 epochs
+finetune:                           # any key of trajhf_rl/configs/finetune.yaml: bare for its grpo section (lr ->
+                                    # grpo.lr), with its section otherwise (ppo.kl_coef, refresh.lr), or top-level
+                                    # (objective, device, amp, logger); docs/dpgrpo.md has the measurements behind
+                                    # these defaults
+  iterations: 80
+  num_scenes: 16
+  group_size: 8
+  lr: 1.0e-4
+  alpha: 0.1                        # regulariser weight (the paper's; on the KL it holds, 1.0 over-regularises: docs/results/experiment.md)
+  regularizer: kl                   # analytic per-step KL to the reference (bc: the paper's sampled BC)
+  regularizer_scenes: 16            # normal-driving scenes (OUT/data/normal, train split) in the regulariser's batch
+  reward_on: mean                   # reward of the noise-free last-step mean (sample: the paper's)
+  reward_form: sigmoid              # the reward model's score against the style ground truth's (raw: the paper's)
+  reward_temperature: 1.0
+  adv_std_floor: 0.05               # floor on the within-group reward std (0: the paper's)
+  rl_steps: 5                       # the policy gradient on the first 5 of the 10 denoising steps (the high-noise
+                                    # ones: which mode), the later ones held by the KL (null: all, the paper's)
+  refresh_steps: 0                  # supervised eps-MSE refresh on D_p after RL (the paper's is on; 0: RL alone)
+  lr_warmup: 20                     # linear lr warm-up: without it Adam's first steps jump the policy (docs/dpgrpo.md)
+  select:                           # checkpoint selection on validation splits (docs/dpgrpo.md): every 5 iterations
+    every: 5                        # (the policy swings with a ~10-iteration period), the best style-val EM ADE among
+    clip: null                      # the checks whose normal-driving minADE (the normal dataset's val scenes) is
+    max_ratio: 1.5                  # within 1.5x of the pretrained planner's: the normal test splits' goal
+safety_rounds:                      # closed-loop hardening after the finetune (docs/safety.md, "safety rounds"): each
+  rounds: 2                         # round drives the last round's planner (first: the finetune) in closed loop, keeps
+  episodes: 100                     # its hard states (the scenes where not all K samples pass the collision, drivable
+  keep_passing: 0.15                # area and TTC checks, plus keep_passing of the rest) and finetunes again from the
+  share: 0.5                        # pretrained planner with the safety terms at `weights` and every round's hard
+  weights: {collision: 2.0, ttc: 1.0, drivable_area: 1.0}   # states at `share` of each RL batch; rounds 0: none
+  duration_s: 20.0                  # planner-driven seconds per episode
+  workers: 2                        # closed-loop worker processes
+evaluate:
+  k: 8
+  max_scenes: 200                   # test scenes per split
+closed_loop:                        # the report's closed-loop table (docs/closed_loop.md): w/o FT and the finetuned
+  episodes: 10                      # planner drive the same seeded highway-env episodes; PDMS and its parts, and the
+  duration_s: 20.0                  # closed-loop style oracle against w/o FT (the target style's IDM/MOBIL profile
+  suite: highway                    # on the same episodes). A short run by default (about a minute on 2 workers);
+  workers: 2                        # the full run: closed_loop.episodes=50; 0 skips it
+  safety_select: true               # the finetuned planner drives twice: as is, and with safety selection of its K
+                                    # samples before the EM aggregation (docs/safety.md)

@@ -1,0 +1,292 @@
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tests.conftest import tiny_planner
+
+from trajhf_rl.data.dataset import stack_scenes, write_dataset
+from trajhf_rl.data.schema import SceneSchema
+from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.training import finetune as finetune_module
+from trajhf_rl.training.finetune import finetune
+
+REPO = Path(__file__).resolve().parents[2]
+RECIPE = REPO / "recipes" / "finetune" / "finetune.py"
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory, highway_scenes):
+    root = tmp_path_factory.mktemp("ft")
+    scenes = stack_scenes(highway_scenes[0], SceneSchema())
+    write_dataset(root / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
+    tiny_planner(scenes).save_pretrained(root / "pre")
+    return root
+
+
+def args(root, out, iters=4):
+    return [
+        f"pretrained={root / 'pre'}",
+        f"data={root / 'ds'}",
+        f"out={out}",
+        f"grpo.iterations={iters}",
+        "grpo.num_scenes=2",
+        "grpo.group_size=4",
+        "refresh.steps=3",
+        "refresh.batch_size=4",
+        "eval.every=2",
+        "eval.k=2",
+        "eval.max_scenes=4",
+        "eval.test_max_scenes=4",
+        "checkpoint.every=1",
+        "threads=1",
+        "progress=false",
+    ]
+
+
+def _recipe():
+    return finetune_module
+
+
+def test_finetune_runs_logs_and_keeps_pretrained(setup, tmp_path):
+    out = tmp_path / "run"
+    before = load_planner(setup / "pre").state_dict()
+    summary = finetune(args(setup, out))
+    for key in ("eval/min_ade", "eval/reward_mean", "test/min_ade", "test/min_fde", "test/reward_mean"):
+        assert key in summary["before"] and key in summary["after"]
+    logs = out / "logs" / "scalars"
+    for name in (
+        "train/reward_mean",
+        "train/kl_ref",
+        "train/loss_objective",
+        "train/loss_bc",
+        "time/collect",
+        "time/loss",
+        "refresh/loss",
+    ):
+        assert (logs / f"{name}.csv").is_file(), name
+    after = load_planner(out / "model").state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("net."))  # the denoiser moved
+    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("encoder."))  # encoders frozen
+    assert load_planner(setup / "pre").state_dict()["net.out.weight"].equal(before["net.out.weight"])
+
+
+def test_killed_finetune_resumes_and_finishes(setup, tmp_path, run_and_kill):
+    out = tmp_path / "killed"
+    a = args(setup, out, iters=30)
+    assert run_and_kill([sys.executable, str(RECIPE), *a], out / "ckpt" / "last.pt")
+    assert not (out / "summary.json").exists()
+    summary = finetune(a)
+    assert summary["iterations"] == 30 and (out / "model" / "model.safetensors").is_file()
+    steps = [int(r.split(",")[0]) for r in (out / "logs" / "scalars" / "train" / "reward_mean.csv").read_text().split()]
+    assert steps == list(range(1, 31))  # every iteration logged exactly once
+    assert json.loads((out / "summary.json").read_text())["refresh_steps"] == 3
+
+
+def test_bad_objective_and_reward(setup, tmp_path):
+    with pytest.raises(ValueError, match="objective must be one of"):
+        finetune([*args(setup, tmp_path / "x"), "objective=a2c"])
+    with pytest.raises(ValueError, match="unknown reward"):
+        finetune([*args(setup, tmp_path / "y"), "reward=speed"])
+
+
+def test_refresh_runs_without_rl_iterations(setup, tmp_path):
+    out = tmp_path / "sl"
+    before = load_planner(setup / "pre").state_dict()
+    summary = finetune([*args(setup, out, iters=0)])
+    assert summary["iterations"] == 0 and summary["refresh_steps"] == 3
+    after = load_planner(out / "model").state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("net."))
+    assert (out / "logs" / "scalars" / "refresh" / "loss.csv").read_text().count("\n") == 3
+
+
+@pytest.mark.parametrize("objective", ["ppo", "dpo", "sl"])
+def test_other_objectives_are_one_config_change(setup, tmp_path, objective):
+    out = tmp_path / objective
+    before = load_planner(setup / "pre").state_dict()
+    summary = finetune(
+        [*args(setup, out, iters=2), f"objective={objective}", "offline.steps=3", "offline.batch_size=4"]
+    )
+    assert summary["objective"] == objective and "test/min_ade" in summary["after"]
+    after = load_planner(out / "model").state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("net."))
+    assert json.loads((out / "model" / "config.json").read_text())["objective"] == objective
+
+
+def test_ppo_critic_warmup_leaves_the_policy_unchanged(setup, tmp_path):
+    out = tmp_path / "warm"
+    before = load_planner(setup / "pre").state_dict()
+    a = args(setup, out, iters=2)
+    a = [x for x in a if not x.startswith("refresh.steps")] + [
+        "refresh.steps=0",
+        "objective=ppo",
+        "ppo.critic_warmup=2",
+    ]
+    finetune(a)
+    after = load_planner(out / "model").state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # only the critic trained
+    state = torch.load(out / "ckpt" / "last.pt", weights_only=False)
+    assert state["objective"]["modules"]["critic"] is not None
+
+
+def test_data_fraction_subsets_the_train_split(setup, tmp_path):
+    with pytest.raises(ValueError, match=r"data_fraction must be in \(0, 1\]"):
+        finetune([*args(setup, tmp_path / "bad"), "data_fraction=0"])
+    s = finetune([*args(setup, tmp_path / "half", iters=1), "data_fraction=0.5"])
+    assert "test/min_ade" in s["after"]
+
+
+def test_style_selects_inputs_from_a_pipeline_folder(setup, tmp_path):
+    """style=S with pipeline=DIR/{style} picks the pretrained planner, D_p and the evaluation split."""
+    import shutil
+
+    pipe = tmp_path / "pipe-aggressive"
+    (pipe / "pretrain").mkdir(parents=True)
+    shutil.copytree(setup / "pre", pipe / "pretrain" / "model")
+    shutil.copytree(setup / "ds", pipe / "dp")
+    (pipe / "data").mkdir()
+    shutil.copytree(setup / "ds", pipe / "data" / "aggressive")
+    a = [x for x in args(setup, tmp_path / "run", iters=1) if not x.startswith(("pretrained=", "data="))]
+    s = finetune([*a, f"pipeline={tmp_path / 'pipe-{style}'}", "style=aggressive"])
+    cfg = json.loads((tmp_path / "run" / "config.resolved.json").read_text())
+    assert cfg["pretrained"] == str(pipe / "pretrain" / "model") and cfg["data"] == str(pipe / "dp")
+    assert cfg["eval_data"] == str(pipe / "data" / "aggressive") and "test/min_ade" in s["after"]
+    with pytest.raises(FileNotFoundError, match="reward_model: not given"):
+        finetune([*a, f"pipeline={tmp_path / 'pipe-{style}'}", "style=aggressive", "reward=rm"])
+    with pytest.raises(FileNotFoundError, match="pretrained: not given"):
+        finetune([*a, f"pipeline={tmp_path / 'pipe-{style}'}", "style=defensive"])
+    with pytest.raises(ValueError, match="set pretrained=, data= or style= with a pipeline folder"):
+        finetune([*a, "pipeline=null"])
+
+
+def test_checkpoint_selection_exports_the_selected_check(setup, tmp_path):
+    """With select.every the exported weights are those of the check the selector kept (here the
+    pretrained ones: max_ratio 1.0 and a normal figure that any move of the weights changes)."""
+    import json as _json
+
+    out = tmp_path / "sel"
+    a = [*args(setup, out, iters=4), "refresh.steps=0", "select.every=2", f"select.normal_data={setup / 'ds'}"]
+    summary = finetune(a)
+    sel = summary["selection"]
+    assert [c["iteration"] for c in sel["checks"]] == [0, 2, 4]
+    assert sel["selected_iteration"] in (0, 2, 4)
+    kept = [c for c in sel["checks"] if c["kept"]][-1]
+    assert kept["iteration"] == sel["selected_iteration"] and kept["eligible"]
+    assert all(c["normal"] <= sel["normal_bound"] + 1e-9 for c in sel["checks"] if c["eligible"])
+    # the export is the selected check's weights: the same check run again on them gives its figures
+    out2 = tmp_path / "sel0"
+    summary0 = finetune(
+        [
+            *args(setup, out2, iters=0),
+            "refresh.steps=0",
+            "select.every=2",
+            f"select.normal_data={setup / 'ds'}",
+            f"pretrained={out / 'model'}",
+        ]
+    )
+    first = summary0["selection"]["checks"][0]
+    assert first["style"] == pytest.approx(kept["style"], rel=1e-5)
+    assert first["normal"] == pytest.approx(kept["normal"], rel=1e-5)
+    assert _json.loads((out / "summary.json").read_text())["selection"]["selected_iteration"] == kept["iteration"]
+
+
+def test_checkpoint_selection_needs_normal_data(setup, tmp_path):
+    with pytest.raises(ValueError, match="select.normal_data"):
+        finetune([*args(setup, tmp_path / "x", iters=2), "select.every=1"])
+    with pytest.raises(ValueError, match="select.metric"):
+        finetune(
+            [
+                *args(setup, tmp_path / "y", iters=2),
+                "select.every=1",
+                f"select.normal_data={setup / 'ds'}",
+                "select.metric=fde",
+            ]
+        )
+
+
+def test_safety_weights_wrap_the_reward_and_log_the_terms(setup, tmp_path):
+    from trajhf_rl.data.schema import empty_scenes
+    from trajhf_rl.safety import SafetyReward
+    from trajhf_rl.training.config import load_config
+
+    recipe = _recipe()
+    cfg = load_config(recipe.DEFAULT_CONFIG, ["reward=ade", "safety.collision=2.0", "safety.ttc=0"])
+    reward = recipe.make_reward(cfg)
+    assert isinstance(reward, SafetyReward) and set(reward.terms) == {"collision"}
+    td = empty_scenes(2)
+    t = torch.arange(1, 9.0) * 0.5
+    td["trajectory"] = torch.stack([torch.stack([20 * t, 0 * t, 0 * t], -1)] * 2)
+    td["future"] = td["trajectory"].clone()
+    td["agents", "mask"][1, 0] = True  # a stopped car in the plan's path of scene 1
+    td["agents", "pose"][1, 0] = torch.tensor([40.0, 0.0, 0.0])
+    td["agents", "size"][1, 0] = torch.tensor([5.0, 2.0])
+    assert torch.allclose(reward(td), torch.tensor([0.0, -2.0]))  # -ADE 0, minus the collision weight
+    assert not isinstance(recipe.make_reward(load_config(recipe.DEFAULT_CONFIG, ["reward=ade"])), SafetyReward)
+
+    out = tmp_path / "run"
+    recipe.finetune([*args(setup, out), "safety.collision=1.0", "safety.comfort=0.5"])
+    logs = out / "logs" / "scalars"
+    for name in ("train/safety_style", "train/safety_collision", "train/safety_comfort"):
+        assert (logs / f"{name}.csv").is_file(), name
+
+
+def test_lr_warmup_ramps_the_learning_rate_linearly(setup, tmp_path):
+    import csv
+
+    out = tmp_path / "warm"
+    finetune([*args(setup, out, iters=4), "refresh.steps=0", "grpo.lr=1e-4", "grpo.lr_warmup=3"])
+    with open(out / "logs" / "scalars" / "train" / "lr.csv") as f:
+        lrs = [float(row[1]) for row in csv.reader(f)]
+    assert lrs == pytest.approx([1e-4 / 3, 2e-4 / 3, 1e-4, 1e-4])  # (i + 1) / 3 of lr, then lr
+
+
+def test_checkpoint_selection_normal_figure_clipped_or_plain(setup, tmp_path):
+    """select.clip null scores the plain mean minADE on the normal scenes, which is at least the clipped one."""
+    common = [*args(setup, tmp_path / "c", iters=0), "refresh.steps=0", "select.every=1"]
+    common.append(f"select.normal_data={setup / 'ds'}")
+    clipped = finetune([*common, "select.clip=0.01"])["selection"]["checks"][0]["normal"]
+    plain = finetune([*common[:2], f"out={tmp_path / 'p'}", *common[3:], "select.clip=null"])
+    plain = plain["selection"]["checks"][0]["normal"]
+    assert clipped <= 0.01 + 1e-9 < plain
+
+
+def test_extra_rl_scenes_join_the_batch_scored_by_the_safety_terms(setup, tmp_path):
+    from trajhf_rl.envs.rewards import SceneWeightedReward
+    from trajhf_rl.safety import SafetyReward
+    from trajhf_rl.training.config import load_config
+
+    recipe = _recipe()
+    cfg = load_config(recipe.DEFAULT_CONFIG, ["reward=ade", f"grpo.extra_data={setup / 'ds'}", "safety.collision=1"])
+    reward = recipe.make_reward(cfg)
+    assert isinstance(reward, SafetyReward) and isinstance(reward.reward, SceneWeightedReward)
+
+    out = tmp_path / "run"
+    base = args(setup, out, iters=2)
+    recipe.finetune([*base, f"grpo.extra_data={setup / 'ds'}", "grpo.extra_share=0.5", "safety.collision=1.0"])
+    assert (out / "model" / "model.safetensors").is_file()
+    assert (out / "logs" / "scalars" / "train" / "safety_collision.csv").is_file()
+    with pytest.raises(ValueError, match="both must be at least 1"):  # 0.1 of 2 scenes: no extra scene
+        recipe.finetune(
+            [*args(setup, tmp_path / "r2", iters=1), f"grpo.extra_data={setup / 'ds'}", "grpo.extra_share=0.1"]
+        )
+
+
+def test_a_list_of_extra_datasets_joins_their_splits(setup):
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.training.builders import make_rl_source
+    from trajhf_rl.training.config import load_config
+
+    recipe = _recipe()
+    ds = SceneDataset(setup / "ds")
+    train = ds.split("train")
+    one = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data={setup / 'ds'}", "grpo.num_scenes=4"])
+    two = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data=[{setup / 'ds'},{setup / 'ds'}]", "grpo.num_scenes=4"])
+    assert two["grpo"]["extra_data"] == [str(setup / "ds")] * 2
+    src_one = make_rl_source(one, train, SceneSchema())
+    src_two = make_rl_source(two, train, SceneSchema())
+    assert src_two.extra.batch_size[0] == 2 * src_one.extra.batch_size[0] == 2 * train.batch_size[0]
+    assert (src_two.extra["ego", "state"] == torch.cat([train["ego", "state"]] * 2)).all()
+    bad = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data=[{setup / 'ds'},{setup / 'missing'}]"])
+    with pytest.raises(Exception, match="missing"):
+        make_rl_source(bad, train, SceneSchema())

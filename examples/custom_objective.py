@@ -40,7 +40,7 @@ summary = finetune(
         "data": data,
         "out": out,
         "objective": objective,
-        "grpo": {"iterations": steps, "num_scenes": 2, "group_size": 4},
+        "online": {"iterations": steps, "num_scenes": 2, "group_size": 4},
         "offline": {"steps": steps, "batch_size": 4},
         "refresh": {"steps": 0},
         "eval": {"every": steps, "k": 2, "max_scenes": 4, "test_max_scenes": 4},

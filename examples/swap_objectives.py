@@ -23,7 +23,7 @@ name = sys.argv[3] if len(sys.argv) > 3 else "grpo"
 iterations = int(sys.argv[4]) if len(sys.argv) > 4 else 5
 torch.set_num_threads(1)
 
-cfg = load_config(config_path("finetune"), ["grpo.num_scenes=4", "grpo.regularizer=kl"])
+cfg = load_config(config_path("finetune"), ["online.num_scenes=4", "grpo.regularizer=kl"])
 planner = load_planner(checkpoint)
 for p in planner.encoder.parameters():  # finetune the denoiser only
     p.requires_grad_(False)

@@ -63,7 +63,7 @@ def test_pipeline_end_to_end_and_resume(tiny_run):
     card = json.loads((rd / "states" / "card.json").read_text())
     assert card["hard_states"]["kept"] == card["hard_states"]["collected"] == card["num_scenes"]  # keep_passing 1
     cfg = json.loads((rd / "finetune" / "config.resolved.json").read_text())
-    assert cfg["grpo"]["extra_data"] == [str(rd / "states")] and cfg["safety"]["collision"] == 2.0
+    assert cfg["online"]["extra_data"] == [str(rd / "states")] and cfg["safety"]["collision"] == 2.0
     for key in ("aggressive", "normal"):
         split = res["splits"][key]
         assert {"w/o FT", name} <= set(split) and 0 <= split[name]["boe_oracle"] <= 1
@@ -162,9 +162,9 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "rl_nofloor: {name: RL no floor, set: {grpo.adv_std_floor: 0.0}}, rl_last: {name: RL last, last_of: rl_alone}, "
         "rl_rounds: {name: RL rounds, after: rl_alone, seeds: 1, "
         "rounds: {rounds: 1, episodes: 1, keep_passing: 1.0, duration_s: 1.0}}}",
-        "rl.grpo.iterations=2",
-        "rl.grpo.num_scenes=2",
-        "rl.grpo.group_size=2",
+        "rl.online.iterations=2",
+        "rl.online.num_scenes=2",
+        "rl.online.group_size=2",
         "rl.grpo.regularizer_scenes=2",
         "ablations={floor: {base: rl_alone, plot: floor, points: {'0.05': {grpo.adv_std_floor: 0.05}, "
         "'0': {grpo.adv_std_floor: 0.0}}}}",
@@ -194,7 +194,8 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     assert (rr / "model").resolve() == (rr / "rounds" / "round1" / "finetune" / "model").resolve()
     rcfg = json.loads((rr / "rounds" / "round1" / "finetune" / "config.resolved.json").read_text())
     base_cfg = json.loads((out / "runs" / "aggressive" / "rl_alone" / "seed0" / "config.resolved.json").read_text())
-    assert rcfg["grpo"]["extra_data"] == [str(rr / "rounds" / "round1" / "states")] and rcfg["safety"]["collision"] == 2
+    assert rcfg["online"]["extra_data"] == [str(rr / "rounds" / "round1" / "states")]
+    assert rcfg["safety"]["collision"] == 2
     assert rcfg["grpo"]["alpha"] == base_cfg["grpo"]["alpha"] and rcfg["seed"] == base_cfg["seed"] == 0
     assert cl["planners"]["RL last seed0"]["checkpoint"].endswith("rl_alone/seed0/last_model")
     assert "toward_all" in cl["style"]["oracle"]["RL alone seed1"]
@@ -252,9 +253,9 @@ ONE_TINY_RL_ROW = [
     "seeds=1",
     "workers=1",
     "rows={rl_alone: {name: RL alone}}",
-    "rl.grpo.iterations=1",
-    "rl.grpo.num_scenes=2",
-    "rl.grpo.group_size=2",
+    "rl.online.iterations=1",
+    "rl.online.num_scenes=2",
+    "rl.online.group_size=2",
     "rl.grpo.regularizer_scenes=2",
 ]
 
@@ -361,7 +362,7 @@ def test_finetune_section_is_forwarded_whole():
         normal_data=Path("N"),
     )
     assert out == [
-        "grpo.lr=0.0003",
+        "train.lr=0.0003",
         "refresh.steps=5",
         "ppo.kl_coef=0.2",
         "objective=ppo",
@@ -480,3 +481,18 @@ def test_experiment_styles_run_apart_merge_through_records(tiny_run, tmp_path, m
     monkeypatch.setattr(exp, "code_key", lambda: "another-code-version")
     with pytest.raises(ValueError, match="code_key is .*'another-code-version'"):
         exp.main([*common, f"out={tmp_path / 'b'}", "run_styles=[aggressive@b]"])
+
+
+def test_a_run_folder_is_not_resumed_with_another_config(tmp_path):
+    """The first run records its config in OUT/pipeline.json; a later run into the same folder with other
+    stage settings (another preset, say) is refused naming the keys, unless force_resume; the keys of how
+    it runs or reports (threads, until, evaluate, ...) may change."""
+    cfg = pipeline_module.effective_config(["style=aggressive", f"out={tmp_path}", "preset=fast"])
+    pipeline_module.check_resume(tmp_path, cfg)
+    assert json.loads((tmp_path / "pipeline.json").read_text())["preset"] == "fast"
+    again = pipeline_module.effective_config(["style=aggressive", f"out={tmp_path}", "preset=fast", "until=pretrain"])
+    pipeline_module.check_resume(tmp_path, {**again, "threads": 1, "evaluate": {"k": 4}})
+    full = pipeline_module.effective_config(["style=aggressive", f"out={tmp_path}", "preset=full"])
+    with pytest.raises(ValueError, match=r"another config \(data.mixture_scenes \(2000 -> 3000\).*force_resume=true"):
+        pipeline_module.check_resume(tmp_path, full)
+    pipeline_module.check_resume(tmp_path, {**full, "force_resume": True})

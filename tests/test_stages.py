@@ -12,8 +12,8 @@ from trajhf_rl import stages
     [
         ({"rounds": 0}, [], "rounds >= 1"),
         ({"episodes": 0}, [], "episodes >= 1"),
-        ({}, ["out=somewhere"], "sets out, grpo.extra_data and grpo.extra_share itself"),
-        ({}, ["grpo.extra_share=0.3"], "sets out, grpo.extra_data and grpo.extra_share itself"),
+        ({}, ["out=somewhere"], "sets out, online.extra_data and online.extra_share itself"),
+        ({}, ["online.extra_share=0.3"], "sets out, online.extra_data and online.extra_share itself"),
         ({"weights": {"speeding": 1.0}}, [], r"weights \['speeding'\]"),
     ],
 )

@@ -78,13 +78,17 @@ def finetune_args(cfg: dict, style: str, objective: str, seed: int, out: Path, e
 
 
 def rl_settings(cfg: dict, style: str, objective: str = "grpo") -> dict:
-    """The finetune settings every run of a style shares: ``rl``, then, for DPGRPO rows, the target
-    style file's ``finetune`` section (the DPGRPO settings measured for that style), as recipe keys."""
-    from trajhf_rl.data.profiles import style_settings
-    from trajhf_rl.training.entrypoints import finetune_keys
+    """The finetune settings every run of a style shares: the pipeline's finetune recipe (its config's
+    ``finetune`` section), ``rl``, then, for DPGRPO rows, the target style file's ``finetune`` section
+    (the DPGRPO settings measured for that style), as finetune keys."""
+    import yaml
 
+    from trajhf_rl.data.profiles import style_settings
+    from trajhf_rl.training.entrypoints import config_path, finetune_keys
+
+    recipe = finetune_keys(yaml.safe_load(config_path("pipeline").read_text())["finetune"])
     own = finetune_keys(style_settings(style_entry(cfg, style)[1], "finetune")) if objective == "grpo" else {}
-    return {**flatten(cfg.get("rl") or {}), **own}
+    return {**recipe, **finetune_keys(cfg.get("rl") or {}), **own}
 
 
 def flatten(d: dict) -> dict:
@@ -646,7 +650,7 @@ def ablation_plot(points: list[tuple[float, dict]], xlabel: str, path: Path, log
 def main(argv: list[str] | None = None) -> dict:
     from trajhf_rl.training.config import load_config
 
-    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
+    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv, open_sections=("rl",))  # rl: finetune keys
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     run_styles = list(cfg.get("run_styles") or cfg["styles"])
@@ -770,7 +774,7 @@ def main(argv: list[str] | None = None) -> dict:
         tags = ["wo_ft", *[t for t in cfg["rows"] if style in row_spec(cfg, t)["styles"]]]
         names = {"wo_ft": WO_FT}
         for t in tags[1:]:
-            iters = flatten(row_spec(cfg, t)["set"]).get("grpo.iterations")
+            iters = flatten(row_spec(cfg, t)["set"]).get("online.iterations")
             names[t] = shown_name(row_spec(cfg, t)["name"], group(style, t), None if iters is None else int(iters))
         splits = (
             ("style", f"{target} (style)"),

@@ -17,38 +17,19 @@ run_styles: null                    # the styles this invocation runs (null: all
                                     # their records (same code and config), e.g. one style per session
 records: null                       # e.g. docs/results/records/experiment: each run style's raw results
                                     # (STYLE.json: evaluations, closed loop, reward-model lines, run times)
-rl:                                 # every finetune run (any recipes/finetune key): the pipeline's DPGRPO defaults;
-                                    # a style file's `finetune` section (envs/styles) then sets what was measured for
-                                    # that style (alpha 0.4 for both), and a row's or point's `set`
-                                    # comes last
-  grpo:
-    lr: 1.0e-4
-    alpha: 0.1                      # the KL weight of a style without its own (the sweep below: style vs normal split)
-    iterations: 80
-    num_scenes: 16
-    group_size: 8
-    regularizer: kl
-    regularizer_scenes: 16          # from the style folder's data/normal train split
-    reward_on: mean
-    reward_form: sigmoid
-    reward_temperature: 1.0
-    adv_std_floor: 0.05
-    rl_steps: 5                     # the policy gradient on the first 5 of the 10 denoising steps
-    lr_warmup: 20                   # linear lr warm-up over the first 20 iterations (Adam's first steps: docs/dpgrpo.md)
-  refresh: {steps: 0}
-  select: {every: 5, clip: null, max_ratio: 1.5}   # checkpoint selection on validation splits, every objective: the
-                                    # best style-val EM ADE among the checks whose normal-driving minADE is within
-                                    # 1.5x of the pretrained planner's (docs/dpgrpo.md)
-  ppo: {kl_coef: 0.1}
-  dpo: {beta: 50.0}
+rl: {}                              # every finetune run: the pipeline's finetune recipe (the finetune section of
+                                    # trajhf_rl/configs/pipeline.yaml, with its checkpoint selection and RL alone),
+                                    # then these overrides (any finetune key), then a style file's `finetune` section
+                                    # (envs/styles: what was measured for that style) for the DPGRPO rows, and a
+                                    # row's or point's `set` last
 rows:                               # the comparison rows besides w/o FT: name, objective, overrides of `rl`
                                     # (optional `seeds: N` / `styles: [...]`: a row run on fewer; `last_of: ROW`:
                                     # that row's runs, their last iterate instead of the selected weights)
   rl_alone: {name: RL alone, objective: grpo}
   rl_refresh: {name: RL + refresh, objective: grpo, set: {refresh.steps: 50}}
-  refresh_only: {name: refresh only, objective: grpo, set: {grpo.iterations: 0, refresh.steps: 50}}
+  refresh_only: {name: refresh only, objective: grpo, set: {online.iterations: 0, refresh.steps: 50}}
   sl: {name: SL, objective: sl, set: {offline.steps: 80}}        # RL alone's gradient steps and lr
-  sl_refresh: {name: SL (refresh budget), objective: sl, set: {offline.steps: 50, offline.batch_size: 64, grpo.lr: 5.0e-5}}
+  sl_refresh: {name: SL (refresh budget), objective: sl, set: {offline.steps: 50, offline.batch_size: 64, train.lr: 5.0e-5}}
                                     # the refresh's steps, batch and lr (refresh only's budget, with the selection)
   ppo: {name: PPO, objective: ppo}
   dpo: {name: DPO, objective: dpo, set: {offline.steps: 80}}
@@ -75,13 +56,13 @@ ablations:                          # each point: the base row with these overri
     base: rl_alone
     styles: [aggressive]
     seeds: 1
-    points: {sigmoid: {grpo.reward_form: sigmoid}, raw: {grpo.reward_form: raw}, peak: {grpo.reward_form: peak}}
+    points: {sigmoid: {reward_form: sigmoid}, raw: {reward_form: raw}, peak: {reward_form: peak}}
   reward_on:
     title: reward on
     base: rl_alone
     styles: [aggressive]
     seeds: 1
-    points: {mean: {grpo.reward_on: mean}, sample: {grpo.reward_on: sample}}
+    points: {mean: {online.reward_on: mean}, sample: {online.reward_on: sample}}
   std_floor:
     title: group std floor
     base: rl_alone
@@ -120,10 +101,10 @@ ablations:                          # each point: the base row with these overri
     seeds: 1
     points:
       default: {}
-      lr 3e-4: {grpo.lr: 3.0e-4}
-      no lr warm-up: {grpo.lr_warmup: 0}
+      lr 3e-4: {train.lr: 3.0e-4}
+      no lr warm-up: {online.lr_warmup: 0}
       policy gradient on all 10 steps: {grpo.rl_steps: null}
-      160 iterations: {grpo.iterations: 160}
+      160 iterations: {online.iterations: 160}
       with the 50-step refresh: {refresh.steps: 50}   # the `RL + refresh` row's seed-0 runs
   paper:
     title: the paper's DPGRPO
@@ -132,8 +113,8 @@ ablations:                          # each point: the base row with these overri
     seeds: 1
     points:
       ours: {}
-      paper: {grpo.regularizer: bc, grpo.alpha: 0.1, grpo.regularizer_scenes: 0, grpo.reward_on: sample,
-              grpo.reward_form: raw, grpo.adv_std_floor: 0.0, grpo.rl_steps: null}
+      paper: {grpo.regularizer: bc, grpo.alpha: 0.1, grpo.regularizer_scenes: 0, online.reward_on: sample,
+              reward_form: raw, grpo.adv_std_floor: 0.0, grpo.rl_steps: null}
 closed_loop:                        # the rows' planners driven in closed loop, every seed, beside w/o FT, with the
                                     # style oracle toward the target (docs/closed_loop.md); rows: [] skips it
   rows: [rl_alone, rl_safety, rl_rounds, sl, ppo, dpo]   # those of these rows the experiment runs (a last_of row

@@ -63,8 +63,8 @@ def one_seed(args: argparse.Namespace, run: Path, here: Path, fa: list[str], rou
             [
                 *fa,
                 f"out={ft}",
-                f"grpo.extra_data=[{','.join(str(p) for p in states)}]",
-                f"grpo.extra_share={args.share}",
+                f"online.extra_data=[{','.join(str(p) for p in states)}]",
+                f"online.extra_share={args.share}",
                 *(f"safety.{name}={w}" for name, w in stages.SAFETY_WEIGHTS.items()),
             ],
         )

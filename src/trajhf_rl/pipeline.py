@@ -33,7 +33,7 @@ from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.stages import MIXTURE
 from trajhf_rl.training import config as _config
 from trajhf_rl.training.config import load_config
-from trajhf_rl.training.entrypoints import config_path, finetune_keys, recipe_keys
+from trajhf_rl.training.entrypoints import FINETUNE_BARE, config_path, finetune_keys, recipe_keys
 from trajhf_rl.training.state import flatten_config
 from trajhf_rl.training.threads import apply_threads
 
@@ -253,7 +253,7 @@ def check_stage_sections(cfg: dict) -> None:
         ("pretrain", "pretrain", "train", cfg["pretrain"]),
         ("reward_model", "reward_model", "reward_model", rm_section),
         ("judge_model", "reward_model", "reward_model", {**rm_section, **(cfg.get("judge_model") or {})}),
-        ("finetune", "finetune", "grpo", cfg["finetune"]),
+        ("finetune", "finetune", FINETUNE_BARE, cfg["finetune"]),
     )
     from trajhf_rl.safety import SAFETY_TERMS
 
@@ -282,6 +282,42 @@ def stage_overrides(cfg: dict, recipe: str, bare: str, section: dict, *, device_
     return [f"{k}={'null' if v is None else v}" for k, v in keys.items()]
 
 
+# the keys that say how a run is carried out or reported, not what its stages produce: a folder may be
+# resumed with other values of these (the evaluation and the report are redone on every run)
+RUN_KEYS = ("out", "until", "threads", "parallel", "device", "amp", "logger", "progress", "evaluate", "closed_loop")
+
+
+def check_resume(out: Path, cfg: dict) -> None:
+    """Refuse to resume a run folder whose stages were produced with another config (say the ``fast``
+    preset's folder with the full recipe): the first run records its config in ``OUT/pipeline.json``;
+    a later run into the same folder must agree on every key but ``RUN_KEYS``, or set
+    ``force_resume=true`` (the stages already done are then kept as they are)."""
+    import json
+
+    path = out / "pipeline.json"
+    mine = {k: v for k, v in cfg.items() if k not in RUN_KEYS and k != "force_resume"}
+    mine = json.loads(jsonio.dumps(mine))  # as stored (tuples as lists, paths as text)
+    if path.is_file():
+        theirs = json.loads(path.read_text())
+        differ = sorted(
+            k
+            for k in flatten_config(mine).keys() | flatten_config(theirs).keys()
+            if flatten_config(mine).get(k) != flatten_config(theirs).get(k)
+        )
+        if differ and not cfg.get("force_resume"):
+            shown = ", ".join(
+                f"{k} ({flatten_config(theirs).get(k)!r} -> {flatten_config(mine).get(k)!r})" for k in differ[:6]
+            )
+            raise ValueError(
+                f"{out}: its stages were run with another config ({shown}{', ...' if len(differ) > 6 else ''}); "
+                "use another --out, or force_resume=true to keep the stages already done"
+            )
+        if not differ:
+            return
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(jsonio.dumps(mine, indent=2))
+
+
 def run_pipeline(cfg: Mapping | Sequence[str] | None = None) -> dict:
     """Run the whole pipeline for ``cfg["style"]`` into ``cfg["out"]`` (each stage skipped when its output
     exists) and return the report's results; ``cfg``: overrides of the pipeline config
@@ -307,7 +343,7 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
     StyleProfile.load(str(cfg["style"]))  # an unknown style is refused before any stage runs
     apply_threads(cfg["threads"])  # this process: the evaluation ("auto": one thread; the stages tune their own)
     out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"]).strip().lower()
-    out.mkdir(parents=True, exist_ok=True)
+    check_resume(out, cfg)
     d, log = out / "data", {"_until": cfg.get("until")}
     dc = cfg["data"]
     progress = bool(cfg.get("progress", True))
@@ -493,7 +529,7 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
         f"reward_model={rm / 'model'}",
         f"threads={th}",
         f"seed={seed}",
-        *stage_overrides(cfg, "finetune", "grpo", {}, device_key="device", amp_key="amp"),
+        *stage_overrides(cfg, "finetune", FINETUNE_BARE, {}, device_key="device", amp_key="amp"),
         *finetune_overrides(fc, normal_data=d / "normal"),
     ]
     _stage("finetune", ft / "summary.json", lambda: stages.train("finetune", [*ft_args, f"out={ft}"]), log)
@@ -745,4 +781,3 @@ def report_markdown(res: dict) -> str:
             "",
         ]
     return "\n".join(lines)
-

@@ -215,8 +215,8 @@ def safety_rounds(
 
     if rounds < 1 or episodes < 1:
         raise ValueError(f"safety rounds need rounds >= 1 and episodes >= 1, got {rounds} and {episodes}")
-    if any(a.startswith(("out=", "grpo.extra_data=", "grpo.extra_share=")) for a in finetune_args):
-        raise ValueError("safety_rounds sets out, grpo.extra_data and grpo.extra_share itself; leave them out")
+    if any(a.startswith(("out=", "online.extra_data=", "online.extra_share=")) for a in finetune_args):
+        raise ValueError("safety_rounds sets out, online.extra_data and online.extra_share itself; leave them out")
     out, planner = Path(out), Path(base)
     weights = dict(SAFETY_WEIGHTS if weights is None else weights)
     unknown = sorted(set(weights) - set(SAFETY_TERMS))
@@ -249,8 +249,8 @@ def safety_rounds(
                 [
                     *finetune_args,
                     f"out={ft}",
-                    f"grpo.extra_data=[{','.join(str(p) for p in states)}]",
-                    f"grpo.extra_share={share}",
+                    f"online.extra_data=[{','.join(str(p) for p in states)}]",
+                    f"online.extra_share={share}",
                     *(f"safety.{name}={w}" for name, w in weights.items()),
                 ],
             )

@@ -65,15 +65,15 @@ def test_round_collects_every_suite_and_trains_on_all_states(tmp_path, fakes):
     assert recipe == "finetune"
     here = out / "aggressive" / "seed0"
     assert f"out={here / 'finetune'}" in args and not any(a.startswith(f"out={tmp_path}/x") for a in args)
-    extra = [a for a in args if a.startswith("grpo.extra_data=")]
+    extra = [a for a in args if a.startswith("online.extra_data=")]
     want = [
         run / "rounds/round1/states",
         run / "rounds/round2/states",
         here / "states-highway-dense",
         here / "states-merge",
     ]
-    assert extra == [f"grpo.extra_data=[{','.join(str(p) for p in want)}]"]
-    assert "grpo.extra_share=0.5" in args and "threads=2" in args and "threads=1" not in args
+    assert extra == [f"online.extra_data=[{','.join(str(p) for p in want)}]"]
+    assert "online.extra_share=0.5" in args and "threads=2" in args and "threads=1" not in args
     assert {"safety.collision=2.0", "safety.ttc=1.0", "safety.drivable_area=1.0"} <= set(args)
     assert "grpo.alpha=0.4" in args  # the base run's own settings are kept
     assert res["runs"]["aggressive seed0"]["suites"]["merge"]["hard_states"]["kept"] == 3

@@ -30,9 +30,9 @@ def args(root, out, iters=4):
         f"pretrained={root / 'pre'}",
         f"data={root / 'ds'}",
         f"out={out}",
-        f"grpo.iterations={iters}",
-        "grpo.num_scenes=2",
-        "grpo.group_size=4",
+        f"online.iterations={iters}",
+        "online.num_scenes=2",
+        "online.group_size=4",
         "refresh.steps=3",
         "refresh.batch_size=4",
         "eval.every=2",
@@ -235,7 +235,7 @@ def test_lr_warmup_ramps_the_learning_rate_linearly(setup, tmp_path):
     import csv
 
     out = tmp_path / "warm"
-    finetune([*args(setup, out, iters=4), "refresh.steps=0", "grpo.lr=1e-4", "grpo.lr_warmup=3"])
+    finetune([*args(setup, out, iters=4), "refresh.steps=0", "train.lr=1e-4", "online.lr_warmup=3"])
     with open(out / "logs" / "scalars" / "train" / "lr.csv") as f:
         lrs = [float(row[1]) for row in csv.reader(f)]
     assert lrs == pytest.approx([1e-4 / 3, 2e-4 / 3, 1e-4, 1e-4])  # (i + 1) / 3 of lr, then lr
@@ -257,18 +257,18 @@ def test_extra_rl_scenes_join_the_batch_scored_by_the_safety_terms(setup, tmp_pa
     from trajhf_rl.training.config import load_config
 
     recipe = _recipe()
-    cfg = load_config(recipe.DEFAULT_CONFIG, ["reward=ade", f"grpo.extra_data={setup / 'ds'}", "safety.collision=1"])
+    cfg = load_config(recipe.DEFAULT_CONFIG, ["reward=ade", f"online.extra_data={setup / 'ds'}", "safety.collision=1"])
     reward = recipe.make_reward(cfg)
     assert isinstance(reward, SafetyReward) and isinstance(reward.reward, SceneWeightedReward)
 
     out = tmp_path / "run"
     base = args(setup, out, iters=2)
-    recipe.finetune([*base, f"grpo.extra_data={setup / 'ds'}", "grpo.extra_share=0.5", "safety.collision=1.0"])
+    recipe.finetune([*base, f"online.extra_data={setup / 'ds'}", "online.extra_share=0.5", "safety.collision=1.0"])
     assert (out / "model" / "model.safetensors").is_file()
     assert (out / "logs" / "scalars" / "train" / "safety_collision.csv").is_file()
     with pytest.raises(ValueError, match="both must be at least 1"):  # 0.1 of 2 scenes: no extra scene
         recipe.finetune(
-            [*args(setup, tmp_path / "r2", iters=1), f"grpo.extra_data={setup / 'ds'}", "grpo.extra_share=0.1"]
+            [*args(setup, tmp_path / "r2", iters=1), f"online.extra_data={setup / 'ds'}", "online.extra_share=0.1"]
         )
 
 
@@ -280,13 +280,14 @@ def test_a_list_of_extra_datasets_joins_their_splits(setup):
     recipe = _recipe()
     ds = SceneDataset(setup / "ds")
     train = ds.split("train")
-    one = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data={setup / 'ds'}", "grpo.num_scenes=4"])
-    two = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data=[{setup / 'ds'},{setup / 'ds'}]", "grpo.num_scenes=4"])
-    assert two["grpo"]["extra_data"] == [str(setup / "ds")] * 2
+    one = load_config(recipe.DEFAULT_CONFIG, [f"online.extra_data={setup / 'ds'}", "online.num_scenes=4"])
+    both = f"online.extra_data=[{setup / 'ds'},{setup / 'ds'}]"
+    two = load_config(recipe.DEFAULT_CONFIG, [both, "online.num_scenes=4"])
+    assert two["online"]["extra_data"] == [str(setup / "ds")] * 2
     src_one = make_rl_source(one, train, SceneSchema())
     src_two = make_rl_source(two, train, SceneSchema())
     assert src_two.extra.batch_size[0] == 2 * src_one.extra.batch_size[0] == 2 * train.batch_size[0]
     assert (src_two.extra["ego", "state"] == torch.cat([train["ego", "state"]] * 2)).all()
-    bad = load_config(recipe.DEFAULT_CONFIG, [f"grpo.extra_data=[{setup / 'ds'},{setup / 'missing'}]"])
+    bad = load_config(recipe.DEFAULT_CONFIG, [f"online.extra_data=[{setup / 'ds'},{setup / 'missing'}]"])
     with pytest.raises(Exception, match="missing"):
         make_rl_source(bad, train, SceneSchema())

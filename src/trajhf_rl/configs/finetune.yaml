@@ -1,6 +1,8 @@
-# Finetuning a pretrained planner toward a driving style.
-#   python recipes/finetune/finetune.py style=aggressive objective=grpo|ppo|dpo|sl reward=rm   (from runs/pipeline-aggressive)
-#   python recipes/finetune/finetune.py pretrained=runs/pretrain/model data=data/highway-aggressive [key=value ...]
+# Finetuning a pretrained planner toward a driving style: one config for every objective.
+#   trajhf-rl train finetune style=aggressive objective=grpo|ppo|dpo|sl reward=rm   (from runs/pipeline-aggressive)
+#   trajhf-rl train finetune pretrained=runs/pretrain/model data=data/highway-aggressive [key=value ...]
+# Sections: train (the optimiser, every objective), online (the collector loop of grpo, ppo and any online
+# objective), offline (the dataset loop of sl, dpo), then one section per objective (grpo, ppo, dpo).
 pipeline: runs/pipeline-{style}     # with style=S, the keys left null come from this pipeline folder: pretrained
                                     # (pretrain/model), data (dp, the preference scenes), reward_model and eval_data (data/S)
 pretrained: null                    # planner checkpoint folder (model.safetensors + config.json)
@@ -9,27 +11,33 @@ eval_data: null                     # dataset whose test split scores before/aft
 out: runs/finetune
 seed: 0
 data_fraction: 1.0                  # share of the train split used (data-scale ablation; seeded subset)
-objective: grpo                     # grpo | ppo | dpo | sl: the only change between the objectives
+objective: grpo                     # grpo | ppo | dpo | sl | a registered objective: the only change between them
 reward: ade                         # ade: -ADE to the style ground truth | style_rule: rule-based style reward | rm: a reward model
-reward_model: null                  # for reward=rm: reward-model checkpoint folder (recipes/reward_model)
+reward_model: null                  # for reward=rm: reward-model checkpoint folder (trajhf-rl train reward-model)
+reward_form: raw                    # raw | sigmoid | peak: the reward against the scene's ground-truth reward (envs/rewards.py)
+reward_temperature: 1.0             # temperature of the sigmoid / peak form (reward units)
 style: aggressive                   # the target style: picks the pipeline folder; reward=style_rule knows aggressive | defensive
 safety:                             # weights of the plan-level safety terms: r = r_style + sum_i w_i (s_i - 1), 0 leaves
   collision: 0.0                    # a term out (docs/safety.md): at-fault overlap with the agents at constant velocity,
   drivable_area: 0.0                # a corner of the ego off every lane, time to collision under 0.3/0.6/0.9 s,
   ttc: 0.0                          # NAVSIM comfort bounds on the plan
   comfort: 0.0
-grpo:
+train:                              # the optimiser of every objective
+  lr: 1.0e-4
+  betas: [0.9, 0.999]               # Adam's (momentum, second moment); a lower momentum damps the oscillation of the
+                                    # policy between the reward's push and the KL's pull (docs/dpgrpo.md)
+  train_encoder: false              # finetune the denoiser only (encoders frozen)
+online:                             # objectives trained from collected denoising chains (grpo, ppo)
   iterations: 60                    # collector batches
   num_scenes: 16                    # B scenes per batch
   group_size: 8                     # K chains per scene
   shared_noise: true                # the K chains of a scene start from the same x_T (paper)
-  gamma: 0.99                       # denoising discount
-  alpha: 0.1                        # regulariser weight
-  regularizer: bc                   # bc: the paper's sampled BC on reference chains | kl: analytic per-step KL to
-                                    # the reference on the visited states (no sampling noise; docs/dpgrpo.md) |
-                                    # fkl: the same closed form on reference chains (forward, mass-covering KL)
-  regularizer_data: null            # a dataset (e.g. normal driving) whose train scenes join the regulariser's batch
-  regularizer_scenes: 0             # scenes of regularizer_data per iteration (0: the regulariser sees D_p only)
+  reward_on: mean                   # mean: reward of the noise-free last-step mean | sample: of the sampled x_0 (paper)
+  std_floor: 0.1                    # std floor of the policy (normalised units)
+  epochs: 1                         # optimiser passes over each batch
+  grad_clip: 1.0
+  lr_warmup: 0                      # iterations of linear lr warm-up (0: none): Adam's first updates move every
+                                    # parameter by about lr whatever the gradient's signal-to-noise (docs/dpgrpo.md)
   extra_data: null                  # RL scenes beyond D_p: a dataset of the same schema (normal driving, or the
                                     # closed-loop states of `trajhf-rl data closed-loop-states`) whose scenes join
                                     # every RL batch, scored by the safety terms only (the style reward is fitted on
@@ -37,34 +45,31 @@ grpo:
                                     # (e.g. the hard states of several collection rounds)
   extra_split: train                # the split of extra_data drawn from
   extra_share: 0.25                 # share of the num_scenes per batch drawn from extra_data (with extra_data set)
+offline:                            # objectives trained from a dataset (sl: eps-MSE on D_p; dpo: pairs)
+  steps: 200
+  batch_size: 32
+grpo:                               # DPGRPO
+  gamma: 0.99                       # denoising discount
+  alpha: 0.4                        # regulariser weight (both styles' measured value; docs/dpgrpo.md)
+  regularizer: bc                   # bc: the paper's sampled BC on reference chains | kl: analytic per-step KL to
+                                    # the reference on the visited states (no sampling noise; docs/dpgrpo.md) |
+                                    # fkl: the same closed form on reference chains (forward, mass-covering KL)
+  regularizer_data: null            # a dataset (e.g. normal driving) whose train scenes join the regulariser's batch
+  regularizer_scenes: 0             # scenes of regularizer_data per iteration (0: the regulariser sees D_p only)
   regularizer_extra_weight: null    # null: every regulariser transition counts once (an extra scene has 1 chain, a
                                     # batch scene K); w: the batch's mean + w x the extra scenes' mean
-  reward_on: mean                   # mean: reward of the noise-free last-step mean | sample: of the sampled x_0 (paper)
-  reward_form: raw                  # raw | sigmoid | peak: the reward against the scene's ground-truth reward (envs/rewards.py)
-  reward_temperature: 1.0           # temperature of the sigmoid / peak form (reward units)
   adv_std_floor: 0.0                # floor on the within-group reward std in the advantage (0: the paper's)
   rl_steps: null                    # the first n denoising steps (high noise) carry the policy gradient, the later
                                     # ones only the regulariser (null: all T, the paper's)
-  clip_epsilon: null                # ratio clip (needed for epochs > 1)
-  epochs: 1
-  lr: 1.0e-4                        # the learning rate of every objective
-  betas: [0.9, 0.999]               # Adam's (momentum, second moment); a lower momentum damps the oscillation of the
-                                    # policy between the reward's push and the KL's pull (docs/dpgrpo.md)
-  lr_warmup: 0                      # RL iterations of linear lr warm-up (0: none): Adam's first updates move every
-                                    # parameter by about lr whatever the gradient's signal-to-noise (docs/dpgrpo.md)
-  std_floor: 0.1                    # std floor of the policy (normalised units)
+  clip_epsilon: null                # ratio clip (needed for online.epochs > 1)
   bc_chains: 1
-  train_encoder: false              # finetune the denoiser only (encoders frozen)
-  grad_clip: 1.0
-ppo:                                # objective=ppo: ClipPPOLoss + critic + GAE + KL to the reference (uses grpo.* for the collector, lr, gamma)
+ppo:                                # PPO: ClipPPOLoss + critic + GAE + KL to the reference
+  gamma: 0.99                       # denoising discount of the GAE
   clip_epsilon: 0.2
   kl_coef: 0.1
   lmbda: 0.95
   critic_warmup: 10                 # first iterations train the critic only (the policy waits for useful advantages)
-offline:                            # objective=sl (eps-MSE on D_p) and objective=dpo (Diffusion-DPO on pairs)
-  steps: 200
-  batch_size: 32
-dpo:
+dpo:                                # Diffusion-DPO on preference pairs against a frozen reference
   beta: 50.0                        # retuned for 16-dimensional trajectories (images use 2500-5000)
   pairs: null                       # a pairs folder (e.g. a reward-model run's pairs/train); null: x_c vs q planner samples
   q: 3

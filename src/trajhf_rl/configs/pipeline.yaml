@@ -6,6 +6,7 @@ style: aggressive                   # aggressive | defensive | a user style in e
 out: runs/pipeline-aggressive
 seed: 0
 preset: null                        # a named budget from configs/presets (fast: the main job's; full: these defaults)
+force_resume: false                 # resume an OUT folder whose stages came from another config (pipeline.json)
 until: null                         # stop after this stage (data | pretrain | mine | reward_model | judge_model | finetune)
 threads: auto                       # torch threads of every stage: auto times steps with 1 thread and with all cores
                                     # and keeps the faster, again and again (trajhf_rl.training.threads): 2 threads
@@ -53,20 +54,16 @@ reward_model:                       # disjoint and q are the pipeline's; any oth
     commonroad: 5                   # ~100 NGSIM preference scenes: 5 lifts the CV accuracy (docs/reward_model.md)
 judge_model:                        # the reward model's settings, then these (same keys)
   epochs: 15                        # the judge only scores BOE; its validation accuracy plateaus within ~10 epochs
-finetune:                           # any key of trajhf_rl/configs/finetune.yaml: bare for its grpo section (lr ->
-                                    # grpo.lr), with its section otherwise (ppo.kl_coef, refresh.lr), or top-level
-                                    # (objective, device, amp, logger); docs/dpgrpo.md has the measurements behind
-                                    # these defaults
+finetune:                           # the pipeline's finetune recipe: any key of trajhf_rl/configs/finetune.yaml, bare
+                                    # for its train, online or grpo section (lr -> train.lr, iterations ->
+                                    # online.iterations, alpha -> grpo.alpha), with its section otherwise
+                                    # (ppo.kl_coef, refresh.lr), or top-level (objective, reward_form, device); only
+                                    # what differs from the finetune defaults is here (docs/dpgrpo.md has the
+                                    # measurements behind these values)
   iterations: 80
-  num_scenes: 16
-  group_size: 8
-  lr: 1.0e-4
-  alpha: 0.1                        # regulariser weight (the paper's; on the KL it holds, 1.0 over-regularises: docs/results/experiment.md)
   regularizer: kl                   # analytic per-step KL to the reference (bc: the paper's sampled BC)
   regularizer_scenes: 16            # normal-driving scenes (OUT/data/normal, train split) in the regulariser's batch
-  reward_on: mean                   # reward of the noise-free last-step mean (sample: the paper's)
   reward_form: sigmoid              # the reward model's score against the style ground truth's (raw: the paper's)
-  reward_temperature: 1.0
   adv_std_floor: 0.05               # floor on the within-group reward std (0: the paper's)
   rl_steps: 5                       # the policy gradient on the first 5 of the 10 denoising steps (the high-noise
                                     # ones: which mode), the later ones held by the KL (null: all, the paper's)

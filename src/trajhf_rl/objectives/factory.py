@@ -37,7 +37,8 @@ def total_loss(losses: Mapping[str, torch.Tensor]) -> torch.Tensor:
 
 @dataclass
 class ObjectiveContext:
-    """What a builder may read: the recipe config (``grpo``, ``ppo``, ``dpo``, ``offline`` sections),
+    """What a builder may read: the finetune config (its ``grpo``, ``ppo``, ``dpo`` sections and the
+    loops' ``train``, ``online``, ``offline``),
     the planner, the policy (online objectives), the train split, device, seed, rank, and an optional
     scene source for the regulariser's extra scenes (normal driving)."""
 
@@ -132,14 +133,14 @@ def _grpo(ctx: ObjectiveContext) -> Objective:
 def _ppo(ctx: ObjectiveContext) -> Objective:
     from trajhf_rl.objectives.ppo import PPOWithReferenceKL, make_critic
 
-    gc, pc = ctx.cfg["grpo"], ctx.cfg["ppo"]
+    pc = ctx.cfg["ppo"]
     critic = make_critic(ctx.policy).to(ctx.device)
     loss = PPOWithReferenceKL(
         ctx.policy,
         critic,
         clip_epsilon=float(pc["clip_epsilon"]),
         kl_coef=float(pc["kl_coef"]),
-        gamma=float(gc["gamma"]),
+        gamma=float(pc["gamma"]),
         lmbda=float(pc["lmbda"]),
     )
     return Objective(

@@ -170,7 +170,8 @@ class DPGRPOLoss(LossModule):
         actor_network: the ``ProbabilisticActor`` from :func:`trajhf_rl.modules.policy.make_policy`.
 
     Keyword Args:
-        alpha: regulariser weight (0.1; 0 disables the regulariser).
+        alpha: regulariser weight (0.4, the value measured for both styles; the paper's is 0.1; 0 disables
+            the regulariser).
         regularizer: ``"bc"`` (sampled BC on reference chains, the paper's), ``"kl"`` (analytic KL to
             the reference on the batch's states, reverse) or ``"fkl"`` (the same closed form on reference
             chains' states: the forward, mass-covering KL).
@@ -212,7 +213,7 @@ class DPGRPOLoss(LossModule):
         self,
         actor_network,
         *,
-        alpha: float = 0.1,
+        alpha: float = 0.4,
         clip_epsilon: float | None = None,
         bc_chains: int = 1,
         log_prob_reduction: str = "sum",

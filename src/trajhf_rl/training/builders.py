@@ -3,8 +3,7 @@ the regulariser's scene source and the collector (the objective comes from
 :func:`trajhf_rl.objectives.factory.make_objective`).
 
 Examples:
-    >>> cfg = {"grpo": {"num_scenes": 2, "group_size": 4, "shared_noise": True, "std_floor": 0.1,
-    ...                 "train_encoder": False}}
+    >>> cfg = {"online": {"num_scenes": 2, "group_size": 4, "shared_noise": True, "std_floor": 0.1}}
     >>> env_kwargs(cfg)["num_scenes"], env_kwargs(cfg)["group_size"]
     (2, 4)
 """
@@ -25,8 +24,8 @@ from trajhf_rl.modules.scene_cache import SceneCache
 
 
 def env_kwargs(cfg: dict) -> dict:
-    """The ``grpo`` section's environment settings as :class:`DenoisingEnv` keywords."""
-    gc = cfg["grpo"]
+    """The ``online`` section's environment settings as :class:`DenoisingEnv` keywords."""
+    gc = cfg["online"]
     return {
         "num_scenes": int(gc["num_scenes"]),
         "group_size": int(gc["group_size"]),
@@ -46,14 +45,14 @@ def make_env_and_policy(
     amp: str = "none",
 ) -> tuple[DenoisingEnv, nn.Module]:
     """The denoising environment over ``scenes`` and the planner-step policy sharing its scene cache."""
-    gc = cfg["grpo"]
+    gc = cfg["online"]
     cache = SceneCache(capacity=4)
     env = DenoisingEnv(planner, scenes, reward, cache=cache, seed=seed, device=device, **env_kwargs(cfg))
     policy = make_policy(
         planner,
         cache,
         std_floor=float(gc["std_floor"]),
-        train_encoder=bool(gc.get("train_encoder", False)),
+        train_encoder=bool((cfg.get("train") or {}).get("train_encoder", False)),
         spec=env.action_spec,
         amp=amp,
     )
@@ -74,15 +73,15 @@ def make_regularizer_source(cfg: dict, schema, *, seed: int = 0, rank: int = 0) 
 
 
 def make_rl_source(cfg: dict, scenes: TensorDictBase, schema, *, seed: int = 0) -> SceneSource:
-    """The RL batch's scenes: ``scenes`` (D_p), joined by ``grpo.extra_data``'s ``grpo.extra_split``
-    at the share ``grpo.extra_share`` of every batch when it is set (:class:`MixedSceneSource`).
+    """The RL batch's scenes: ``scenes`` (D_p), joined by ``online.extra_data``'s ``online.extra_split``
+    at the share ``online.extra_share`` of every batch when it is set (:class:`MixedSceneSource`).
 
-    ``grpo.extra_data`` is one dataset folder or a list of them (e.g. the closed-loop states of
+    ``online.extra_data`` is one dataset folder or a list of them (e.g. the closed-loop states of
     several rounds, each collected with the planner of the round before): their splits are joined.
     The generator is seeded ``seed + 1``, as the environment seeds the source it builds itself."""
     from trajhf_rl.data.dataset import SceneDataset
 
-    gc = cfg["grpo"]
+    gc = cfg["online"]
     g = torch.Generator().manual_seed(seed + 1)
     paths = gc.get("extra_data")
     if not paths:
@@ -93,7 +92,7 @@ def make_rl_source(cfg: dict, scenes: TensorDictBase, schema, *, seed: int = 0) 
     for path in paths:
         eds = SceneDataset(path)
         if eds.schema != schema:
-            raise ValueError(f"grpo.extra_data={path}: scene schema differs from the planner's")
+            raise ValueError(f"online.extra_data={path}: scene schema differs from the planner's")
         parts.append(eds.split(split))
     if len(parts) == 1:
         extra = parts[0]
@@ -104,8 +103,8 @@ def make_rl_source(cfg: dict, scenes: TensorDictBase, schema, *, seed: int = 0) 
     npri, nex = source.counts(int(gc["num_scenes"]))
     if nex == 0 or npri == 0:
         raise ValueError(
-            f"grpo.extra_share={source.share} of grpo.num_scenes={gc['num_scenes']} gives {npri} D_p and {nex} "
-            "extra scenes per batch; both must be at least 1 (or leave grpo.extra_data unset)"
+            f"online.extra_share={source.share} of online.num_scenes={gc['num_scenes']} gives {npri} D_p and {nex} "
+            "extra scenes per batch; both must be at least 1 (or leave online.extra_data unset)"
         )
     return source
 

@@ -69,11 +69,14 @@ def show_logs(name: str = "trajhf_rl.pipeline") -> None:
 FINETUNE_ALIASES = {"refresh_steps": "refresh.steps"}
 
 
-def recipe_keys(section: dict, config: str, bare: str | None = None, aliases: dict | None = None) -> dict:
+def recipe_keys(
+    section: dict, config: str, bare: str | tuple[str, ...] | None = None, aliases: dict | None = None
+) -> dict:
     """A config section of another tool (the pipeline's ``pretrain``, ``reward_model`` or ``finetune``
     section, or a style file's) as keys of entry point ``config``'s config: a dotted key passes as it
     is (``ppo.kl_coef``), a bare key is the config's top-level key if it has one (``objective``,
-    ``device``), else a key of its ``bare`` section (``lr`` -> ``grpo.lr``); ``aliases`` rename keys
+    ``device``), else a key of the first of its ``bare`` sections that has it (``lr`` -> ``train.lr``,
+    ``iterations`` -> ``online.iterations``, ``alpha`` -> ``grpo.alpha``); ``aliases`` rename keys
     first. An unknown key is a ``ValueError`` naming the config.
 
     Examples:
@@ -86,33 +89,42 @@ def recipe_keys(section: dict, config: str, bare: str | None = None, aliases: di
 
     path = config_path(config)
     cfg = yaml.safe_load(path.read_text())
+    sections = (bare,) if isinstance(bare, str) else tuple(bare or ())
     out = {}
     for k, v in flatten_config(section).items():
         head = k.split(".")[0]
+        home = next((b for b in sections if isinstance(cfg.get(b), dict) and k in cfg[b]), None)
         if aliases and k in aliases:
             key = aliases[k]
         elif "." in k or (head in cfg and not isinstance(cfg[head], dict)):
             key = k
-        elif bare and isinstance(cfg.get(bare), dict) and k in cfg[bare]:
-            key = f"{bare}.{k}"
+        elif home is not None:
+            key = f"{home}.{k}"
         else:
-            where = f" (nor of its {bare} section)" if bare else ""
+            where = f" (nor of its {', '.join(sections)} section{'s' if len(sections) > 1 else ''})" if sections else ""
             raise ValueError(f"{k}: not a key of the {config} config ({path.name}){where}")
         out[key] = v
     return out
 
 
+# the finetune config's sections a bare key of a finetune section may belong to, searched in this order
+FINETUNE_BARE = ("train", "online", "grpo")
+
+
 def finetune_keys(section: dict) -> dict:
     """A ``finetune`` section (the pipeline's, or a style file's) as keys of the finetune config: bare
-    keys of its ``grpo`` section (``lr`` -> ``grpo.lr``), other keys with their section or at the top
+    keys of its ``train``, ``online`` and ``grpo`` sections (``lr`` -> ``train.lr``, ``iterations`` ->
+    ``online.iterations``, ``alpha`` -> ``grpo.alpha``), other keys with their section or at the top
     level (:func:`recipe_keys`).
 
     Examples:
         >>> finetune_keys({"alpha": 0.5, "ppo": {"kl_coef": 0.2}, "objective": "ppo", "refresh_steps": 0})
         {'grpo.alpha': 0.5, 'ppo.kl_coef': 0.2, 'objective': 'ppo', 'refresh.steps': 0}
+        >>> finetune_keys({"lr": 3e-4, "iterations": 80})
+        {'train.lr': 0.0003, 'online.iterations': 80}
     """
     try:
-        return recipe_keys(section, "finetune", "grpo", FINETUNE_ALIASES)
+        return recipe_keys(section, "finetune", FINETUNE_BARE, FINETUNE_ALIASES)
     except ValueError as e:
         raise ValueError(f"finetune.{e}") from None
 

@@ -116,7 +116,7 @@ class _NullLogger:
 
 
 def make_reward(cfg: dict, device: torch.device | None = None):
-    """The base reward (``reward``), in the form ``grpo.reward_form`` against the scene's ground truth,
+    """The base reward (``reward``), in the form ``reward_form`` against the scene's ground truth,
     with the ``safety`` terms' penalties added when any weight is set."""
     if cfg["reward"] == "ade":
         base = NegativeADEReward()
@@ -128,10 +128,10 @@ def make_reward(cfg: dict, device: torch.device | None = None):
         base = RewardModelReward(load_reward_model(cfg["reward_model"]).to(device or "cpu"), normalize=True)
     else:
         raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade', 'style_rule' or 'rm')")
-    form = str(cfg["grpo"].get("reward_form", "raw"))
+    form = str(cfg.get("reward_form", "raw"))
     if form != "raw":
-        base = AnchoredReward(base, form=form, temperature=float(cfg["grpo"].get("reward_temperature", 1.0)))
-    if cfg["grpo"].get("extra_data"):  # extra RL scenes (weight 0): the style reward on D_p's scenes only
+        base = AnchoredReward(base, form=form, temperature=float(cfg.get("reward_temperature", 1.0)))
+    if cfg["online"].get("extra_data"):  # extra RL scenes (weight 0): the style reward on D_p's scenes only
         base = SceneWeightedReward(base)
     weights = {k: float(w) for k, w in (cfg.get("safety") or {}).items() if w}
     if weights:  # r = r_style + sum_i w_i (s_i - 1) (docs/safety.md)
@@ -256,7 +256,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     seed = int(cfg["seed"])
     seed_everything(seed)
-    gc = cfg["grpo"]
+    tc, oc = cfg["train"], cfg["online"]
 
     # models and data
     device = resolve_device(cfg.get("device", "cpu"), info.local_rank)
@@ -283,7 +283,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
         train = train[keep.sort().values]
     reward = make_reward(cfg, device)
     for p in planner.encoder.parameters():
-        p.requires_grad_(bool(gc["train_encoder"]))
+        p.requires_grad_(bool(tc["train_encoder"]))
 
     # environment and policy (online objectives), the objective (its reference is the pretrained weights)
     env = policy = reg_source = None
@@ -295,7 +295,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
         reg_source = make_regularizer_source(cfg, planner.schema, seed=seed, rank=info.rank)
     ctx = ObjectiveContext(cfg, planner, train, policy, device, seed, info.rank, reg_source)
     obj = make_objective(cfg["objective"], ctx)
-    opt = make_optimizer(obj.params, lr=float(gc["lr"]), betas=tuple(gc.get("betas") or (0.9, 0.999)))
+    opt = make_optimizer(obj.params, lr=float(tc["lr"]), betas=tuple(tc.get("betas") or (0.9, 0.999)))
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
     selector, select_figures = make_selection(cfg, planner, style_val)
 
@@ -356,7 +356,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
             },
         )
 
-    iterations = int(gc["iterations"]) if spec.online else int(cfg["offline"]["steps"])
+    iterations = int(oc["iterations"]) if spec.online else int(cfg["offline"]["steps"])
     if stage == "rl" and it < iterations and not spec.online:
         it = offline_stage(
             cfg,
@@ -374,7 +374,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
         )
     if stage == "rl" and it < iterations and spec.online:
         collector = make_collector(env, policy, iterations - it)
-        warmup = int(gc.get("lr_warmup", 0) or 0)
+        warmup = int(oc.get("lr_warmup", 0) or 0)
         bar = tqdm(total=iterations, initial=it, desc=obj.name, disable=not cfg["progress"] or not info.is_main)
         tail_file = out / "train_tail.jsonl"  # the last iterations' diagnostics, for summary.json
         t_collect = time.perf_counter()
@@ -386,8 +386,8 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
             m["time/advantage"] = time.perf_counter() - t0
             if warmup > 0:  # linear warm-up: Adam's first updates are ~lr per parameter whatever the signal
                 for g in opt.param_groups:
-                    g["lr"] = float(gc["lr"]) * min(1.0, (it + 1) / warmup)
-            for _ in range(int(gc["epochs"])):
+                    g["lr"] = float(tc["lr"]) * min(1.0, (it + 1) / warmup)
+            for _ in range(int(oc["epochs"])):
                 t0 = time.perf_counter()
                 losses = obj.loss(batch)
                 if m.get("time/loss") is None:
@@ -395,7 +395,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
                 total = obj.total(losses, it)
                 m["time/loss"] = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                optimizer_step(total, opt, obj.params, info=info, grad_clip=float(gc["grad_clip"]))
+                optimizer_step(total, opt, obj.params, info=info, grad_clip=float(oc["grad_clip"]))
                 m["time/backward"] = time.perf_counter() - t0
             it += 1
             m["train/lr"] = float(opt.param_groups[0]["lr"])

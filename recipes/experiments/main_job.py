@@ -1,0 +1,105 @@
+"""Time the README's main job on a clean clone and write its results-log page.
+
+    python recipes/experiments/main_job.py [--repo .] [--work /tmp/main-job] [--style aggressive] \
+        [--preset fast] [--compare OTHER/report/results.json] [--write docs/results/main_job.md]
+
+Clones ``--repo`` (its committed HEAD) into ``--work``, runs ``bash scripts/main.sh`` there (a fresh
+virtual environment: the install is part of the time), and reads the pipeline's stage lines
+(``[pipeline] STAGE done in S s``) and its report. ``--compare`` checks the report's figures against
+another run's ``results.json`` (e.g. the same settings on an earlier code version): every number equal,
+or the ones that differ. The page names the date, the code version, the preset and the config hash.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from trajhf_rl.experiments import config_hash
+from trajhf_rl.training.state import flatten_config
+
+
+def numbers(d: dict) -> dict:
+    """The numeric leaves of a results dict, by dotted key (wall-clock timings left out)."""
+    return {
+        k: v
+        for k, v in flatten_config(d).items()
+        if isinstance(v, int | float) and not isinstance(v, bool) and not re.search(r"time|seconds|wall|_s$", k)
+    }
+
+
+def compare(mine: dict, other: dict) -> list[str]:
+    """Markdown lines: whether every number of ``other`` is the same in ``mine``, else the differences."""
+    a, b = numbers(mine), numbers(other)
+    common = sorted(a.keys() & b.keys())
+    differ = [k for k in common if a[k] != b[k]]
+    lines = [f"- {len(common)} figures in both reports; {len(differ)} differ."]
+    lines += [f"  - `{k}`: {b[k]!r} -> {a[k]!r}" for k in differ[:40]]
+    only = sorted(a.keys() ^ b.keys())
+    if only:
+        lines.append(f"- in one report only: {', '.join(f'`{k}`' for k in only[:20])}")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repo", default=".")
+    ap.add_argument("--work", default="/tmp/main-job")
+    ap.add_argument("--style", default="aggressive")
+    ap.add_argument("--preset", default="fast")
+    ap.add_argument("--compare", default=None, help="another run's report/results.json to compare with")
+    ap.add_argument("--write", default=None, help="write the results-log page here")
+    args = ap.parse_args(argv)
+    work = Path(args.work)
+    if work.exists():
+        raise SystemExit(f"{work} exists: pick an empty --work folder (the job runs on a clean clone)")
+    subprocess.run(["git", "clone", "-q", str(Path(args.repo).resolve()), str(work)], check=True)
+    code = subprocess.run(["git", "log", "-1", "--format=%h"], cwd=work, capture_output=True, text=True).stdout.strip()
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "VENV", "OUT", "PYTHONPATH")}
+    env.update(STYLE=args.style, PRESET=args.preset)
+    t0 = time.perf_counter()
+    run = subprocess.run(["bash", "scripts/main.sh"], cwd=work, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    (work / "main_job.log").write_text(run.stdout + run.stderr)
+    if run.returncode != 0:
+        raise SystemExit(f"the main job failed (exit {run.returncode}); its log: {work / 'main_job.log'}")
+    out = work / "runs" / f"pipeline-{args.style}"
+    stages = re.findall(r"^\[pipeline\] (\S+) done in ([\d.]+) s", run.stdout, re.M)
+    res = json.loads((out / "report" / "results.json").read_text())
+    cfg = json.loads((out / "pipeline.json").read_text())
+    page = [
+        f"# The main job ({args.style}, preset {args.preset})",
+        "",
+        f"Written by `recipes/experiments/main_job.py` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC; code "
+        f"version `{code}`; config hash `{config_hash(cfg)}` (the pipeline's recorded config, `pipeline.json`).",
+        "",
+        f"`bash scripts/main.sh` on a clean clone, install included: **{wall / 60:.1f} min** ({wall:.0f} s).",
+        "",
+        "| stage | seconds |",
+        "|---|---|",
+        *(f"| {name} | {float(s):.0f} |" for name, s in stages),
+        "",
+        "## The report it printed",
+        "",
+        (out / "report" / "results.md").read_text().strip(),
+        "",
+    ]
+    if args.compare:
+        other = json.loads(Path(args.compare).read_text())
+        page += ["## Against the other run", "", f"`{args.compare}`:", "", *compare(res, other), ""]
+    text = "\n".join(page)
+    if args.write:
+        Path(args.write).write_text(text)
+    sys.stdout.write(text)
+    return {"wall_s": wall, "stages": dict(stages), "code": code}
+
+
+if __name__ == "__main__":
+    main()

@@ -35,6 +35,7 @@ nav:
   - API reference: api.md
   - Results log:
       - Overview: results/index.md
+      - The main job: results/main_job.md
       - Experiment tables: results/experiment.md
       - Closed loop: results/closed_loop.md
       - DPGRPO: results/dpgrpo.md

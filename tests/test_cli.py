@@ -86,7 +86,7 @@ def test_overrides_on_both_sides_of_an_option_and_their_sources(capsys):
     assert cli.main([*argv, "safety_rounds.rounds=0", "--print-config"]) == 0
     out = capsys.readouterr().out
     assert "source: commonroad  # caller" in out and "  rounds: 0  # caller" in out
-    assert "  steps: 1500  # preset fast" in out  # pretrain.steps
+    assert "  steps: 1000  # preset fast" in out  # pretrain.steps
     assert "  alpha: 0.4  # style file aggressive" in out  # the style file's measured setting
     assert "seed: 0  # default (pipeline.yaml)" in out
     with pytest.raises(SystemExit):

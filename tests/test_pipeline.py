@@ -493,6 +493,6 @@ def test_a_run_folder_is_not_resumed_with_another_config(tmp_path):
     again = pipeline_module.effective_config(["style=aggressive", f"out={tmp_path}", "preset=fast", "until=pretrain"])
     pipeline_module.check_resume(tmp_path, {**again, "threads": 1, "evaluate": {"k": 4}})
     full = pipeline_module.effective_config(["style=aggressive", f"out={tmp_path}", "preset=full"])
-    with pytest.raises(ValueError, match=r"another config \(data.mixture_scenes \(2000 -> 3000\).*force_resume=true"):
+    with pytest.raises(ValueError, match=r"another config \(data.mixture_scenes \(1200 -> 3000\).*force_resume=true"):
         pipeline_module.check_resume(tmp_path, full)
     pipeline_module.check_resume(tmp_path, {**full, "force_resume": True})

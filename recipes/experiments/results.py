@@ -650,7 +650,8 @@ def ablation_plot(points: list[tuple[float, dict]], xlabel: str, path: Path, log
 def main(argv: list[str] | None = None) -> dict:
     from trajhf_rl.training.config import load_config
 
-    cfg = load_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv, open_sections=("rl",))  # rl: finetune keys
+    argv = sys.argv[1:] if argv is None else argv
+    cfg = load_config(DEFAULT_CONFIG, argv, open_sections=("rl",))  # rl: finetune keys, checked by finetune_keys
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     run_styles = list(cfg.get("run_styles") or cfg["styles"])

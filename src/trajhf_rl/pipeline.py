@@ -339,20 +339,12 @@ def run_pipeline(cfg: Mapping | Sequence[str] | None = None) -> dict:
             b.stop()
 
 
-def _run(cfg: dict, beside: list[_Beside]) -> dict:
-    StyleProfile.load(str(cfg["style"]))  # an unknown style is refused before any stage runs
-    apply_threads(cfg["threads"])  # this process: the evaluation ("auto": one thread; the stages tune their own)
-    out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"]).strip().lower()
-    check_resume(out, cfg)
-    d, log = out / "data", {"_until": cfg.get("until")}
-    dc = cfg["data"]
-    progress = bool(cfg.get("progress", True))
-    until = cfg.get("until")
-    parallel = bool(cfg.get("parallel", True))
-
-    source = cfg.get("source", "highway")
-    if source not in ("highway", "commonroad"):
-        raise ValueError(f"source must be 'highway' or 'commonroad', got {source!r}")
+def _data_stage(cfg: dict, d: Path, beside: list[_Beside], log: dict) -> None:
+    """The data stage: recorded driving (source=commonroad) or the highway-env splits (mixture, style,
+    normal), the style and normal splits beside pretraining when ``parallel``."""
+    style, seed, th = cfg["style"], int(cfg["seed"]), str(cfg["threads"]).strip().lower()
+    dc, progress, until = cfg["data"], bool(cfg.get("progress", True)), cfg.get("until")
+    parallel, source = bool(cfg.get("parallel", True)), cfg.get("source", "highway")
 
     def data_commonroad():
         # mine the style from all recorded driving; pretrain (data.commonroad_pretrain) on its normal driving,
@@ -417,6 +409,70 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
         beside.append(_Beside("data_splits", d / "done", stages.highway_datasets, rest, {}, log))
     else:
         _stage("data", d / "done", lambda: stages.highway_datasets(show(data()), workers, progress, d / "done"), log)
+
+
+def _evaluate(cfg: dict, out: Path, final: Path, rounds: int, rmj: Path, log: dict) -> dict:
+    """The report's figures: the pretrained planner (w/o FT) and the finetuned one on the style test
+    split, its scenes with the normal counterfactual future (switch setting) and the normal-episode test
+    split, then in closed loop."""
+    style, seed, progress, d = cfg["style"], int(cfg["seed"]), bool(cfg.get("progress", True)), out / "data"
+    pre = out / "pretrain"
+    ec = cfg["evaluate"]
+    ft_summary = json.loads((final / "summary.json").read_text())
+    name = finetuned_name(ft_summary) + (f" + safety rounds ({rounds})" if rounds > 0 else "")
+    models = {"w/o FT": load_planner(pre / "model"), name: load_planner(final / "model")}
+    judge_model = load_reward_model(rmj / "model")
+    log.pop("_until", None)
+    results: dict = {"style": style, "stages": log, "splits": {}}
+    style_test = SceneDataset(d / style).split("test")
+    splits = [(style, d / style, False), ("normal", d / "normal", False)]
+    if PREF.counterfactual in style_test.keys(include_nested=True):  # the style scenes with the normal future
+        splits.insert(1, ("normal_future", d / style, True))
+    for split_name, ds_dir, normal_future in splits:
+        test = SceneDataset(ds_dir).split("test")[: int(ec["max_scenes"])]
+        if normal_future:
+            test = counterfactual_scenes(test, str(ds_dir / "test"))
+        row, plans = compare_planners(  # no BOE on the normal future: the judges score the target style
+            models,
+            test,
+            reference=None if normal_future else "w/o FT",
+            judge_model=None if normal_future else judge_model,
+            k=int(ec["k"]),
+            seed=seed,
+        )
+        save_scene_grid(
+            test[:12],
+            out / "report" / f"samples_{split_name}_finetuned.png",
+            samples=plans[name][1][:12],
+            plans=plans[name][0][:12],
+        )
+        results["splits"][split_name] = row
+    cc = cfg["closed_loop"]
+    if int(cc["episodes"]) > 0:  # the planners in the loop, and whether the finetuned one drives in the style
+        planners = {"w/o FT": pre / "model", name: final / "model"}
+        selected = []
+        if cc.get("safety_select", True):  # the finetuned planner also drives with safety selection of its samples
+            planners[f"{name} + safety selection"] = final / "model"
+            selected = [f"{name} + safety selection"]
+        results["closed_loop"] = closed_loop(cc, planners, style, out, progress, selected)
+    results["_summary"], results["_name"] = ft_summary, name
+    return results
+
+
+def _run(cfg: dict, beside: list[_Beside]) -> dict:
+    StyleProfile.load(str(cfg["style"]))  # an unknown style is refused before any stage runs
+    apply_threads(cfg["threads"])  # this process: the evaluation ("auto": one thread; the stages tune their own)
+    out, style, seed, th = Path(cfg["out"]), cfg["style"], int(cfg["seed"]), str(cfg["threads"]).strip().lower()
+    check_resume(out, cfg)
+    d, log = out / "data", {"_until": cfg.get("until")}
+    progress = bool(cfg.get("progress", True))
+    until = cfg.get("until")
+    parallel = bool(cfg.get("parallel", True))
+
+    source = cfg.get("source", "highway")
+    if source not in ("highway", "commonroad"):
+        raise ValueError(f"source must be 'highway' or 'commonroad', got {source!r}")
+    _data_stage(cfg, d, beside, log)
     pre = out / "pretrain"
     _stage(
         "pretrain",
@@ -565,46 +621,8 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
     final = out / "safety" / f"round{rounds}" / "finetune" if rounds > 0 else ft
     curves = save_learning_curves(final / "logs", out / "report" / "learning_curves.png")
 
-    # evaluation: pretrained (w/o FT) vs DPGRPO on the style test split, its scenes with the normal
-    # counterfactual future (switch setting) and the normal-episode test split
-    ec = cfg["evaluate"]
-    ft_summary = json.loads((final / "summary.json").read_text())
-    name = finetuned_name(ft_summary) + (f" + safety rounds ({rounds})" if rounds > 0 else "")
-    models = {"w/o FT": load_planner(pre / "model"), name: load_planner(final / "model")}
-    judge_model = load_reward_model(rmj / "model")
-    log.pop("_until", None)
-    results: dict = {"style": style, "stages": log, "splits": {}}
-    style_test = SceneDataset(d / style).split("test")
-    splits = [(style, d / style, False), ("normal", d / "normal", False)]
-    if PREF.counterfactual in style_test.keys(include_nested=True):  # the style scenes with the normal future
-        splits.insert(1, ("normal_future", d / style, True))
-    for split_name, ds_dir, normal_future in splits:
-        test = SceneDataset(ds_dir).split("test")[: int(ec["max_scenes"])]
-        if normal_future:
-            test = counterfactual_scenes(test, str(ds_dir / "test"))
-        row, plans = compare_planners(  # no BOE on the normal future: the judges score the target style
-            models,
-            test,
-            reference=None if normal_future else "w/o FT",
-            judge_model=None if normal_future else judge_model,
-            k=int(ec["k"]),
-            seed=seed,
-        )
-        save_scene_grid(
-            test[:12],
-            out / "report" / f"samples_{split_name}_finetuned.png",
-            samples=plans[name][1][:12],
-            plans=plans[name][0][:12],
-        )
-        results["splits"][split_name] = row
-    cc = cfg["closed_loop"]
-    if int(cc["episodes"]) > 0:  # the planners in the loop, and whether the finetuned one drives in the style
-        planners = {"w/o FT": pre / "model", name: final / "model"}
-        selected = []
-        if cc.get("safety_select", True):  # the finetuned planner also drives with safety selection of its samples
-            planners[f"{name} + safety selection"] = final / "model"
-            selected = [f"{name} + safety selection"]
-        results["closed_loop"] = closed_loop(cc, planners, style, out, progress, selected)
+    results = _evaluate(cfg, out, final, rounds, rmj, log)
+    ft_summary, name = results.pop("_summary"), results.pop("_name")
     results["reward_model"] = {
         k: v for k, v in json.loads((rm / "results.json").read_text()).items() if k != "calibration"
     }

@@ -9,10 +9,10 @@ from tests.conftest import tiny_planner
 
 from trajhf_rl.data.schema import SceneSchema, validate
 from trajhf_rl.diffusion.actions import ActionNormalizer
-from trajhf_rl.envs.closed_loop import ClosedLoopDriving, PlanTracker, drive_episode
+from trajhf_rl.envs.closed_loop import ClosedLoopEpisode, PlanTracker, drive_episode
 
 
-def lane_keeping_plan(env: ClosedLoopDriving, speed: float, lane_y: float | None = None) -> np.ndarray:
+def lane_keeping_plan(env: ClosedLoopEpisode, speed: float, lane_y: float | None = None) -> np.ndarray:
     """A scripted plan: hold the lane (or move to ``lane_y``) at ``speed``, in the ego frame."""
     e = env.ego
     t = np.arange(1, 9) * 0.5
@@ -35,7 +35,7 @@ def run_scripted(env, seed, speed, lane_y=None, steps=6):
 
 
 def test_scene_matches_the_planner_schema_and_ego_is_at_origin():
-    env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=2.0)
+    env = ClosedLoopEpisode(SceneSchema(), "highway", duration_s=2.0)
     scene = env.reset(seed=1)
     validate(scene, SceneSchema())
     assert scene.batch_size == (1,)
@@ -46,7 +46,7 @@ def test_scene_matches_the_planner_schema_and_ego_is_at_origin():
 
 
 def test_tracker_holds_speed_and_lane():
-    env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=3.0)
+    env = ClosedLoopEpisode(SceneSchema(), "highway", duration_s=3.0)
     log = run_scripted(env, seed=2, speed=env_speed(env, 2))
     drive = log.ego[log.start_frame :]
     assert abs(drive[:, 3].mean() - drive[0, 3]) < 0.5
@@ -60,7 +60,7 @@ def env_speed(env, seed):
 
 
 def test_tracker_follows_an_accelerating_plan_and_a_lane_change():
-    env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=5.0)
+    env = ClosedLoopEpisode(SceneSchema(), "highway", duration_s=5.0)
     v0 = env_speed(env, 4)
     y0 = float(env.ego.position[1])
     target = y0 + 4.0 if y0 < 8 else y0 - 4.0  # highway-env lanes are 4 m apart
@@ -78,7 +78,7 @@ def test_tracker_follows_an_accelerating_plan_and_a_lane_change():
 
 
 def test_same_seed_same_episode_and_bad_plans_rejected():
-    env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=1.0)
+    env = ClosedLoopEpisode(SceneSchema(), "highway", duration_s=1.0)
     a = run_scripted(env, seed=5, speed=20.0)
     b = run_scripted(env, seed=5, speed=20.0)
     np.testing.assert_array_equal(a.ego, b.ego)
@@ -88,7 +88,7 @@ def test_same_seed_same_episode_and_bad_plans_rejected():
     with pytest.raises(ValueError, match=r"plan must be \[8, >=2\]"):
         env.step(np.zeros((4, 2)))
     with pytest.raises(ValueError, match="replan_hz"):
-        ClosedLoopDriving(SceneSchema(), "highway", replan_hz=3.0)
+        ClosedLoopEpisode(SceneSchema(), "highway", replan_hz=3.0)
 
 
 def test_tracker_rate_limits():
@@ -112,7 +112,7 @@ def test_drive_episode_with_a_planner(tiny_planner_dir):
     from trajhf_rl.modules.planner import load_planner
 
     p = load_planner(tiny_planner_dir)
-    env = ClosedLoopDriving(p.schema, "highway", duration_s=2.0, replan_hz=1.0)
+    env = ClosedLoopEpisode(p.schema, "highway", duration_s=2.0, replan_hz=1.0)
     log = drive_episode(p, env, seed=0, k=2)
     assert log.num_frames == log.start_frame + 1 + 20 or log.collision_any.any()  # frames 0 .. start + 2 s
     assert len(log.plan_frames) == len(log.plans) >= 1
@@ -211,7 +211,7 @@ def test_closed_loop_states_are_the_scenes_the_planner_planned_from(tiny_planner
 
     scenes, summary = closed_loop_states(tiny_planner_dir, episodes=2, seed=7, duration_s=2.0, k=2, progress=False)
     p = load_planner(tiny_planner_dir)
-    env = ClosedLoopDriving(p.schema, "highway", duration_s=2.0)
+    env = ClosedLoopEpisode(p.schema, "highway", duration_s=2.0)
     plans = sum(len(drive_episode(p, env, seed=s, k=2).plans) for s in (7, 8))
     assert scenes.batch_size[0] == plans  # one scene per plan
     assert set(scenes[SCENE.recording_id].tolist()) == {7, 8}
@@ -280,7 +280,7 @@ def test_an_episode_stops_where_the_road_ends():
     """merge-v0's main road ends at x = 460 m; driving on past it would count as leaving the road."""
     from trajhf_rl.envs.closed_loop import road_end_x
 
-    env = ClosedLoopDriving(SceneSchema(), "merge", duration_s=40.0)
+    env = ClosedLoopEpisode(SceneSchema(), "merge", duration_s=40.0)
     scene, steps = env.reset(seed=0), 0
     assert road_end_x(env.road) == pytest.approx(460.0)
     while scene is not None and steps < 200:
@@ -293,7 +293,7 @@ def test_an_episode_stops_where_the_road_ends():
     assert (log.num_frames - log.start_frame) < 40 * 10  # it ended before its 40 s
     assert drive[-1, 0] + 2.5 >= 460.0 - 3.0  # at the road's end (within one 0.1 s step at 25 m/s)
     assert not log.offroad.any()  # and never off the lanes on the way
-    highway = ClosedLoopDriving(SceneSchema(), "highway", duration_s=1.0)
+    highway = ClosedLoopEpisode(SceneSchema(), "highway", duration_s=1.0)
     highway.reset(seed=0)
     assert road_end_x(highway.road) > 5000.0  # highway-v0's lanes run on
 
@@ -327,7 +327,7 @@ def test_safety_selection_in_the_loop_and_on_the_command_line(tiny_planner_dir):
     from trajhf_rl.modules.safety_select import SafetySelectedPlanner
 
     p = SafetySelectedPlanner(load_planner(tiny_planner_dir))
-    env = ClosedLoopDriving(p.schema, "highway", duration_s=1.0)
+    env = ClosedLoopEpisode(p.schema, "highway", duration_s=1.0)
     log = drive_episode(p, env, seed=3, k=2)
     assert len(log.plans) >= 1 and log.num_frames > log.start_frame
     base = [sys.executable, "-m", "trajhf_rl.cli", "eval", "closed-loop", "--episodes", "1", "--duration", "1"]

@@ -264,8 +264,9 @@ def _at_fault(road, ego) -> bool:
     return False
 
 
-class ClosedLoopDriving:
-    """A highway-env episode whose ego follows plans: ``reset(seed)`` -> scene, ``step(plan)`` -> scene.
+class ClosedLoopEpisode:
+    """One highway-env episode whose ego follows a planner's plans (not a gymnasium env: its observation
+    is a scene TensorDict and its action a whole plan): ``reset(seed)`` -> scene, ``step(plan)`` -> scene.
 
     Args:
         schema: the planner's scene schema (``planner.schema``).
@@ -275,7 +276,7 @@ class ClosedLoopDriving:
         warmup_profile: the IDM/MOBIL profile that drives the warm-up and the reference.
 
     Examples:
-        >>> env = ClosedLoopDriving(SceneSchema(), "highway", duration_s=1.0)  # doctest: +SKIP
+        >>> env = ClosedLoopEpisode(SceneSchema(), "highway", duration_s=1.0)  # doctest: +SKIP
         >>> scene = env.reset(seed=0)  # a [1] scene TensorDict  # doctest: +SKIP
         >>> while not env.done:  # doctest: +SKIP
         ...     scene = env.step(planner.plan(scene, 8)["plan"][0].numpy())
@@ -531,7 +532,7 @@ def profile_rollout(
 
 def drive_episode(
     planner,
-    env: ClosedLoopDriving,
+    env: ClosedLoopEpisode,
     seed: int,
     *,
     k: int = 8,

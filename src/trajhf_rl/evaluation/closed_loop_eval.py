@@ -36,7 +36,7 @@ def _init(
 ) -> None:
     import torch
 
-    from trajhf_rl.envs.closed_loop import ClosedLoopDriving
+    from trajhf_rl.envs.closed_loop import ClosedLoopEpisode
     from trajhf_rl.modules.planner import load_planner
     from trajhf_rl.modules.safety_select import SafetySelectedPlanner
 
@@ -45,7 +45,7 @@ def _init(
     if safety_select:
         planner = SafetySelectedPlanner(planner)
     _WORKER["planner"] = planner
-    _WORKER["env"] = ClosedLoopDriving(planner.schema, suite, replan_hz=replan_hz, duration_s=duration_s)
+    _WORKER["env"] = ClosedLoopEpisode(planner.schema, suite, replan_hz=replan_hz, duration_s=duration_s)
 
 
 def _episode(args: tuple[int, int]):
@@ -211,7 +211,7 @@ def profile_episodes(
 ) -> list[dict]:
     """The IDM/MOBIL ``profile`` in the planner's seat on the closed-loop episodes' seeds.
 
-    ``warmup`` drives the suite's warm-up (as in :class:`~trajhf_rl.envs.closed_loop.ClosedLoopDriving`),
+    ``warmup`` drives the suite's warm-up (as in :class:`~trajhf_rl.envs.closed_loop.ClosedLoopEpisode`),
     then ``profile`` drives ``duration_s`` seconds. Returns per episode ``{"seed", "start_frame",
     "speed" [F], "headway" [F], "x" [F], "lane" [F]}``, the input of :func:`style_oracle`.
     """

@@ -1,23 +1,24 @@
-# The main job's preset (scripts/main.sh): the whole pipeline, every stage, at a budget that fits about
-# 10 minutes on a 2-core CPU with a fresh install. Smaller data, fewer pretraining steps and epochs, one
-# safety round on fewer episodes; the results log names the preset of each figure it holds.
+# The main job's preset (scripts/main.sh): every stage of the pipeline at a budget meant for about 10
+# minutes on a 2-core CPU with a fresh install: smaller data, fewer pretraining steps, epochs and RL
+# iterations, one safety round on fewer episodes, a short closed-loop table. The results log names the
+# preset of each figure it holds; the full recipe is `preset=full` (the pipeline config's defaults).
 data:
-  mixture_scenes: 2000
-  style_scenes: 1200
-  normal_scenes: 1000
+  mixture_scenes: 1200
+  style_scenes: 1000
+  normal_scenes: 600
 pretrain:
-  steps: 1500
-  eval: {every: 750}
+  steps: 1000
+  eval: {every: 500}
 reward_model:
-  epochs: 10
-judge_model:
   epochs: 8
+judge_model:
+  epochs: 5
 finetune:
-  iterations: 60
+  iterations: 40
 safety_rounds:
   rounds: 1
-  episodes: 50
+  episodes: 24
 closed_loop:
-  episodes: 6
+  episodes: 4
 evaluate:
-  max_scenes: 150
+  max_scenes: 100

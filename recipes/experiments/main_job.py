@@ -48,6 +48,27 @@ def compare(mine: dict, other: dict) -> list[str]:
     return lines
 
 
+def compare_folders(new: Path, old: Path, write: str | None) -> dict:
+    """A page comparing two pipeline folders' reports figure by figure (``--reports NEW OLD``)."""
+    a, b = (json.loads((f / "report" / "results.json").read_text()) for f in (new, old))
+    lines = compare(a, b)
+    page = [
+        "# The same pipeline run on two code versions",
+        "",
+        f"Written by `recipes/experiments/main_job.py --reports` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC.",
+        f"New: `{new}` (config hash `{config_hash(json.loads((new / 'pipeline.json').read_text()))}`); "
+        f"old: `{old}`. Every numeric figure of the old report against the new one (wall-clock timings left out):",
+        "",
+        *lines,
+        "",
+    ]
+    text = "\n".join(page)
+    if write:
+        Path(write).write_text(text)
+    sys.stdout.write(text)
+    return {"differ": int(lines[0].split("; ")[1].split()[0])}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repo", default=".")
@@ -56,7 +77,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--preset", default="fast")
     ap.add_argument("--compare", default=None, help="another run's report/results.json to compare with")
     ap.add_argument("--write", default=None, help="write the results-log page here")
+    ap.add_argument(
+        "--reports",
+        nargs=2,
+        metavar=("NEW", "OLD"),
+        default=None,
+        help="only compare two finished pipeline folders (the same settings on two code versions)",
+    )
     args = ap.parse_args(argv)
+    if args.reports:
+        return compare_folders(*map(Path, args.reports), args.write)
     work = Path(args.work)
     if work.exists():
         raise SystemExit(f"{work} exists: pick an empty --work folder (the job runs on a clean clone)")

@@ -36,6 +36,7 @@ nav:
   - Results log:
       - Overview: results/index.md
       - The main job: results/main_job.md
+      - Behaviour kept through the redesign: results/redesign_check.md
       - Experiment tables: results/experiment.md
       - Closed loop: results/closed_loop.md
       - DPGRPO: results/dpgrpo.md

@@ -35,6 +35,11 @@ def numbers(d: dict) -> dict:
     }
 
 
+def unlink_images(md: str) -> str:
+    """The report's Markdown with its images named instead of linked (they stay in the run folder)."""
+    return re.sub(r"!\[[^\]]*\]\(([^)]+)\)", r"`OUT/report/\1`", md)
+
+
 def compare(mine: dict, other: dict) -> list[str]:
     """Markdown lines: whether every number of ``other`` is the same in ``mine``, else the differences."""
     a, b = numbers(mine), numbers(other)
@@ -118,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
         "",
         "## The report it printed",
         "",
-        (out / "report" / "results.md").read_text().strip(),
+        unlink_images((out / "report" / "results.md").read_text().strip()),
         "",
     ]
     if args.compare:

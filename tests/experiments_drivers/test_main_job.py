@@ -14,3 +14,9 @@ def test_compare_names_the_figures_that_differ_and_skips_timings():
     assert moved[0] == "- 3 figures in both reports; 1 differ." and "`eval.min_ade`: 0.5 -> 0.6" in moved[1]
     extra = mod.compare({**a, "new": 1.0}, a)
     assert extra[-1] == "- in one report only: `new`"
+
+
+def test_the_embedded_report_names_its_images_instead_of_linking_them():
+    mod = load_driver("main_job")
+    got = mod.unlink_images("Plots: ![curves](learning_curves.png) end")
+    assert got == "Plots: `OUT/report/learning_curves.png` end"

@@ -182,10 +182,8 @@ def config_with_sources(cfg: dict, sources: dict[str, str], default: str = "defa
     dotted key -> layer; keys it lacks came from ``default``), e.g. ``alpha: 0.4  # style file aggressive``.
 
     Examples:
-        >>> print(config_with_sources({"seed": 1, "grpo": {"lr": 0.001}}, {"grpo.lr": "caller"}), end="")
-        seed: 1  # default
-        grpo:
-          lr: 0.001  # caller
+        >>> config_with_sources({"seed": 1, "grpo": {"lr": 0.001}}, {"grpo.lr": "caller"}).splitlines()
+        ['seed: 1  # default', 'grpo:', '  lr: 0.001  # caller']
     """
     import yaml
 

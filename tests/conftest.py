@@ -61,3 +61,15 @@ def tiny_planner(scenes=None, *, seed: int = 0, normalizer=None, device: str = "
     cfg = PlannerConfig(encoder=EncoderConfig(dim=16), denoiser=DenoiserConfig(dim=16, depth=1, heads=2))
     norm = normalizer if normalizer is not None else ActionNormalizer.fit(trajectory_to_actions(scenes["future"]))
     return DiffusionPlanner(cfg, SceneSchema(), norm).to(device)
+
+
+def write_tiny_run(root, highway_scenes):
+    """A folder with a tiny scene dataset (``root/ds``) and a tiny pretrained planner on it
+    (``root/pre``), for the tests that finetune or run the examples; returns ``root``."""
+    from trajhf_rl.data.dataset import stack_scenes, write_dataset
+    from trajhf_rl.data.schema import SceneSchema
+
+    scenes = stack_scenes(highway_scenes[0], SceneSchema())
+    write_dataset(root / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
+    tiny_planner(scenes).save_pretrained(root / "pre")
+    return root

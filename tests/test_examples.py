@@ -10,9 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import tiny_planner
-from trajhf_rl.data.dataset import stack_scenes, write_dataset
-from trajhf_rl.data.schema import SceneSchema
+from tests.conftest import write_tiny_run
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"
@@ -20,11 +18,7 @@ EXAMPLES = REPO / "examples"
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory, highway_scenes):
-    root = tmp_path_factory.mktemp("examples")
-    scenes = stack_scenes(highway_scenes[0], SceneSchema())
-    write_dataset(root / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
-    tiny_planner(scenes).save_pretrained(root / "pre")
-    return root
+    return write_tiny_run(tmp_path_factory.mktemp("examples"), highway_scenes)
 
 
 def _run(script: str, *args, cwd: Path) -> subprocess.CompletedProcess:

@@ -4,9 +4,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from tests.conftest import tiny_planner
+from tests.conftest import write_tiny_run
 
-from trajhf_rl.data.dataset import stack_scenes, write_dataset
 from trajhf_rl.data.schema import SceneSchema
 from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.training import finetune as finetune_module
@@ -18,11 +17,7 @@ RECIPE = REPO / "recipes" / "finetune" / "finetune.py"
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory, highway_scenes):
-    root = tmp_path_factory.mktemp("ft")
-    scenes = stack_scenes(highway_scenes[0], SceneSchema())
-    write_dataset(root / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
-    tiny_planner(scenes).save_pretrained(root / "pre")
-    return root
+    return write_tiny_run(tmp_path_factory.mktemp("ft"), highway_scenes)
 
 
 def args(root, out, iters=4):

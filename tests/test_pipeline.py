@@ -308,7 +308,7 @@ def test_experiment_inputs_fingerprint_follows_the_pipeline_folder(tmp_path):
 def test_pipeline_source_errors(tmp_path):
     import pytest
 
-    with pytest.raises(ValueError, match="source must be 'highway' or 'commonroad'"):
+    with pytest.raises(ValueError, match="source must be one of commonroad, highway, got 'carla'"):
         _recipe().run_pipeline(["style=aggressive", f"out={tmp_path / 'a'}", "source=carla", *TINY])
     with pytest.raises(FileNotFoundError, match="commonroad_dir: .* is not a folder"):
         _recipe().run_pipeline(

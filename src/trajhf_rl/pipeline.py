@@ -17,7 +17,8 @@ import json
 import logging
 import multiprocessing as mp
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -390,6 +391,14 @@ def _data_stage(cfg: dict, d: Path, beside: list[_Beside], log: dict) -> None:
 
     if source == "commonroad":
         _stage("data", d / "done", data_commonroad, log)
+    elif source != "highway":  # a registered source: its own data stage
+        spec = scene_source(cfg)
+
+        def data_registered() -> None:
+            spec.data(cfg, d)
+            (d / "done").write_text("ok")
+
+        _stage("data", d / "done", data_registered, log)
     elif parallel and until != "data" and not (d / "done").exists():
         # the pretraining set first; the style and normal splits (needed from mining on) beside pretraining,
         # with the cores pretraining leaves free
@@ -409,6 +418,68 @@ def _data_stage(cfg: dict, d: Path, beside: list[_Beside], log: dict) -> None:
         beside.append(_Beside("data_splits", d / "done", stages.highway_datasets, rest, {}, log))
     else:
         _stage("data", d / "done", lambda: stages.highway_datasets(show(data()), workers, progress, d / "done"), log)
+
+
+@dataclass(frozen=True)
+class SceneSourceSpec:
+    """A scene source of the pipeline (``source=NAME``): how its data stage writes the datasets the later
+    stages read, and where preference mining reads from.
+
+    ``data(cfg, data_dir)`` writes, under ``data_dir``: ``mixture`` (the pretraining set), ``normal``
+    (normal driving: the regulariser's scenes, the selection's normal check, the normal test split)
+    and the dataset mining reads (``mine_from``), each a dataset folder (``trajhf_rl.data.write_dataset``)
+    or a link to one. With ``style_from_dp`` the style test split is D_p's own (recorded driving has no
+    styled counterfactual); otherwise ``data_dir/STYLE`` must hold the style's scenes. ``mine_split``:
+    the split mining reads (None: the config's ``mine.split``).
+    """
+
+    data: Callable[[dict, Path], None]
+    mine_from: str = "{style}"
+    mine_split: str | None = "train"
+    style_from_dp: bool = False
+    doc: str = ""
+
+
+SCENE_SOURCES: dict[str, SceneSourceSpec] = {}
+
+
+def register_scene_source(name: str, spec: SceneSourceSpec, *, replace: bool = False) -> None:
+    """Make ``source=NAME`` run the pipeline on another source of scenes (docs/howto.md, "Bring your own
+    scenes"). The reward model's ``q`` (planner samples per scene) is the config's ``reward_model.q.NAME``
+    when it has one, else its highway value.
+
+    Examples:
+        >>> sorted(SCENE_SOURCES)
+        ['commonroad', 'highway']
+    """
+    if not isinstance(spec, SceneSourceSpec):
+        raise ValueError(f"register_scene_source({name!r}): expected a SceneSourceSpec, got {type(spec).__name__}")
+    if name in SCENE_SOURCES and not replace:
+        raise ValueError(f"scene source {name!r} is registered already (replace=True to replace it)")
+    SCENE_SOURCES[name] = spec
+
+
+def scene_source(cfg: dict) -> SceneSourceSpec:
+    """The spec of ``cfg["source"]``; an unknown source names the registered ones."""
+    name = cfg.get("source", "highway")
+    if name not in SCENE_SOURCES:
+        raise ValueError(f"source must be one of {', '.join(sorted(SCENE_SOURCES))}, got {name!r}")
+    return SCENE_SOURCES[name]
+
+
+register_scene_source(
+    "highway", SceneSourceSpec(lambda cfg, d: None, doc="generated highway-env scenes (the data stage above)")
+)
+register_scene_source(
+    "commonroad",
+    SceneSourceSpec(
+        lambda cfg, d: None,
+        mine_from="recorded",
+        mine_split=None,
+        style_from_dp=True,
+        doc="recorded driving in CommonRoad XML (NGSIM)",
+    ),
+)
 
 
 def _evaluate(cfg: dict, out: Path, final: Path, rounds: int, rmj: Path, log: dict) -> dict:
@@ -469,9 +540,7 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
     until = cfg.get("until")
     parallel = bool(cfg.get("parallel", True))
 
-    source = cfg.get("source", "highway")
-    if source not in ("highway", "commonroad"):
-        raise ValueError(f"source must be 'highway' or 'commonroad', got {source!r}")
+    source, spec = cfg.get("source", "highway"), scene_source(cfg)
     _data_stage(cfg, d, beside, log)
     pre = out / "pretrain"
     _stage(
@@ -498,17 +567,17 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
         "mine",
         dp / "card.json",
         lambda: stages.mine(
-            d / ("recorded" if source == "commonroad" else style),
+            d / spec.mine_from.format(style=style),
             style,
             dp,
             planner=pre / "model",
-            split=str(cfg["mine"].get("split", "train")) if source == "commonroad" else "train",
+            split=str(cfg["mine"].get("split", "train")) if spec.mine_split is None else spec.mine_split,
             reject_below=float(cfg["mine"]["reject_below"]),
             threads=th,
         ),
         log,
     )
-    if source == "commonroad" and not (d / style).exists():
+    if spec.style_from_dp and not (d / style).exists():
         (d / style).symlink_to(Path("..") / "dp")  # the style test split is D_p's test split
     # the reward model and RL on disjoint recordings of D_p (reward_model.disjoint): RL then scores
     # scenes whose pairs the reward model never fitted (out-of-sample rewards)
@@ -521,7 +590,7 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
     dpj, rmj = out / "dp_judge", out / "judge_model"
     rm_section = {k: v for k, v in cfg["reward_model"].items() if k not in RM_PIPELINE_KEYS}
     rm_keys = dict(device_key="device", amp_key="amp")
-    rm_q = int(cfg["reward_model"]["q"][source])
+    rm_q = int(cfg["reward_model"]["q"].get(source, cfg["reward_model"]["q"]["highway"]))
     judge_section = {**rm_section, **(cfg.get("judge_model") or {})}  # the reward model's settings, then the judge's
 
     def judge_argv(progress_on: bool) -> list[str]:

@@ -33,7 +33,7 @@ from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.stages import MIXTURE
 from trajhf_rl.training import config as _config
-from trajhf_rl.training.config import load_config
+from trajhf_rl.training.config import given_keys, load_config
 from trajhf_rl.training.entrypoints import FINETUNE_BARE, config_path, finetune_keys, recipe_keys
 from trajhf_rl.training.state import flatten_config
 from trajhf_rl.training.threads import apply_threads
@@ -133,15 +133,6 @@ def finetune_overrides(fc: dict, normal_data: Path | None = None) -> list[str]:
     ):
         out.append(f"select.normal_data={normal_data}")
     return out
-
-
-def given_keys(cfg: Mapping | Sequence[str] | None) -> set[str]:
-    """The dotted keys a caller set: of a ``key=value`` list or of a mapping (nested sections flattened)."""
-    if cfg is None:
-        return set()
-    if isinstance(cfg, Mapping):
-        return set(flatten_config(dict(cfg)))
-    return {a.split("=", 1)[0].strip() for a in cfg if "=" in a}
 
 
 def with_style_settings(cfg: dict, given: set[str] | Sequence[str]) -> dict:

@@ -128,6 +128,22 @@ def load_config(path: str | Path, overrides: list[str] | None = None, open_secti
     return apply_overrides(cfg, overrides or [], strict=True, open_sections=tuple(open_sections))
 
 
+def given_keys(cfg: Mapping | Sequence[str] | None) -> set[str]:
+    """The dotted keys a caller set: of a ``key=value`` list or of a mapping (nested sections flattened).
+
+    Examples:
+        >>> sorted(given_keys(["a.b=1", "c=2"])), sorted(given_keys({"a": {"b": 1}, "c": 2}))
+        (['a.b', 'c'], ['a.b', 'c'])
+    """
+    from trajhf_rl.training.state import flatten_config
+
+    if cfg is None:
+        return set()
+    if isinstance(cfg, Mapping):
+        return set(flatten_config(dict(cfg)))
+    return {a.split("=", 1)[0].strip() for a in cfg if "=" in a}
+
+
 def resolve_config(
     path: str | Path, cfg: Mapping | Sequence[str] | None = None, open_sections: tuple[str, ...] = ()
 ) -> dict:

@@ -157,7 +157,7 @@ def recipe_flags(mod: ModuleType, argv: list[str], prog: str | None = None) -> b
         return True
     if "--print-config" in argv:
 
-        from trajhf_rl.training.config import load_config
+        from trajhf_rl.training.config import given_keys, load_config
 
         rest = [a for a in argv if a != "--print-config"]
         resolve = getattr(mod, "effective_config", None)  # a module that layers its config (the pipeline)
@@ -170,11 +170,6 @@ def recipe_flags(mod: ModuleType, argv: list[str], prog: str | None = None) -> b
         sys.stdout.write(config_with_sources(cfg, sources))
         return True
     return False
-
-
-def given_keys(argv: list[str]) -> set[str]:
-    """The dotted keys of a ``key=value`` list."""
-    return {a.split("=", 1)[0].strip() for a in argv if "=" in a}
 
 
 def config_with_sources(cfg: dict, sources: dict[str, str], default: str = "default") -> str:

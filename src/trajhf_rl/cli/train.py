@@ -90,7 +90,7 @@ def add_train_commands(sub) -> None:
         help="closed-loop hardening of a finetuned planner: hard states, then finetunes that see them (docs/safety.md)",
         description="Round r drives the planner of round r-1 (round 0: --base) in closed loop, keeps its hard states "
         "(the scenes where not all K samples pass the collision / drivable-area / TTC checks, plus --keep-passing "
-        "of the rest) and runs the finetune recipe with FINETUNE_ARGS (key=value: the pretrained planner, data, "
+        "of the rest) and runs the finetune entry point with FINETUNE_ARGS (key=value: the pretrained planner, data, "
         "reward, ...), the safety terms and every round's hard states at --share of each RL batch.",
     )
     sr.add_argument("--base", required=True, help="the round-0 planner checkpoint (e.g. the DPGRPO finetune's model)")
@@ -118,9 +118,9 @@ def add_train_commands(sub) -> None:
     tr = sub.add_parser(
         "train",
         help="run a training entry point: pretrain | finetune | reward-model",
-        description="Run a training recipe with key=value overrides of its config. "
-        "`trajhf-rl train NAME --help` lists the recipe's keys and defaults; --print-config prints the "
-        "resolved config.",
+        description="Run a training entry point with key=value overrides of its config. "
+        "`trajhf-rl train NAME --help` lists its keys and defaults; --print-config prints the resolved "
+        "config, each value marked with where it came from.",
     )
     tr.add_argument("recipe", choices=tuple(ENTRY_POINTS), help="which entry point")
     tr.add_argument("overrides", nargs=argparse.REMAINDER, help="key=value overrides, --help, --print-config")

@@ -25,7 +25,7 @@ import torch
 
 from trajhf_rl import jsonio, stages
 from trajhf_rl.data.dataset import SceneDataset, counterfactual_scenes, write_dataset
-from trajhf_rl.data.profiles import STYLE_SECTIONS, StyleProfile, style_settings
+from trajhf_rl.data.profiles import STYLE_SECTIONS, StyleProfile, style_rules, style_settings
 from trajhf_rl.evaluation.comparison import compare_planners
 from trajhf_rl.evaluation.plots import save_learning_curves, save_scene_grid
 from trajhf_rl.keys import PREF, SCENE
@@ -484,6 +484,7 @@ def _evaluate(cfg: dict, out: Path, final: Path, rounds: int, rmj: Path, log: di
     name = finetuned_name(ft_summary) + (f" + safety rounds ({rounds})" if rounds > 0 else "")
     models = {"w/o FT": load_planner(pre / "model"), name: load_planner(final / "model")}
     judge_model = load_reward_model(rmj / "model")
+    oracle_stats = style_rules(style).oracle  # a user style's own oracle statistics (None: speed, headway)
     log.pop("_until", None)
     results: dict = {"style": style, "stages": log, "splits": {}}
     style_test = SceneDataset(d / style).split("test")
@@ -501,6 +502,7 @@ def _evaluate(cfg: dict, out: Path, final: Path, rounds: int, rmj: Path, log: di
             judge_model=None if normal_future else judge_model,
             k=int(ec["k"]),
             seed=seed,
+            oracle_statistics=oracle_stats,
         )
         save_scene_grid(
             test[:12],

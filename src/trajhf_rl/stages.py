@@ -17,7 +17,6 @@ from pathlib import Path
 MIXTURE = "normal:0.7,aggressive:0.15,defensive:0.15"  # the pretraining mixture (docs/method.md section 10)
 
 
-
 def highway_datasets(jobs: list[tuple], workers: int, progress: bool, done: str | Path | None = None) -> None:
     """Generate several highway datasets, ``(folder, style spec, counterfactual, scenes, seed)`` each
     (a folder that already holds its dataset is kept), then write the marker file ``done`` when given

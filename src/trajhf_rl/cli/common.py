@@ -74,7 +74,6 @@ def _card_summary(card: dict) -> str:
     return "\n".join(lines)
 
 
-
 class _Parser(argparse.ArgumentParser):
     """Argument parser whose help texts show each option's default (the sub-commands inherit it)."""
 

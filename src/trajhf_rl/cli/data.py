@@ -119,7 +119,6 @@ def cmd_data_defaults(args: argparse.Namespace) -> int:
     return 0
 
 
-
 def add_data_commands(sub) -> None:
     data = sub.add_parser("data", help="generate and inspect scene datasets").add_subparsers(
         dest="data_cmd", required=True

@@ -151,7 +151,6 @@ def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
     return 0
 
 
-
 def add_eval_commands(sub) -> None:
     ev = sub.add_parser("eval", help="evaluate models").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("planner", help="open-loop metrics of a planner beside the baselines")

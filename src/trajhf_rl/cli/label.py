@@ -101,7 +101,6 @@ def cmd_label_export(args: argparse.Namespace) -> int:
     return 0
 
 
-
 def add_label_commands(sub) -> None:
     lb = sub.add_parser("label", help="blind pairwise human judgments (BOE)").add_subparsers(
         dest="label_cmd", required=True

@@ -36,7 +36,6 @@ def cmd_prefs_normal(args: argparse.Namespace) -> int:
     return 0
 
 
-
 def add_prefs_commands(sub) -> None:
     pr = sub.add_parser("prefs", help="preference data").add_subparsers(dest="prefs_cmd", required=True)
     pm = pr.add_parser("mine", help="mine the preference scenes D_p of a style from a dataset")

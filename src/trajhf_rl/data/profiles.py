@@ -1,8 +1,13 @@
 """Driving-style profiles and scenario suites, read from YAML files in ``envs/``.
 
-A name is resolved as a path to a YAML file if one exists, else as ``<envs>/styles/<name>.yaml``
-(or ``suites/``), where ``<envs>`` is ``$TRAJHF_ENVS_DIR``, else the checkout's top-level ``envs/``,
-else the copy installed with the package (``trajhf_rl/_envs``, shipped in the wheel).
+A name is resolved as a path to a YAML file if one exists, else as ``<name>.yaml`` in the folders of
+``$TRAJHF_STYLE_PATH`` (``$TRAJHF_SUITE_PATH`` for suites), else in ``<envs>/styles/`` (or ``suites/``),
+where ``<envs>`` is ``$TRAJHF_ENVS_DIR``, else the checkout's top-level ``envs/``, else the copy
+installed with the package (``trajhf_rl/_envs``, shipped in the wheel).
+
+A style file holds the IDM/MOBIL profile (``idm:``, ``mobil:``) and, optionally, the settings measured
+for it (``finetune:``, ``reward_model:``), its own preference-mining rules (``mining:``) and the
+statistics its oracle compares (``oracle:``); see :func:`style_rules`.
 """
 
 from __future__ import annotations
@@ -28,21 +33,32 @@ def envs_dir() -> Path:
     return _REPO_ENVS if (_REPO_ENVS / "styles").is_dir() else _INSTALLED_ENVS
 
 
+def search_dirs(kind: str) -> list[Path]:
+    """Where ``styles`` or ``suites`` are looked up, first match wins: the folders of
+    ``$TRAJHF_STYLE_PATH`` / ``$TRAJHF_SUITE_PATH`` (``os.pathsep``-separated, your own files, found
+    by every process the pipeline starts), then ``<envs>/<kind>``."""
+    var = {"styles": "TRAJHF_STYLE_PATH", "suites": "TRAJHF_SUITE_PATH"}.get(kind, "")
+    extra = [Path(d) for d in os.environ.get(var, "").split(os.pathsep) if d]
+    return [*extra, envs_dir() / kind]
+
+
 def available(kind: str) -> list[str]:
     """Names of the available ``styles`` or ``suites``."""
-    d = envs_dir() / kind
-    return sorted(p.stem for p in d.glob("*.yaml")) if d.is_dir() else []
+    return sorted({p.stem for d in search_dirs(kind) if d.is_dir() for p in d.glob("*.yaml")})
 
 
 def _resolve(name: str, kind: str) -> Path:
     p = Path(name)
     if p.suffix in (".yaml", ".yml") and p.is_file():
         return p
-    cand = envs_dir() / kind / f"{name}.yaml"
-    if cand.is_file():
-        return cand
+    dirs = search_dirs(kind)
+    for d in dirs:
+        cand = d / f"{name}.yaml"
+        if cand.is_file():
+            return cand
     raise ProfileError(
-        f"unknown {kind[:-1]} '{name}': no file {cand} (available: {', '.join(available(kind)) or 'none'})"
+        f"unknown {kind[:-1]} '{name}': no file {name}.yaml in {', '.join(str(d) for d in dirs)} "
+        f"(available: {', '.join(available(kind)) or 'none'})"
     )
 
 
@@ -79,6 +95,100 @@ def style_settings(name: str, section: str = "finetune") -> dict:
         if isinstance(v, dict | list):
             raise ProfileError(f"{path}: {section}.{k} must be a single value, got {v!r}")
     return dict(sec)
+
+
+STYLE_FILE_FIELDS = {"name", "description", "idm", "mobil", "finetune", "reward_model", "mining", "oracle"}
+STATISTICS = ("speed", "acc", "acc_abs", "jerk", "headway", "lane_change")  # of data.style_stats.style_statistics
+DIRECTIONS = ("higher", "lower")
+
+
+@dataclass(frozen=True)
+class MiningRule:
+    """One preference-mining rule of a style: the style's future has a ``higher`` or ``lower``
+    ``statistic`` (a key of :func:`~trajhf_rl.data.style_stats.style_statistics`) than normal driving.
+
+    On generated highway scenes, "than normal" is the normal counterfactual of the same scene, by at
+    least ``min_diff`` (the statistic's units); on recorded driving, the statistic beyond the
+    quartile of the recordings (above P75 for ``higher``, below P25 for ``lower``).
+
+    Examples:
+        >>> MiningRule("jerk", "lower", 0.2).signed(3.0)
+        -3.0
+    """
+
+    statistic: str
+    direction: str
+    min_diff: float = 0.0
+
+    def signed(self, value):
+        """The statistic (or a difference of it) turned so that larger means more of the style."""
+        return value if self.direction == "higher" else -value
+
+
+@dataclass(frozen=True)
+class StyleRules:
+    """What makes a style a style, beyond its IDM/MOBIL profile: the rules that mine its preference
+    scenes and the statistics its oracle compares. ``mining`` ``None``: the built-in rules (lane
+    change, speed and headway in the direction of the profile's desired speed against normal);
+    ``oracle`` ``None``: mean speed (scale 2 m/s) and time headway (scale 0.5 s).
+
+    Examples:
+        >>> style_rules("aggressive").mining is None
+        True
+    """
+
+    mining: tuple[MiningRule, ...] | None = None
+    oracle: dict[str, float] | None = None
+
+
+def style_rules(name: str) -> StyleRules:
+    """A style file's optional ``mining:`` (a list of ``{statistic, direction, min_diff}``) and
+    ``oracle:`` (``{statistic: scale}``) sections, checked; errors name the file and the field.
+
+    Examples:
+        >>> style_rules("defensive").oracle is None
+        True
+    """
+    path = _resolve(name, "styles")
+    data = _load_yaml(path)
+    mining, oracle = data.get("mining"), data.get("oracle")
+    rules = None
+    if mining is not None:
+        if not isinstance(mining, list) or not mining:
+            raise ProfileError(f"{path}: field 'mining' must be a non-empty list of {{statistic, direction, min_diff}}")
+        rules = []
+        for i, r in enumerate(mining):
+            where = f"{path}: mining[{i}]"
+            if not isinstance(r, dict):
+                raise ProfileError(f"{where} must be a mapping {{statistic, direction, min_diff}}, got {r!r}")
+            unknown = set(r) - {"statistic", "direction", "min_diff"}
+            if unknown:
+                raise ProfileError(f"{where}: unknown fields {sorted(unknown)}")
+            stat, direction = r.get("statistic"), r.get("direction")
+            if stat not in STATISTICS:
+                raise ProfileError(f"{where}.statistic must be one of {', '.join(STATISTICS)}, got {stat!r}")
+            if direction not in DIRECTIONS:
+                raise ProfileError(f"{where}.direction must be 'higher' or 'lower', got {direction!r}")
+            try:
+                diff = float(r.get("min_diff", 0.0))
+            except (TypeError, ValueError) as e:
+                raise ProfileError(f"{where}.min_diff must be a number, got {r.get('min_diff')!r}") from e
+            if not diff >= 0.0:
+                raise ProfileError(f"{where}.min_diff must be >= 0, got {diff}")
+            rules.append(MiningRule(stat, direction, diff))
+        rules = tuple(rules)
+    scales = None
+    if oracle is not None:
+        if not isinstance(oracle, dict) or not oracle:
+            raise ProfileError(f"{path}: field 'oracle' must be a non-empty mapping {{statistic: scale}}")
+        scales = {}
+        for stat, scale in oracle.items():
+            if stat not in STATISTICS:
+                raise ProfileError(f"{path}: oracle.{stat}: not a statistic (one of {', '.join(STATISTICS)})")
+            if isinstance(scale, bool) or not isinstance(scale, int | float) or not scale > 0:
+                raise ProfileError(f"{path}: oracle.{stat} must be a positive scale, got {scale!r}")
+            scales[str(stat)] = float(scale)
+    return StyleRules(rules, scales)
 
 
 @dataclass(frozen=True)
@@ -124,6 +234,10 @@ class StyleProfile:
         """Load a profile by name or path; errors name the file and field."""
         path = _resolve(name, "styles")
         data = _load_yaml(path)
+        top = set(data) - STYLE_FILE_FIELDS
+        if top:
+            known = ", ".join(sorted(STYLE_FILE_FIELDS))
+            raise ProfileError(f"{path}: unknown fields {sorted(top)} (a style file has {known})")
         flat: dict = {"name": str(data.get("name", path.stem)), "description": str(data.get("description", ""))}
         for section in ("idm", "mobil"):
             sec = data.get(section)

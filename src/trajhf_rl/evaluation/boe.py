@@ -7,7 +7,8 @@ which model is which; ``BOE_m1 = |h >= 0| / |D|``, averaged over evaluators. Hum
 The *style-oracle judge* prefers the plan whose style statistics (mean speed and time headway)
 are closer to those of the scene's target-style ground truth:
 ``d = |speed - speed_gt| / speed_scale + |headway - headway_gt| / headway_scale`` (headway
-without a leader counts as ``cap`` seconds); a difference within ``tie`` is a tie.
+without a leader counts as ``cap`` seconds); a difference within ``tie`` is a tie. A style file's
+``oracle:`` section names other statistics and their scales (a smooth style: jerk, |acceleration|).
 """
 
 from __future__ import annotations
@@ -51,14 +52,25 @@ def style_oracle_judge(
     headway_scale: float = 0.5,
     cap: float = 6.0,
     tie: float = 0.05,
+    statistics: dict[str, float] | None = None,
 ) -> torch.Tensor:
-    """+1 where plan_1 [N, L, 3] is closer in style to the ground truth, -1 where plan_2 is, 0 for ties."""
+    """+1 where plan_1 [N, L, 3] is closer in style to the ground truth, -1 where plan_2 is, 0 for ties.
+
+    ``statistics``: ``{statistic: scale}`` to compare instead of speed and headway (a style file's
+    ``oracle:`` section, :func:`~trajhf_rl.data.profiles.style_rules`), e.g. ``{"jerk": 0.5}``.
+    """
+    scales = dict(statistics) if statistics else {"speed": speed_scale, "headway": headway_scale}
+    gt = style_statistics(scenes)
 
     def dist(plan):
-        st, gt = style_statistics(scenes, plan), style_statistics(scenes)
-        hw = torch.nan_to_num(st["headway"], nan=cap).clamp(max=cap)
-        hw_gt = torch.nan_to_num(gt["headway"], nan=cap).clamp(max=cap)
-        return (st["speed"] - gt["speed"]).abs() / speed_scale + (hw - hw_gt).abs() / headway_scale
+        st = style_statistics(scenes, plan)
+        d = torch.zeros(plan.shape[0])
+        for name, scale in scales.items():
+            a, b = st[name], gt[name]
+            if name == "headway":
+                a, b = (torch.nan_to_num(x, nan=cap).clamp(max=cap) for x in (a, b))
+            d = d + (a - b).abs() / scale
+        return d
 
     d1, d2 = dist(plan_1), dist(plan_2)
     out = torch.zeros_like(d1, dtype=torch.long)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from trajhf_rl.data.profiles import style_rules
 from trajhf_rl.evaluation.pdms import _ci, summarize
 
 _WORKER: dict = {}
@@ -192,6 +193,7 @@ def _profile_task(args: tuple) -> dict:
     return {
         "seed": seed,
         "start_frame": start,
+        "dt": 1.0 / freq,
         "speed": r["speed"],
         "headway": r["headway"],
         "x": r["x"],
@@ -229,6 +231,7 @@ def _episode_frames(run) -> dict:
     return {
         "seed": run.seed,
         "start_frame": run.start_frame,
+        "dt": run.dt,
         "speed": run.ego[:, 3],
         "headway": run.headway,
         "lane": run.lane,
@@ -251,8 +254,40 @@ def _lane_changes(run: dict, stop: int, min_frames: int) -> float:
     return float(lane_changes(np.asarray(lane)[run["start_frame"] : stop], min_frames))
 
 
+def episode_statistic(run: dict, name: str, stop: int, lane_min_frames: int = 5) -> float:
+    """One style statistic of an episode over its planner-driven frames up to ``stop``: ``speed``
+    (mean), ``headway`` (median where there is a leader), ``acc`` (mean), ``acc_abs`` (mean |a|),
+    ``jerk`` (RMS), from the speed trace at the run's ``dt``, or ``lane_change`` (count).
+
+    Examples:
+        >>> run = {"start_frame": 0, "dt": 0.5, "speed": np.array([10.0, 11.0, 12.0]), "headway": np.ones(3)}
+        >>> episode_statistic(run, "acc", 3), episode_statistic(run, "jerk", 3)
+        (2.0, 0.0)
+    """
+    if name in ("speed", "headway"):
+        return _speed_headway(run, stop)[0 if name == "speed" else 1]
+    if name == "lane_change":
+        return _lane_changes(run, stop, lane_min_frames)
+    v = np.asarray(run["speed"], float)[run["start_frame"] : stop]
+    acc = np.diff(v) / float(run.get("dt", 0.1))
+    if name == "acc":
+        return float(acc.mean()) if len(acc) else float("nan")
+    if name == "acc_abs":
+        return float(np.abs(acc).mean()) if len(acc) else float("nan")
+    if name == "jerk":
+        jerk = np.diff(acc) / float(run.get("dt", 0.1))
+        return float(np.sqrt((jerk**2).mean())) if len(jerk) else float("nan")
+    raise ValueError(f"unknown episode statistic {name!r}")
+
+
 def style_oracle(
-    planner: list, style: list, baseline: list, *, min_delta: float = 0.0, lane_min_frames: int = 5
+    planner: list,
+    style: list,
+    baseline: list,
+    *,
+    min_delta: float = 0.0,
+    lane_min_frames: int = 5,
+    statistics: dict[str, float] | None = None,
 ) -> dict:
     """The closed-loop style oracle: does a planner drive toward a style's profile, episode by episode?
 
@@ -273,6 +308,11 @@ def style_oracle(
     (``lane_changes``, ``baseline_lane_changes``, ``style_lane_changes``); ``toward_all`` asks for
     speed, headway and, where the profile changed lanes differently, lane changes.
 
+    ``statistics``: a style's own oracle statistics (a style file's ``oracle:`` section, e.g. jerk and
+    |acceleration| for a smooth style): per statistic ``toward_<name>`` (the planner's value moves from
+    the baseline's toward the profile's, episodes where the profile differs from the baseline) and
+    ``delta_<name>``, and ``toward_statistics``, the share of episodes that move toward it in all of them.
+
     Examples:
         >>> ep = lambda v, h: {"seed": 0, "start_frame": 0, "speed": np.full(5, v), "headway": np.full(5, h)}
         >>> r = style_oracle([ep(24.0, 1.5)], [ep(28.0, 1.0)], [ep(22.0, 2.0)])
@@ -286,6 +326,9 @@ def style_oracle(
         )
     sp, hw, both, dv, dh, sv, sh = [], [], [], [], [], [], []
     lc_p, lc_b, lc_s, lc_toward, allw = [], [], [], [], []
+    stat_toward: dict[str, list] = {}
+    stat_delta: dict[str, list] = {}
+    stat_all: list = []
     for p, s, b in zip(planner, style, baseline, strict=True):
         p, s, b = _episode_frames(p), _episode_frames(s), _episode_frames(b)
         if not p["seed"] == s["seed"] == b["seed"]:
@@ -317,6 +360,17 @@ def style_oracle(
                 lc_toward.append(ok_l)
                 ok_all = ok_all and ok_l
         allw.append(ok_all)
+        if statistics:
+            ok_stats = True
+            for name in statistics:
+                vp, vs, vb = (episode_statistic(r, name, stop, lane_min_frames) for r in (p, s, b))
+                if not np.isfinite([vp, vs, vb]).all() or vs == vb:
+                    continue
+                ok = bool((vp - vb) * np.sign(vs - vb) > min_delta)
+                stat_toward.setdefault(name, []).append(ok)
+                stat_delta.setdefault(name, []).append(vp - vb)
+                ok_stats = ok_stats and ok
+            stat_all.append(ok_stats)
     if not sp:
         raise ValueError("style_oracle: no episode was driven by the planner")
     m = lambda v: float(np.mean(v)) if len(v) else float("nan")  # noqa: E731
@@ -337,6 +391,15 @@ def style_oracle(
         "lane_change_episodes": len(lc_toward),
         "toward_lane_changes": m(lc_toward),
         "toward_all": m(allw),
+        **(
+            {
+                **{f"toward_{k}": m(stat_toward.get(k, [])) for k in statistics},
+                **{f"delta_{k}": m(stat_delta.get(k, [])) for k in statistics},
+                "toward_statistics": m(stat_all),
+            }
+            if statistics
+            else {}
+        ),
     }
 
 
@@ -491,7 +554,10 @@ def compare_closed_loop(
         base = runs[baseline] if baseline is not None else profiles["normal"]
         results["style"] = {
             "baseline": baseline or "the normal profile",
-            "oracle": {n: {"target": t, **style_oracle(runs[n], profiles[t], base)} for n, t in targets.items()},
+            "oracle": {
+                n: {"target": t, **style_oracle(runs[n], profiles[t], base, statistics=style_rules(t).oracle)}
+                for n, t in targets.items()
+            },
             "profiles": {n: profile_summary(p) for n, p in profiles.items()},
         }
     return results, runs, profiles

@@ -27,6 +27,7 @@ def compare_planners(
     k: int = 8,
     seed: int = 0,
     batch_size: int = 64,
+    oracle_statistics: dict[str, float] | None = None,
 ) -> tuple[dict, dict]:
     """Metrics of each planner on ``test`` (same sampling seed for all).
 
@@ -34,7 +35,8 @@ def compare_planners(
     mean speed of the EM plans, and, for every model but ``reference``, ``boe_oracle`` (the style
     oracle judge) and ``boe_rm_judge`` (when ``judge_model`` is given) against the reference;
     ``plans[name] = (EM plans [N, L, 3], samples [N, K, L, 3])``. ``rows["speed_gt_mean"]`` is the
-    ground truth's mean speed.
+    ground truth's mean speed. ``oracle_statistics``: the style oracle's ``{statistic: scale}`` (a
+    style file's ``oracle:`` section; ``None``: speed and headway).
     """
     rows: dict = {}
     plans: dict = {}
@@ -49,7 +51,9 @@ def compare_planners(
         for name in models:
             if name == reference:
                 continue
-            rows[name]["boe_oracle"] = boe(style_oracle_judge(test, plans[name][0], plans[reference][0]))["boe"]
+            rows[name]["boe_oracle"] = boe(
+                style_oracle_judge(test, plans[name][0], plans[reference][0], statistics=oracle_statistics)
+            )["boe"]
             if judge_model is not None:
                 h = reward_model_judge(judge_model, test, plans[name][0], plans[reference][0])
                 rows[name]["boe_rm_judge"] = boe(h)["boe"]

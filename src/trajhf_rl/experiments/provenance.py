@@ -34,9 +34,7 @@ def code_version() -> str:
         sha = subprocess.run(
             ["git", "log", "-1", "--format=%h", "--", *CODE_PATHS], cwd=REPO, capture_output=True, text=True
         )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", *CODE_PATHS], cwd=REPO, capture_output=True, text=True
-        )
+        dirty = subprocess.run(["git", "status", "--porcelain", *CODE_PATHS], cwd=REPO, capture_output=True, text=True)
         return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except OSError:
         return "unknown"

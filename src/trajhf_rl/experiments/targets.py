@@ -53,5 +53,3 @@ def check_targets(figs: dict, style: str) -> list[dict]:
             }
         )
     return checks
-
-

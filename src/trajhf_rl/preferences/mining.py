@@ -85,6 +85,18 @@ def _check_style(style: str) -> float:
     raise ValueError(f"style {style!r} has the normal profile's speed and headway: nothing to mine against")
 
 
+def _custom_rules(style: str):
+    """The ``mining:`` rules of a style file, or ``None`` (the built-in styles, a file without them)."""
+    if style in STYLES:
+        return None
+    from trajhf_rl.data.profiles import ProfileError, style_rules
+
+    try:
+        return style_rules(style).mining
+    except ProfileError as e:
+        raise ValueError(f"preference mining knows {STYLES} and the profiles in envs/styles; {e}") from e
+
+
 def _hw(x: torch.Tensor, cap: float = 6.0) -> torch.Tensor:
     return torch.nan_to_num(x, nan=cap).clamp(max=cap)
 
@@ -98,8 +110,15 @@ def highway_rules(
     min_headway_diff: float = 0.5,
     onset_s: float = 1.5,
 ) -> tuple[torch.Tensor, Counter]:
-    """Preference-scenario and key-frame masks for highway scenes with counterfactual futures."""
-    sign = _check_style(style)
+    """Preference-scenario and key-frame masks for highway scenes with counterfactual futures.
+
+    A style whose file declares ``mining:`` rules (:func:`~trajhf_rl.data.profiles.style_rules`) is
+    mined by those instead of the built-in three: a scene is a preference scenario when one rule's
+    statistic differs from the counterfactual's by at least its ``min_diff`` in its direction (and the
+    futures are ``min_ade`` apart); the onset key-frame check applies, the under-way check only to a
+    lane-change rule."""
+    custom = _custom_rules(style)
+    sign = 1.0 if custom else _check_style(style)
     if PREF.counterfactual not in scenes.keys(include_nested=True):
         raise MissingCounterfactualError(
             "highway preference mining needs counterfactual futures ('pref.counterfactual_future'): "
@@ -108,15 +127,27 @@ def highway_rules(
     fut, cf = scenes.get(SCENE.future), scenes.get(PREF.counterfactual)
     st, sc = style_statistics(scenes), style_statistics(scenes, cf)
     counts: Counter = Counter({"input": int(scenes.batch_size[0])})
-    lc_s, lc_c = st["lane_change"] > 0, sc["lane_change"] > 0
-    lane = (lc_s & ~lc_c) if sign > 0 else (~lc_s & lc_c)
-    speed = sign * (st["speed"] - sc["speed"]) >= min_speed_diff
-    headway = sign * (_hw(sc["headway"]) - _hw(st["headway"])) >= min_headway_diff
     dist = (fut[..., :2] - cf[..., :2]).norm(dim=-1)
     far = dist.mean(-1) >= min_ade
-    for name, m in (("lane_change", lane), ("speed", speed), ("headway", headway)):
+    if custom:
+        masks = {}
+        for r in custom:
+            a, b = st[r.statistic], sc[r.statistic]
+            if r.statistic == "headway":
+                a, b = _hw(a), _hw(b)
+            masks[f"{r.statistic}_{r.direction}"] = r.signed(a - b) >= max(r.min_diff, 1e-6)
+        lc = [r for r in custom if r.statistic == "lane_change"]
+        lane = masks[f"lane_change_{lc[0].direction}"] if lc else torch.zeros_like(far)
+        speed = torch.zeros_like(far)
+    else:
+        lc_s, lc_c = st["lane_change"] > 0, sc["lane_change"] > 0
+        lane = (lc_s & ~lc_c) if sign > 0 else (~lc_s & lc_c)
+        speed = sign * (st["speed"] - sc["speed"]) >= min_speed_diff
+        headway = sign * (_hw(sc["headway"]) - _hw(st["headway"])) >= min_headway_diff
+        masks = {"lane_change": lane, "speed": speed, "headway": headway}
+    for name, m in masks.items():
         counts[f"rule_{name}"] = int((m & far).sum())
-    scenario = (lane | speed | headway) & far
+    scenario = torch.stack(list(masks.values())).any(0) & far
     counts["preference_scenarios"] = int(scenario.sum())
     # key frames
     onset_idx = torch.where(
@@ -164,8 +195,12 @@ def ngsim_rules(scenes: TensorDict, style: str, *, min_speed: float = 2.0) -> tu
 def ngsim_preference_scenarios(
     scenes: TensorDict, style: str, *, min_speed: float = 2.0
 ) -> tuple[torch.Tensor, Counter, dict]:
-    """The percentile rules alone (no key frames): mask of the preference scenarios, counts, thresholds."""
-    sign = _check_style(style)
+    """The percentile rules alone (no key frames): mask of the preference scenarios, counts, thresholds.
+
+    A style with ``mining:`` rules in its file: each rule's statistic above the moving scenes' P75
+    (``higher``) or below their P25 (``lower``)."""
+    custom = _custom_rules(style)
+    sign = 1.0 if custom else _check_style(style)
     st = style_statistics(scenes)
     v0 = scenes.get(SCENE.ego_state)[:, 0]
     moving = v0 > min_speed
@@ -184,7 +219,16 @@ def ngsim_preference_scenarios(
         "gap_p25": _pct(gap[m], 0.25),
         "gap_p50": _pct(gap[m], 0.5),
     }
-    if sign > 0:
+    if custom:
+        rules = {}
+        for r in custom:
+            x = hw if r.statistic == "headway" else st[r.statistic]
+            q = 0.75 if r.direction == "higher" else 0.25
+            thr[f"{r.statistic}_p{int(q * 100)}"] = _pct(x[m], q)
+            t = thr[f"{r.statistic}_p{int(q * 100)}"]
+            rules[f"{r.statistic}_{r.direction}"] = x > t if r.direction == "higher" else x < t
+        veto = torch.zeros_like(moving)
+    elif sign > 0:
         rules = {
             "short_headway": hw < thr["headway_p25"],
             "fast_for_traffic": rel > thr["speed_rel_p75"],

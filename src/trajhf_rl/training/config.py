@@ -50,9 +50,7 @@ def apply_overrides(
     return cfg
 
 
-def apply_settings(
-    cfg: dict, settings: Mapping, *, strict: bool = True, open_sections: tuple[str, ...] = ()
-) -> dict:
+def apply_settings(cfg: dict, settings: Mapping, *, strict: bool = True, open_sections: tuple[str, ...] = ()) -> dict:
     """Return a copy of ``cfg`` with ``settings`` applied: a mapping of dotted keys or nested sections
     with Python values (no YAML parsing), checked as :func:`apply_overrides` checks its overrides.
 

@@ -156,7 +156,6 @@ def recipe_flags(mod: ModuleType, argv: list[str], prog: str | None = None) -> b
         sys.stdout.write(recipe_help(mod, prog))
         return True
     if "--print-config" in argv:
-
         from trajhf_rl.training.config import given_keys, load_config
 
         rest = [a for a in argv if a != "--print-config"]

@@ -482,4 +482,3 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
     (out / "summary.json").write_text(jsonio.dumps(summary, indent=2))
     cleanup(info)
     return summary
-

@@ -233,4 +233,3 @@ def pretrain(cfg: Mapping | Sequence[str] | None = None) -> dict:
     (out / "summary.json").write_text(jsonio.dumps(summary, indent=2))
     cleanup(info)
     return summary
-

@@ -318,4 +318,3 @@ def train_reward_model(cfg: Mapping | Sequence[str] | None = None) -> dict:
     (out / "results.json").write_text(jsonio.dumps(res, indent=2))
     cleanup(info)
     return res
-

@@ -163,9 +163,7 @@ def test_policy_under_bf16_returns_float32_distribution(tiny_run):
 
 @pytest.mark.parametrize("objective", ["grpo", "dpo"])
 def test_finetune_recipe_with_bf16_on_cpu(tiny_run, tmp_path, objective):
-    s = finetune(
-        _ft_args(tiny_run, tmp_path / objective, f"objective={objective}", "amp=bf16")
-    )
+    s = finetune(_ft_args(tiny_run, tmp_path / objective, f"objective={objective}", "amp=bf16"))
     assert all(torch.isfinite(torch.tensor(v)) for k, v in s["after"].items() if k.endswith("min_ade"))
 
 

@@ -25,9 +25,7 @@ def test_pyproject_lists_every_package_and_envs_folder():
         ".".join(p.parent.relative_to(REPO / "src").parts) for p in (REPO / "src" / "trajhf_rl").rglob("__init__.py")
     }
     envs = {"trajhf_rl._envs"} | {f"trajhf_rl._envs.{d.name}" for d in (REPO / "envs").iterdir() if d.is_dir()}
-    assert listed == src | envs, (
-        f"pyproject [tool.setuptools] packages is out of date: {listed ^ (src | envs)}"
-    )
+    assert listed == src | envs, f"pyproject [tool.setuptools] packages is out of date: {listed ^ (src | envs)}"
 
 
 @pytest.fixture(scope="module")

@@ -333,7 +333,7 @@ def test_commonroad_pipeline_pretrains_on_normal_driving(tmp_path, ngsim_dir):
     xml.mkdir()
     (xml / "USA_US101-4_1_T-1.xml").symlink_to(ngsim_dir / "USA_US101-4_1_T-1.xml")
     common = ["style=aggressive", "source=commonroad", f"commonroad_dir={xml}", *TINY]
-    with pytest.raises(ValueError, match="data.commonroad_pretrain must be 'normal' or 'all', got 'some'"):
+    with pytest.raises(ValueError, match=r"data.commonroad_pretrain='some': expected 'normal' \| 'all'"):
         _recipe().run_pipeline([f"out={tmp_path / 'bad'}", "data.commonroad_pretrain=some", *common])
     out = tmp_path / "p"
     _recipe().run_pipeline([f"out={out}", *common])

@@ -13,8 +13,11 @@ so ``import trajhf_rl`` stays cheap (the command line answers ``--help`` at once
 - objectives: :class:`DPGRPOLoss`, :class:`PPOWithReferenceKL`, :class:`DiffusionDPOLoss`,
   :class:`DDPMLoss`, :func:`make_objective`, :func:`register_objective`, :class:`Objective`,
   :class:`ObjectiveContext`;
-- entry points (a config mapping or ``key=value`` list in, the run's result out): :func:`pretrain`,
-  :func:`train_reward_model`, :func:`finetune`, :func:`run_pipeline`.
+- styles: :class:`StyleProfile`, :func:`style_rules` (a style file's mining rules and oracle statistics);
+- entry points (a config mapping, a ``key=value`` list or the typed config in, the run's result out):
+  :func:`pretrain`, :func:`train_reward_model`, :func:`finetune`, :func:`run_pipeline`, and their typed
+  configs :class:`PretrainConfig`, :class:`TrainRewardModelConfig`, :class:`FinetuneConfig`,
+  :class:`PipelineConfig`.
 
 Examples:
     >>> import trajhf_rl
@@ -63,6 +66,12 @@ _EXPORTS = {
     "train_reward_model": "trajhf_rl.training.reward_model",
     "finetune": "trajhf_rl.training.finetune",
     "run_pipeline": "trajhf_rl.pipeline",
+    "PretrainConfig": "trajhf_rl.training.schema",
+    "TrainRewardModelConfig": "trajhf_rl.training.schema",
+    "FinetuneConfig": "trajhf_rl.training.schema",
+    "PipelineConfig": "trajhf_rl.training.schema",
+    "style_rules": "trajhf_rl.data.profiles",
+    "StyleProfile": "trajhf_rl.data.profiles",
 }
 
 __all__ = [
@@ -73,11 +82,14 @@ __all__ = [
     "DenoisingEnv",
     "DiffusionDPOLoss",
     "DiffusionPlanner",
+    "FinetuneConfig",
     "NegativeADEReward",
     "Objective",
     "ObjectiveContext",
     "PPOWithReferenceKL",
+    "PipelineConfig",
     "PlannerConfig",
+    "PretrainConfig",
     "RewardModel",
     "RewardModelReward",
     "SafetyReward",
@@ -85,7 +97,9 @@ __all__ = [
     "SceneCache",
     "SceneDataset",
     "SceneSource",
+    "StyleProfile",
     "StyleRuleReward",
+    "TrainRewardModelConfig",
     "finetune",
     "load_planner",
     "load_reward_model",
@@ -97,6 +111,7 @@ __all__ = [
     "pretrain",
     "register_objective",
     "run_pipeline",
+    "style_rules",
     "train_reward_model",
 ]
 
@@ -115,6 +130,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerly
     from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.data.profiles import StyleProfile, style_rules
     from trajhf_rl.data.source import SceneSource
     from trajhf_rl.envs.denoising import DenoisingEnv
     from trajhf_rl.envs.rewards import AnchoredReward, NegativeADEReward, RewardModelReward, StyleRuleReward
@@ -134,3 +150,4 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from trajhf_rl.training.finetune import finetune
     from trajhf_rl.training.pretrain import pretrain
     from trajhf_rl.training.reward_model import train_reward_model
+    from trajhf_rl.training.schema import FinetuneConfig, PipelineConfig, PretrainConfig, TrainRewardModelConfig

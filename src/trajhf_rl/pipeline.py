@@ -33,8 +33,9 @@ from trajhf_rl.modules.planner import load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.stages import MIXTURE
 from trajhf_rl.training import config as _config
-from trajhf_rl.training.config import given_keys, load_config
+from trajhf_rl.training.config import given_keys, resolve_config
 from trajhf_rl.training.entrypoints import FINETUNE_BARE, config_path, finetune_keys, recipe_keys
+from trajhf_rl.training.schema import SCHEMAS, PipelineConfig, check_config
 from trajhf_rl.training.state import flatten_config
 from trajhf_rl.training.threads import apply_threads
 
@@ -225,6 +226,7 @@ def effective_config(cfg: Mapping | Sequence[str] | None = None, sources: dict |
     elif cfg is not None:
         out = _config.apply_overrides(out, [str(a) for a in cfg], strict=True, open_sections=STAGE_SECTIONS)
     given = given_keys(cfg)
+    out = check_config(PipelineConfig, out)  # types of every section but the stage sections (checked below)
     styled = with_style_settings(out, given)
     for section in STYLE_SECTIONS:
         keep = styled.get(f"style_{section}") or {}
@@ -259,7 +261,7 @@ def check_stage_sections(cfg: dict) -> None:
         try:
             keys = finetune_keys(values) if section == "finetune" else recipe_keys(values, recipe, bare)
             ovs = [f"{k}={'null' if v is None else v}" for k, v in keys.items()]
-            load_config(config_path(recipe), ovs)
+            resolve_config(config_path(recipe), ovs, schema=SCHEMAS[recipe])
         except ValueError as e:
             msg = str(e)
             raise ValueError(msg if msg.startswith(f"{section}.") else f"{section}.{msg}") from None

@@ -82,8 +82,8 @@ def test_killed_finetune_resumes_and_finishes(setup, tmp_path, run_and_kill):
 def test_bad_objective_and_reward(setup, tmp_path):
     with pytest.raises(ValueError, match="objective must be one of"):
         finetune([*args(setup, tmp_path / "x"), "objective=a2c"])
-    with pytest.raises(ValueError, match="unknown reward"):
-        finetune([*args(setup, tmp_path / "y"), "reward=speed"])
+    with pytest.raises(ValueError, match=r"reward=.speed.: expected .ade. \| .style_rule. \| .rm."):
+        finetune([*args(setup, tmp_path / "y"), "reward=speed"])  # the config's type names the choices
 
 
 def test_refresh_runs_without_rl_iterations(setup, tmp_path):

@@ -143,21 +143,38 @@ def given_keys(cfg: Mapping | Sequence[str] | None) -> set[str]:
 
 
 def resolve_config(
-    path: str | Path, cfg: Mapping | Sequence[str] | None = None, open_sections: tuple[str, ...] = ()
+    path: str | Path,
+    cfg: Mapping | Sequence[str] | None = None,
+    open_sections: tuple[str, ...] = (),
+    schema: type | None = None,
 ) -> dict:
     """The config a training entry point runs with: the defaults at ``path`` with ``cfg`` on top, where
     ``cfg`` is ``None`` (the defaults), a list of ``key=value`` overrides (a command line) or a mapping
     of dotted keys or nested sections (Python values). Unknown keys and values of the wrong type are a
-    :class:`ConfigError` naming the key.
+    :class:`ConfigError` naming the key. ``schema``: the entry point's config dataclass
+    (:mod:`trajhf_rl.training.schema`), which the result is checked against (types, no key missing);
+    a ``cfg`` that is an instance of it is taken as it is, checked.
 
     Examples:
         >>> from trajhf_rl.training.entrypoints import config_path
         >>> resolve_config(config_path("pretrain"), {"train.steps": 7})["train"]["steps"]
         7
     """
+    import dataclasses
+
+    if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        if schema is not None and not isinstance(cfg, schema):
+            raise ConfigError(f"expected a {schema.__name__} (or a mapping), got a {type(cfg).__name__}")
+        cfg = dataclasses.asdict(cfg)
     if cfg is None or isinstance(cfg, Mapping):
         base = load_config(path, [], open_sections=open_sections)
-        return apply_settings(base, cfg or {}, open_sections=tuple(open_sections))
-    if isinstance(cfg, str):
+        out = apply_settings(base, cfg or {}, open_sections=tuple(open_sections))
+    elif isinstance(cfg, str):
         raise ConfigError(f"expected a list of key=value overrides or a mapping, got the string {cfg!r}")
-    return load_config(path, [str(a) for a in cfg], open_sections=open_sections)
+    else:
+        out = load_config(path, [str(a) for a in cfg], open_sections=open_sections)
+    if schema is None:
+        return out
+    from trajhf_rl.training.schema import check_config
+
+    return check_config(schema, out)

@@ -49,6 +49,7 @@ from trajhf_rl.training.config import resolve_config
 from trajhf_rl.training.distributed import cleanup, init_distributed, shard_batch
 from trajhf_rl.training.entrypoints import config_path
 from trajhf_rl.training.loop import optimizer_step
+from trajhf_rl.training.schema import FinetuneConfig
 from trajhf_rl.training.selection import CheckpointSelector
 from trajhf_rl.training.state import (
     epoch_batches,
@@ -68,7 +69,7 @@ DEFAULT_CONFIG = config_path("finetune")
 def offline_stage(cfg, obj, opt, planner, info, logger, it, steps, seed, checkpoint, evaluate_fn, select_fn) -> int:
     """An offline objective (SL: eps-MSE on D_p; DPO: pairs) for ``steps`` steps over ``obj.data``;
     ``select_fn(step)`` is the checkpoint selection's check (every ``select.every`` steps and at the end)."""
-    every_select = int((cfg.get("select") or {}).get("every", 0) or 0)
+    every_select = int(cfg["select"]["every"])
     data, device = obj.data, next(planner.parameters()).device
     n = data.batch_size[0]
     bs = min(int(cfg["offline"]["batch_size"]), n)
@@ -128,9 +129,9 @@ def make_reward(cfg: dict, device: torch.device | None = None):
         base = RewardModelReward(load_reward_model(cfg["reward_model"]).to(device or "cpu"), normalize=True)
     else:
         raise ValueError(f"unknown reward {cfg['reward']!r} (expected 'ade', 'style_rule' or 'rm')")
-    form = str(cfg.get("reward_form", "raw"))
+    form = str(cfg["reward_form"])
     if form != "raw":
-        base = AnchoredReward(base, form=form, temperature=float(cfg.get("reward_temperature", 1.0)))
+        base = AnchoredReward(base, form=form, temperature=float(cfg["reward_temperature"]))
     if cfg["online"].get("extra_data"):  # extra RL scenes (weight 0): the style reward on D_p's scenes only
         base = SceneWeightedReward(base)
     weights = {k: float(w) for k, w in (cfg.get("safety") or {}).items() if w}
@@ -164,14 +165,12 @@ def make_selection(cfg: dict, planner, style_val):
     far its samples went, so a few scenes the pretrained planner already misses do not hide it; null:
     the plain mean minADE, the figure the normal test splits report).
     """
-    sc = cfg.get("select") or {}
-    every = int(sc.get("every", 0) or 0)
+    sc = cfg["select"]
+    every = int(sc["every"])
     if every <= 0:
         return None, None
-    metric = str(sc.get("metric", "em_ade"))
-    if metric not in ("em_ade", "mean_ade", "min_ade"):
-        raise ValueError(f"select.metric must be em_ade, mean_ade or min_ade, got {metric!r}")
-    path = sc.get("normal_data") or cfg["grpo"].get("regularizer_data")
+    metric = str(sc["metric"])  # em_ade | mean_ade | min_ade (FinetuneConfig checks it)
+    path = sc["normal_data"] or cfg["grpo"]["regularizer_data"]
     if not path:
         raise ValueError(
             "select.every > 0 needs select.normal_data= (or grpo.regularizer_data=): a normal-driving dataset"
@@ -179,9 +178,9 @@ def make_selection(cfg: dict, planner, style_val):
     nds = SceneDataset(path)
     if nds.schema != planner.schema:
         raise ValueError(f"select.normal_data={path}: scene schema differs from the planner's")
-    splits = [str(x) for x in (sc.get("normal_splits") or ["val", "train"])]
-    n, k = int(sc.get("max_scenes", 256)), int(cfg["eval"]["k"])
-    clip = float("inf") if sc.get("clip", 0.5) is None else float(sc.get("clip", 0.5))  # null: the plain minADE
+    splits = [str(x) for x in sc["normal_splits"]]
+    n, k = int(sc["max_scenes"]), int(cfg["eval"]["k"])
+    clip = float("inf") if sc["clip"] is None else float(sc["clip"])  # null: the plain minADE
     normal = torch.cat([nds.split(x) for x in splits])[:n]
     style = style_val[: min(n, style_val.batch_size[0])]
 
@@ -204,7 +203,7 @@ def make_selection(cfg: dict, planner, style_val):
             "normal": per_scene(normal).get("min_ade").clamp(max=clip).mean().item(),
         }
 
-    return CheckpointSelector(float(sc.get("max_ratio", 1.2))), figures
+    return CheckpointSelector(float(sc["max_ratio"])), figures
 
 
 def resolve_inputs(cfg: dict) -> dict:
@@ -248,7 +247,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
     ``<out>/model``; the run's summary (before/after evaluations, selection, timings), also written to
     ``<out>/summary.json``. ``cfg``: overrides of the finetune config (``trajhf_rl/configs/finetune.yaml``)
     as a mapping of dotted keys or sections, or a ``key=value`` list; a killed run resumes."""
-    cfg = resolve_inputs(resolve_config(DEFAULT_CONFIG, cfg))
+    cfg = resolve_inputs(resolve_config(DEFAULT_CONFIG, cfg, schema=FinetuneConfig))
     spec = objective_spec(cfg["objective"])
     tuner = apply_threads(cfg["threads"], every=20, probe=2)  # "auto": ThreadTuner, ticked once per iteration
     info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 600)))
@@ -259,8 +258,8 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
     tc, oc = cfg["train"], cfg["online"]
 
     # models and data
-    device = resolve_device(cfg.get("device", "cpu"), info.local_rank)
-    amp = check_amp(cfg.get("amp", "none"))
+    device = resolve_device(cfg["device"], info.local_rank)
+    amp = check_amp(cfg["amp"])
     planner = load_planner(cfg["pretrained"]).to(device)
     if not isinstance(planner, DiffusionPlanner):
         raise ValueError(f"{cfg['pretrained']}: finetuning needs a diffusion planner, got {type(planner).__name__}")
@@ -274,7 +273,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
         if eds.schema != planner.schema:
             raise ValueError(f"{cfg['eval_data']}: scene schema differs from the planner's")
         test, style_val = eds.split("test"), eds.split("val")
-    frac = float(cfg.get("data_fraction", 1.0))
+    frac = float(cfg["data_fraction"])
     if not 0.0 < frac <= 1.0:
         raise ValueError(f"data_fraction must be in (0, 1], got {frac}")
     if frac < 1.0:  # the data-scale ablation: a seeded subset of the train split (RL scenes, SL/DPO data, refresh)
@@ -309,7 +308,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
         return {"select/style": f["style"], "select/normal_min_ade": f["normal"], "select/kept": float(kept)}
 
     if info.is_main:
-        record_config(out, cfg, force=bool(cfg.get("force_resume", False)))
+        record_config(out, cfg, force=bool(cfg["force_resume"]))
 
     # resume
     it, stage, refresh_step = 0, "rl", 0

@@ -34,6 +34,7 @@ from trajhf_rl.training.config import resolve_config
 from trajhf_rl.training.distributed import barrier, check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.entrypoints import config_path
 from trajhf_rl.training.loop import optimizer_step
+from trajhf_rl.training.schema import PretrainConfig
 from trajhf_rl.training.state import (
     epoch_batches,
     load_state,
@@ -94,15 +95,15 @@ def pretrain(cfg: Mapping | Sequence[str] | None = None) -> dict:
     """Pretrain a planner on ``cfg["data"]`` and export it to ``<out>/model``; the run's summary (also
     ``<out>/summary.json``). ``cfg``: overrides of the pretrain config (``trajhf_rl/configs/pretrain.yaml``)
     as a mapping or a ``key=value`` list; a killed run resumes from ``<out>/ckpt/last.pt``."""
-    cfg = resolve_config(DEFAULT_CONFIG, cfg)
+    cfg = resolve_config(DEFAULT_CONFIG, cfg, schema=PretrainConfig)
     tuner = apply_threads(cfg["train"]["num_threads"])  # "auto": ThreadTuner, ticked once per step
     dist_cfg = cfg.get("distributed") or {}
-    info = init_distributed(dist_cfg.get("backend"), float(dist_cfg.get("timeout_s", 60)))
+    info = init_distributed(dist_cfg.get("backend"), float(dist_cfg["timeout_s"]))
     check_divisible(int(cfg["train"]["batch_size"]), info)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     seed_everything(int(cfg["seed"]))  # the same initial weights on every rank
-    device = resolve_device(cfg["train"].get("device", "cpu"), info)
+    device = resolve_device(cfg["train"]["device"], info)
     gen = torch.Generator(device=device).manual_seed(int(cfg["seed"]) * 1000 + info.rank)  # per-rank noise
 
     # data and normaliser (fitted on the training split only)
@@ -119,7 +120,7 @@ def pretrain(cfg: Mapping | Sequence[str] | None = None) -> dict:
 
     # model, optimiser, schedule
     planner = make_planner(planner_config(cfg["model"]), ds.schema, normalizer).to(device)
-    if cfg["model"].get("compile", False):
+    if cfg["model"]["compile"]:
         planner.net = torch.compile(planner.net)
     tc = cfg["train"]
     steps = int(tc["steps"])
@@ -127,7 +128,7 @@ def pretrain(cfg: Mapping | Sequence[str] | None = None) -> dict:
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc["lr"], total_steps=steps, pct_start=0.1)
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else None
     if info.is_main:
-        record_config(out, cfg, force=bool(cfg.get("force_resume", False)))
+        record_config(out, cfg, force=bool(cfg["force_resume"]))
     loss_module = _EpsLoss(planner, gen)
     if info.enabled:
         loss_module = torch.nn.parallel.DistributedDataParallel(loss_module)
@@ -176,7 +177,7 @@ def pretrain(cfg: Mapping | Sequence[str] | None = None) -> dict:
             tick(tuner)
             planner.train()
             batch = train[shard_batch(batches[batch_in_epoch], info)].to(device)
-            with autocast(device, cfg["train"].get("amp", "none")):
+            with autocast(device, cfg["train"]["amp"]):
                 loss = loss_module(batch)
             loss = loss.float()
             # DDP (when distributed) all-reduces the gradients in backward: no explicit all-reduce here

@@ -49,6 +49,7 @@ from trajhf_rl.training.config import resolve_config
 from trajhf_rl.training.distributed import check_divisible, cleanup, init_distributed, shard_batch
 from trajhf_rl.training.entrypoints import config_path
 from trajhf_rl.training.loop import optimizer_step
+from trajhf_rl.training.schema import TrainRewardModelConfig
 from trajhf_rl.training.state import epoch_batches, make_logger, record_config, seed_everything
 from trajhf_rl.training.threads import apply_threads, threads_summary, tick
 
@@ -217,7 +218,7 @@ def train_reward_model(cfg: Mapping | Sequence[str] | None = None) -> dict:
     ``<out>/model``; the results (accuracies, calibration), also ``<out>/results.json``. ``cfg``:
     overrides of the reward-model config (``trajhf_rl/configs/reward_model.yaml``), a mapping or a
     ``key=value`` list."""
-    cfg = resolve_config(DEFAULT_CONFIG, cfg)
+    cfg = resolve_config(DEFAULT_CONFIG, cfg, schema=TrainRewardModelConfig)
     tuner = apply_threads(cfg["threads"])  # "auto": ThreadTuner, ticked once per batch
     info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 300)))
     check_divisible(int(cfg["reward_model"]["batch_size"]), info)
@@ -229,15 +230,15 @@ def train_reward_model(cfg: Mapping | Sequence[str] | None = None) -> dict:
     seed_everything(seed)
     t0 = time.perf_counter()
 
-    device = resolve_device(cfg.get("device", "cpu"), info.local_rank)
-    amp = check_amp(cfg.get("amp", "none"))
+    device = resolve_device(cfg["device"], info.local_rank)
+    amp = check_amp(cfg["amp"])
     planner = load_planner(cfg["planner"]).to(device)
     dp = SceneDataset(cfg["dp"])
     splits = {s: dp.split(s)[:] for s in ("train", "val", "test")}
     for s, td in splits.items():
         if td.batch_size[0] == 0:
             raise ValueError(f"{cfg['dp']}: split '{s}' is empty; mine more preference scenes")
-    frac = float(cfg.get("data_fraction", 1.0))
+    frac = float(cfg["data_fraction"])
     if not 0.0 < frac <= 1.0:
         raise ValueError(f"data_fraction must be in (0, 1], got {frac}")
     if frac < 1.0:  # the data-scale ablation: a seeded subset of the train split (the finetune recipe's rule)
@@ -287,7 +288,7 @@ def train_reward_model(cfg: Mapping | Sequence[str] | None = None) -> dict:
                 fn(te.get(PREF.chosen), v_te),
                 fn(te.get(gen_key), v_te),
             )
-    folds = int(cfg.get("cv_folds", 0))
+    folds = int(cfg["cv_folds"])
     if folds:  # k-fold estimate of held-out accuracy over all of D_p (by recording)
         everything = torch.cat([splits[s] for s in ("train", "val", "test")])
         res.update(cross_validate(planner, everything, cfg, seed, device, amp, info, folds))

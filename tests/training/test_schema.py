@@ -1,0 +1,96 @@
+"""The typed configs: every entry point's YAML loads into its dataclass, overrides are typed and checked,
+and a setting has its one default in the YAML file (no dataclass field carries another)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import yaml
+
+from trajhf_rl.training.config import ConfigError, resolve_config
+from trajhf_rl.training.entrypoints import config_path
+from trajhf_rl.training.schema import (
+    SCHEMAS,
+    FinetuneConfig,
+    PipelineConfig,
+    PretrainConfig,
+    TrainRewardModelConfig,
+    _hints,
+    check_config,
+)
+
+
+def _fields(cls):
+    for f in dataclasses.fields(cls):
+        yield cls, f
+        tp = _hints(cls)[f.name]
+        if dataclasses.is_dataclass(tp):
+            yield from _fields(tp)
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMAS))
+def test_each_default_config_loads_into_its_dataclass(name):
+    data = yaml.safe_load(config_path(name).read_text())
+    typed = SCHEMAS[name].from_dict(data)
+    assert typed.to_dict() == check_config(SCHEMAS[name], data)  # every key, no extra, none missing
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMAS))
+def test_no_field_carries_a_second_default(name):
+    for cls, f in _fields(SCHEMAS[name]):
+        assert f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING, (cls, f.name)
+
+
+def test_overrides_load_typed():
+    cfg = FinetuneConfig.load(["objective=dpo", "dpo.beta=20", "online.extra_data=[a, b]", "select.clip=null"])
+    assert cfg.objective == "dpo" and cfg.dpo.beta == 20.0 and isinstance(cfg.dpo.beta, float)
+    assert cfg.online.extra_data == ["a", "b"] and cfg.select.clip is None
+    assert cfg.grpo.alpha == 0.4  # the YAML's default
+    assert PretrainConfig.load({"model": {"dim": 32}}).model.dim == 32
+    assert TrainRewardModelConfig.load(["threads=2"]).threads == 2
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("online.reward_on=both", r"online\.reward_on='both': expected 'mean' \| 'sample'"),
+        ("grpo.rl_steps=many", r"grpo\.rl_steps='many': expected an integer or null"),
+        ("grpo.regularizer=l2", r"grpo\.regularizer='l2': expected 'bc' \| 'kl' \| 'fkl'"),
+        ("threads=fast", r"threads='fast': expected an integer or 'auto'"),
+        ("train.betas=[0.9, high]", r"train\.betas\[1\]='high': expected a number"),
+        ("reward=human", r"reward='human': expected 'ade' \| 'style_rule' \| 'rm'"),
+        ("grpo.lr=0.1", "unknown key 'grpo.lr'"),
+    ],
+)
+def test_bad_overrides_name_the_key_and_the_type(override, message):
+    with pytest.raises(ConfigError, match=message):
+        FinetuneConfig.load([override])
+
+
+def test_a_typed_config_is_accepted_where_a_mapping_is():
+    typed = FinetuneConfig.load(["online.iterations=3"])
+    path = config_path("finetune")
+    assert resolve_config(path, typed, schema=FinetuneConfig) == resolve_config(
+        path, ["online.iterations=3"], schema=FinetuneConfig
+    )
+    with pytest.raises(ConfigError, match="expected a FinetuneConfig"):
+        resolve_config(path, PretrainConfig.load(), schema=FinetuneConfig)
+
+
+def test_a_missing_key_is_named():
+    data = yaml.safe_load(config_path("finetune").read_text())
+    del data["ppo"]["lmbda"]
+    with pytest.raises(ConfigError, match=r"missing key\(s\) ppo\.lmbda"):
+        FinetuneConfig.from_dict(data)
+
+
+def test_the_pipeline_config_is_typed():
+    cfg = PipelineConfig.load(["preset=fast"])
+    assert cfg.safety_rounds.rounds == 1 and cfg.finetune["iterations"] == 40
+    with pytest.raises(ConfigError, match=r"until='deploy': expected 'data'"):
+        PipelineConfig.load(["until=deploy"])
+    with pytest.raises(ConfigError, match=r"safety_rounds\.weights\.ttc='high': expected a number"):
+        PipelineConfig.load(["safety_rounds.weights.ttc=high"])
+    with pytest.raises(ValueError, match=r"finetune\..*online\.group_size='two': expected an integer"):
+        PipelineConfig.load(["finetune.group_size=two"])  # a stage section, checked against FinetuneConfig

@@ -38,15 +38,15 @@ nav:
       - The main job: results/main_job.md
       - Behaviour kept through the redesign: results/redesign_check.md
       - Experiment tables: results/experiment.md
-      - Closed loop: results/closed_loop.md
-      - DPGRPO: results/dpgrpo.md
-      - Objectives: results/objectives.md
-      - Safety: results/safety.md
-      - Reward models: results/reward_model.md
-      - Planner: results/planner.md
-      - Scene data: results/data.md
-      - Pipeline run times: results/pipeline.md
-      - Labeling tool under load: results/labeling.md
+      - "Notes: closed loop": results/closed_loop.md
+      - "Notes: DPGRPO": results/dpgrpo.md
+      - "Notes: objectives": results/objectives.md
+      - "Notes: safety": results/safety.md
+      - "Notes: reward models": results/reward_model.md
+      - "Notes: planner": results/planner.md
+      - "Notes: scene data": results/data.md
+      - "Notes: pipeline run times": results/pipeline.md
+      - "Notes: labeling tool under load": results/labeling.md
 plugins:
   - search
   - mkdocstrings:

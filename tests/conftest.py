@@ -73,3 +73,41 @@ def write_tiny_run(root, highway_scenes):
     write_dataset(root / "ds", scenes, schema=SceneSchema(), meta={"source": "highway"})
     tiny_planner(scenes).save_pretrained(root / "pre")
     return root
+
+
+# a whole pipeline run in about a minute: every stage at its smallest
+TINY = [
+    "data.mixture_scenes=24",
+    "data.style_scenes=40",
+    "data.normal_scenes=16",
+    "data.workers=1",
+    "pretrain.steps=6",
+    "mine.reject_below=0.0",
+    "reward_model.epochs=1",
+    "finetune.iterations=2",
+    "finetune.num_scenes=2",
+    "finetune.group_size=2",
+    "finetune.refresh_steps=1",
+    "finetune.regularizer_scenes=2",
+    "evaluate.k=2",
+    "evaluate.max_scenes=4",
+    "safety_rounds.rounds=1",
+    "safety_rounds.episodes=1",
+    "safety_rounds.duration_s=1.0",
+    "safety_rounds.keep_passing=1.0",
+    "safety_rounds.workers=1",
+    "closed_loop.episodes=2",
+    "closed_loop.duration_s=1.0",
+    "closed_loop.workers=1",
+    "threads=1",
+]
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory) -> tuple[Path, dict]:
+    """One whole pipeline run with TINY settings (the defaults otherwise: parallel=true), shared by the
+    tests that only read it (the pipeline's and the experiments'): (its folder, its result)."""
+    from trajhf_rl.pipeline import run_pipeline
+
+    out = tmp_path_factory.mktemp("pipeline") / "run"
+    return out, run_pipeline(["style=aggressive", f"out={out}", *TINY])

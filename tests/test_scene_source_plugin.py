@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.test_pipeline import TINY
+from tests.conftest import TINY
 from trajhf_rl import stages
 from trajhf_rl.pipeline import SCENE_SOURCES, SceneSourceSpec, register_scene_source, run_pipeline
 

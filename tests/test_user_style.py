@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_pipeline import TINY
+from tests.conftest import TINY
 from trajhf_rl.data.profiles import MiningRule, ProfileError, StyleProfile, available, style_rules
 from trajhf_rl.data.schema import empty_scenes
 from trajhf_rl.evaluation.boe import style_oracle_judge

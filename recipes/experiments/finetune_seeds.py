@@ -20,6 +20,7 @@ from trajhf_rl.experiments import ci95
 RECIPE = Path(__file__).resolve().parents[1] / "finetune" / "finetune.py"
 METRICS = ("test/reward_mean", "test/min_ade", "test/min_fde", "test/mean_ade", "test/em_ade")
 
+
 def main(argv: list[str] | None = None) -> dict:
     args = sys.argv[1:] if argv is None else argv
     opts = dict(a.split("=", 1) for a in args)

@@ -19,10 +19,9 @@ import re
 import subprocess
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
-from trajhf_rl.experiments import config_hash
+from trajhf_rl.experiments.records import log_page
 from trajhf_rl.training.state import flatten_config
 
 
@@ -58,15 +57,18 @@ def compare_folders(new: Path, old: Path, write: str | None) -> dict:
     a, b = (json.loads((f / "report" / "results.json").read_text()) for f in (new, old))
     lines = compare(a, b)
     page = [
-        "# The same pipeline run on two code versions",
-        "",
-        f"Written by `recipes/experiments/main_job.py --reports` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC.",
-        f"New: `{new}` (config hash `{config_hash(json.loads((new / 'pipeline.json').read_text()))}`); "
-        f"old: `{old}`. Every numeric figure of the old report against the new one (wall-clock timings left out):",
+        f"New: `{new}` (its recorded config's hash above); old: `{old}`. Every numeric figure of the old "
+        "report against the new one (wall-clock timings left out):",
         "",
         *lines,
         "",
     ]
+    page = log_page(
+        "The same pipeline run on two code versions",
+        page,
+        driver="recipes/experiments/main_job.py --reports",
+        config=json.loads((new / "pipeline.json").read_text()),
+    ).splitlines()
     text = "\n".join(page)
     if write:
         Path(write).write_text(text)
@@ -110,11 +112,6 @@ def main(argv: list[str] | None = None) -> dict:
     res = json.loads((out / "report" / "results.json").read_text())
     cfg = json.loads((out / "pipeline.json").read_text())
     page = [
-        f"# The main job ({args.style}, preset {args.preset})",
-        "",
-        f"Written by `recipes/experiments/main_job.py` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC; code "
-        f"version `{code}`; config hash `{config_hash(cfg)}` (the pipeline's recorded config, `pipeline.json`).",
-        "",
         f"`bash scripts/main.sh` on a clean clone, install included: **{wall / 60:.1f} min** ({wall:.0f} s).",
         "",
         "| stage | seconds |",
@@ -129,7 +126,13 @@ def main(argv: list[str] | None = None) -> dict:
     if args.compare:
         other = json.loads(Path(args.compare).read_text())
         page += ["## Against the other run", "", f"`{args.compare}`:", "", *compare(res, other), ""]
-    text = "\n".join(page)
+    text = log_page(
+        f"The main job ({args.style}, preset {args.preset})",
+        [f"Config: the pipeline's recorded config (`pipeline.json`) of the run in `{out}`.", "", *page],
+        driver="recipes/experiments/main_job.py",
+        config=cfg,
+        code=code,
+    )
     if args.write:
         Path(args.write).write_text(text)
     sys.stdout.write(text)

@@ -24,13 +24,10 @@ from pathlib import Path
 
 from trajhf_rl import jsonio, stages
 
-DROP = ("out=", "threads=", "progress=")  # the round's own: its folder, this run's threads, no bars
-
 
 def base_args(run: Path, threads: int) -> list[str]:
     """The finetune arguments of an experiment run (its ``args.json``) for a safety round."""
-    args = json.loads((run / "args.json").read_text())["args"]
-    return [a for a in args if not a.startswith(DROP)] + [f"threads={threads}", "progress=false"]
+    return stages.round_finetune_args(json.loads((run / "args.json").read_text())["args"], threads)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -53,15 +50,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    weights = {}
-    for item in args.weight:
-        name, eq, w = item.partition("=")
-        try:
-            weights[name] = float(w)
-        except ValueError:
-            raise SystemExit(f"--weight {item!r}: expected NAME=W with a number W") from None
-        if not eq:
-            raise SystemExit(f"--weight {item!r}: expected NAME=W")
+    try:
+        weights = stages.parse_weights(args.weight) or {}
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     out = Path(args.out)
     from trajhf_rl.experiments import code_version
 

@@ -29,8 +29,6 @@ from pathlib import Path
 
 from trajhf_rl import jsonio, stages
 
-DROP = ("out=", "threads=", "progress=")  # this step's own: its folder, this run's threads, no bars
-
 
 def one_seed(args: argparse.Namespace, run: Path, here: Path, fa: list[str], rounds: list[Path]) -> dict:
     """Collect the hard states of ``run``'s planner on every suite, then finetune with them and the
@@ -103,7 +101,7 @@ def main(argv: list[str] | None = None) -> dict:
             if not (run / "model" / "config.json").is_file() or not rounds:
                 raise FileNotFoundError(f"{run}: no safety-rounds run (recipes/experiments/results.py writes it)")
             base = json.loads((run / "args.json").read_text())["after"]["args"]
-            fa = [a for a in base if not a.startswith(DROP)] + [f"threads={args.threads}", "progress=false"]
+            fa = stages.round_finetune_args(base, args.threads)
             here = out / style / f"seed{seed}"
             record = here / "record.json"  # a finished seed's record (kept, so a resumed run reports it as run)
             if record.is_file():

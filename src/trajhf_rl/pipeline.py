@@ -239,6 +239,17 @@ def effective_config(cfg: Mapping | Sequence[str] | None = None, sources: dict |
     return styled
 
 
+def pipeline_config(cfg: Mapping | Sequence[str] | None = None) -> PipelineConfig:
+    """:func:`effective_config` as the typed :class:`~trajhf_rl.training.schema.PipelineConfig`.
+
+    Examples:
+        >>> pipeline_config(["preset=fast"]).finetune["iterations"]
+        40
+    """
+    out = effective_config(cfg)
+    return PipelineConfig.from_dict({k: v for k, v in out.items() if not k.startswith("style_")})
+
+
 def check_stage_sections(cfg: dict) -> None:
     """Every forwarded stage section against its recipe's config (unknown keys, wrong types), before any
     stage runs: a typo fails in a second, not after the data and pretraining stages."""

@@ -173,6 +173,44 @@ def closed_loop_states_dataset(
 
 SAFETY_WEIGHTS = {"collision": 2.0, "ttc": 1.0, "drivable_area": 1.0}  # the rounds' safety terms (docs/safety.md)
 
+ROUND_OWN = ("out=", "threads=", "progress=")  # a round sets its own folder, threads and progress
+
+
+def parse_weights(items: list[str] | None) -> dict[str, float] | None:
+    """``NAME=W`` items (``--weight collision=2``) as ``{name: w}``; None without items (the rounds'
+    default weights, :data:`SAFETY_WEIGHTS`).
+
+    Examples:
+        >>> parse_weights(["collision=2", "ttc=0.5"])
+        {'collision': 2.0, 'ttc': 0.5}
+    """
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        name, eq, w = item.partition("=")
+        try:
+            out[name] = float(w)
+        except ValueError:
+            raise ValueError(f"--weight {item}: expected NAME=NUMBER, e.g. collision=2") from None
+        if not eq or not name:
+            raise ValueError(f"--weight {item}: expected NAME=NUMBER, e.g. collision=2")
+    return out
+
+
+def round_finetune_args(args: list[str], threads: int | None = None) -> list[str]:
+    """A recorded finetune's ``key=value`` arguments for a later round's finetune: without its output
+    folder, threads and progress (the round sets them), with ``threads`` (None: the recorded value) and
+    no progress bars.
+
+    Examples:
+        >>> round_finetune_args(["out=a", "seed=1", "threads=1", "progress=true"], threads=2)
+        ['seed=1', 'threads=2', 'progress=false']
+    """
+    kept = [a for a in args if not a.startswith(ROUND_OWN)]
+    recorded = [a for a in args if a.startswith("threads=")]
+    return kept + ([f"threads={threads}"] if threads is not None else recorded[-1:]) + ["progress=false"]
+
 
 def safety_rounds(
     out: str | Path,

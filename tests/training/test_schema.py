@@ -86,11 +86,15 @@ def test_a_missing_key_is_named():
 
 
 def test_the_pipeline_config_is_typed():
-    cfg = PipelineConfig.load(["preset=fast"])
-    assert cfg.safety_rounds.rounds == 1 and cfg.finetune["iterations"] == 40
+    from trajhf_rl.pipeline import pipeline_config
+
+    cfg = pipeline_config(["preset=fast"])
+    assert isinstance(cfg, PipelineConfig) and cfg.safety_rounds.rounds == 1 and cfg.finetune["iterations"] == 40
+    with pytest.raises(TypeError, match="pipeline_config"):
+        PipelineConfig.load()
     with pytest.raises(ConfigError, match=r"until='deploy': expected 'data'"):
-        PipelineConfig.load(["until=deploy"])
+        pipeline_config(["until=deploy"])
     with pytest.raises(ConfigError, match=r"safety_rounds\.weights\.ttc='high': expected a number"):
-        PipelineConfig.load(["safety_rounds.weights.ttc=high"])
+        pipeline_config(["safety_rounds.weights.ttc=high"])
     with pytest.raises(ValueError, match=r"finetune\..*online\.group_size='two': expected an integer"):
-        PipelineConfig.load(["finetune.group_size=two"])  # a stage section, checked against FinetuneConfig
+        pipeline_config(["finetune.group_size=two"])  # a stage section, checked against FinetuneConfig

@@ -34,22 +34,6 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
-def _weights(items: list[str] | None) -> dict[str, float] | None:
-    """``--weight NAME=W`` items as {name: w} (None: the rounds' default weights)."""
-    if not items:
-        return None
-    out = {}
-    for item in items:
-        name, eq, w = item.partition("=")
-        try:
-            out[name] = float(w)
-        except ValueError:
-            raise ValueError(f"--weight {item}: expected NAME=NUMBER, e.g. collision=2") from None
-        if not eq or not name:
-            raise ValueError(f"--weight {item}: expected NAME=NUMBER, e.g. collision=2")
-    return out
-
-
 def cmd_safety_rounds(args: argparse.Namespace) -> int:
     res = stages.safety_rounds(
         args.out,
@@ -59,7 +43,7 @@ def cmd_safety_rounds(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         keep_passing=args.keep_passing,
         share=args.share,
-        weights=_weights(args.weight),
+        weights=stages.parse_weights(args.weight),
         first_seed=args.seed,
         suite=args.suite,
         duration_s=args.duration,

@@ -1,8 +1,16 @@
-"""What experiment drivers share: provenance (the code version and config hash a result was made
-with), statistics (t-intervals, binomial intervals, the sign test) and acceptance targets.
+"""Experiments over the framework: what a result needs to be trusted, and the experiments themselves.
 
-The drivers themselves (the results experiment, safety-round sweeps) live in ``recipes/experiments/``;
-they import this package, never each other.
+- provenance (the code version and config hash a result was made with), statistics (t-intervals,
+  binomial intervals, the sign test) and the closed-loop acceptance targets;
+- the comparison experiment (:mod:`~trajhf_rl.experiments.comparison`: rows x seeds, ablations,
+  closed loop, the report) and its parts: :mod:`~trajhf_rl.experiments.jobs` (runs, cached and
+  locked), :mod:`~trajhf_rl.experiments.model_eval` (scores over seeds),
+  :mod:`~trajhf_rl.experiments.closed_loop_rows`, :mod:`~trajhf_rl.experiments.tables` and
+  :mod:`~trajhf_rl.experiments.records` (styles run apart, merged by code and config);
+- closed-loop style figures over seeds (:mod:`~trajhf_rl.experiments.closed_loop_styles`).
+
+The command lines over them (``recipes/experiments/*.py``) are thin mains; they import this package,
+never each other.
 
 Examples:
     >>> from trajhf_rl.experiments import ci95, binomial_ci

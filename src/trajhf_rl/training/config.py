@@ -173,8 +173,4 @@ def resolve_config(
         raise ConfigError(f"expected a list of key=value overrides or a mapping, got the string {cfg!r}")
     else:
         out = load_config(path, [str(a) for a in cfg], open_sections=open_sections)
-    if schema is None:
-        return out
-    from trajhf_rl.training.schema import check_config
-
-    return check_config(schema, out)
+    return out if schema is None else schema.check_dict(out)

@@ -48,6 +48,11 @@ class _Typed:
         return cls.from_dict(resolve_config(config_path(cls.CONFIG), cfg, schema=cls))
 
     @classmethod
+    def check_dict(cls, data: Mapping) -> dict:
+        """A complete config mapping checked against this dataclass (:func:`check_config`), as a dict."""
+        return check_config(cls, dict(data))
+
+    @classmethod
     def from_dict(cls, data: Mapping):
         """A complete config mapping (every key, as the YAML file has them) as this dataclass."""
         return _build(cls, check_config(cls, dict(data)))
@@ -392,8 +397,12 @@ class PipelineConfig(_Typed):
     sections (``pretrain``, ``reward_model``, ``judge_model``, ``finetune``) hold keys of those entry
     points' configs and are checked against their dataclasses when the pipeline starts.
 
+    The pipeline's effective config layers a preset and the style file's settings under the caller's,
+    so it is built by :func:`trajhf_rl.pipeline.pipeline_config`, not by ``load``.
+
     Examples:
-        >>> cfg = PipelineConfig.load(["preset=fast", "style=defensive"])
+        >>> from trajhf_rl.pipeline import pipeline_config
+        >>> cfg = pipeline_config(["preset=fast", "style=defensive"])
         >>> cfg.safety_rounds.rounds, cfg.finetune["alpha"]  # the preset's rounds, the style file's alpha
         (1, 0.4)
     """
@@ -401,12 +410,10 @@ class PipelineConfig(_Typed):
     CONFIG: typing.ClassVar[str] = "pipeline"
 
     @classmethod
-    def load(cls, cfg: Mapping | Sequence[str] | None = None) -> PipelineConfig:
-        """The pipeline's effective config (defaults, preset, style file, ``cfg``), typed."""
-        from trajhf_rl.pipeline import effective_config
-
-        out = effective_config(cfg)
-        return cls.from_dict({k: v for k, v in out.items() if not k.startswith("style_")})
+    def load(cls, cfg=None):
+        raise TypeError(
+            "the pipeline's config: trajhf_rl.pipeline.pipeline_config(cfg) (preset and style file layered)"
+        )
 
     style: str
     out: str

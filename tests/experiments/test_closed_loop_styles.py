@@ -1,13 +1,14 @@
-"""recipes/experiments/closed_loop_styles.py: scoring episodes only until the road's end comes into view."""
+"""trajhf_rl.experiments.closed_loop_styles (and its driver, recipes/experiments/closed_loop_styles.py):
+scoring episodes only until the road's end comes into view."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from tests.experiments_drivers import load_driver
 from trajhf_rl.envs.closed_loop import EpisodeLog
-
-from . import load_driver
+from trajhf_rl.experiments import closed_loop_styles as lib
 
 
 def _log(x: np.ndarray, offroad_from: int | None, seed: int = 0) -> EpisodeLog:
@@ -37,14 +38,14 @@ def _log(x: np.ndarray, offroad_from: int | None, seed: int = 0) -> EpisodeLog:
 
 
 def test_cut_frames_at_the_first_frame_with_the_end_in_view():
-    mod = load_driver("closed_loop_styles")
+    mod = lib
     x = np.arange(0.0, 100.0, 2.0)  # 50 frames, 2 m apart
     assert mod.cut_frames(x, end=100.0, view=30.0) == 35  # x = 70 is the first with x + 30 >= 100
     assert mod.cut_frames(x, end=10_000.0, view=90.0) == 50  # a road that never ends in view: all frames
 
 
 def test_until_end_in_view_shortens_a_log_and_its_planning_steps():
-    mod = load_driver("closed_loop_styles")
+    mod = lib
     log = _log(np.arange(0.0, 100.0, 2.0), offroad_from=40)
     cut = mod.until_end_in_view(log, 100.0, 30.0)
     assert cut.num_frames == 35 and cut.offroad.shape == (35,) and cut.lane.shape == (35,)
@@ -56,7 +57,7 @@ def test_until_end_in_view_shortens_a_log_and_its_planning_steps():
 
 
 def test_rescore_drops_offroad_frames_past_the_cut_and_keeps_those_before():
-    mod = load_driver("closed_loop_styles")
+    mod = lib
     x = np.arange(0.0, 100.0, 2.0)
     runs = {"w/o FT": [_log(x, None)], "late": [_log(x, 40)], "early": [_log(x, 20)]}
     res = {"planners": {n: {"summary": {}} for n in runs}}
@@ -73,7 +74,7 @@ def test_rescore_drops_offroad_frames_past_the_cut_and_keeps_those_before():
 
 
 def test_merge_road_end_is_460_m():
-    assert load_driver("closed_loop_styles").road_end("merge") == pytest.approx(460.0)
+    assert lib.road_end("merge") == pytest.approx(460.0)
 
 
 @pytest.mark.parametrize("view", [None, 30.0])
@@ -106,8 +107,8 @@ def test_main_reports_with_and_without_the_cut(tmp_path, monkeypatch, view):
         }
         return res, runs, profiles
 
-    monkeypatch.setattr(mod, "compare_closed_loop", fake_compare)
-    monkeypatch.setattr(mod, "road_end", lambda suite: 100.0)
+    monkeypatch.setattr(lib, "compare_closed_loop", fake_compare)
+    monkeypatch.setattr(lib, "road_end", lambda suite: 100.0)
     out = tmp_path / "r.json"
     argv = ["--pretrained", ckpts["pre"], "--tags", "--planner", f"late seed0=aggressive={ckpts['ft']}"]
     argv += ["--styles", "aggressive", "--suite", "merge", "--out", str(out)]

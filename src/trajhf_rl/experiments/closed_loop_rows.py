@@ -1,0 +1,150 @@
+"""The closed-loop section of a comparison experiment: w/o FT and the seeds of chosen rows on the same
+seeded episodes, with and without safety selection, cached by the code, the settings and each
+checkpoint's weights.
+
+Examples:
+    >>> closed_loop_row_name({"rows": {}}, "wo_ft" + SELECT)
+    'w/o FT + safety selection'
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from trajhf_rl import jsonio
+from trajhf_rl.experiments import provenance
+from trajhf_rl.experiments.jobs import WO_FT, job_dir, last_of, row_spec, style_entry
+from trajhf_rl.experiments.stats import ci95
+from trajhf_rl.experiments.tables import fmt
+
+SELECT = "+select"  # the closed-loop group suffix of a row driven with safety selection of its samples
+
+
+def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[str, list[str]], list[str]]:
+    """The planners the closed-loop section drives for ``style``: w/o FT and every seed of each row in
+    ``closed_loop.rows`` (the first N of them for a row in ``closed_loop.seeds``, {row: N}; a ``last_of``
+    row: its source runs' ``last_model/``), and again with safety
+    selection of their samples each row of ``closed_loop.safety_select`` (``wo_ft``: the pretrained
+    planner), as ``({name: checkpoint}, {row tag (+select): [names]}, [names with selection])``."""
+    base, _ = style_entry(cfg, style)
+    ckpts, groups = {WO_FT: str(base / "pretrain" / "model")}, {}
+    seeds = cfg["closed_loop"].get("seeds") or {}
+    for tag in cfg["closed_loop"]["rows"]:
+        if tag not in cfg["rows"]:  # a row this experiment does not run (rows overridden)
+            continue
+        r = row_spec(cfg, tag)
+        if style not in r["styles"]:
+            continue
+        src = last_of(cfg, tag)
+        for sd in range(min(r["seeds"], int(seeds.get(tag, r["seeds"])))):
+            run = job_dir(cfg, {"style": style, "tag": src or tag, "seed": sd})
+            name = f"{r['name']} seed{sd}"
+            ckpts[name] = str(run / ("last_model" if src else "model"))
+            groups.setdefault(tag, []).append(name)
+    selected = []
+    for tag in cfg["closed_loop"].get("safety_select") or []:
+        if tag == "wo_ft":
+            name = f"{WO_FT} + safety selection"
+            ckpts[name] = ckpts[WO_FT]
+            groups[tag + SELECT] = [name]
+            selected.append(name)
+            continue
+        for name in groups.get(tag, []):
+            sel = name.replace(" seed", " + safety selection seed")
+            ckpts[sel] = ckpts[name]
+            groups.setdefault(tag + SELECT, []).append(sel)
+            selected.append(sel)
+    return ckpts, groups, selected
+
+
+def closed_loop_row_name(cfg: dict, tag: str) -> str:
+    """The closed-loop table's name of a group of :func:`closed_loop_planners`."""
+    plain = tag[: -len(SELECT)] if tag.endswith(SELECT) else tag
+    name = WO_FT if plain == "wo_ft" else row_spec(cfg, plain)["name"]
+    return name + (" + safety selection" if tag.endswith(SELECT) else "")
+
+
+def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
+    """:func:`~trajhf_rl.evaluation.closed_loop_eval.compare_closed_loop` of :func:`closed_loop_planners`
+    on ``suite``, the oracle toward the target style against w/o FT; cached under OUT/closed_loop, keyed
+    by the code, the settings and each checkpoint's weights (a planner retrained drives again); each
+    planner's and profile's episodes are kept under OUT/closed_loop/cache, so a config that adds a row
+    drives only that row's planners."""
+    from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop
+
+    clc = cfg["closed_loop"]
+    base, target = style_entry(cfg, style)
+    ckpts, groups, selected = closed_loop_planners(cfg, style)
+    weights = {
+        n: hashlib.sha256((Path(p) / "model.safetensors").read_bytes()).hexdigest()[:16] for n, p in ckpts.items()
+    }
+    settings = {k: clc.get(k) for k in ("episodes", "duration_s")} | {"safety_select": selected}
+    record = {
+        "code": provenance.code_key(),
+        "inputs": provenance.inputs_fingerprint(str(base)),
+        "weights": weights,
+        "settings": settings,
+    }
+    f = Path(cfg["out"]) / "closed_loop" / style / f"{suite}.json"
+    if f.is_file():
+        old = json.loads(f.read_text())
+        if old.get("record") == record:
+            return old
+    res, _, _ = compare_closed_loop(
+        ckpts,
+        style={n: target for n in ckpts if n != WO_FT},
+        baseline=WO_FT,
+        episodes=int(clc["episodes"]),
+        suite=suite,
+        duration_s=float(clc.get("duration_s", 20.0)),
+        workers=int(cfg["workers"]),
+        progress=False,
+        safety_select=selected,
+        cache_dir=Path(cfg["out"]) / "closed_loop" / "cache",  # per planner: a row added drives only that row
+        cache_key=provenance.code_key(),
+    )
+    res = {**json.loads(jsonio.dumps(res)), "groups": groups, "record": record}
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_text(json.dumps(res, indent=1))
+    return res
+
+
+def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]:
+    """The closed-loop table of the rows (mean over seeds, 95 % interval) beside w/o FT."""
+    from trajhf_rl.evaluation.closed_loop_eval import seed_figures
+
+    _, target = style_entry(cfg, style)
+    wo = res["planners"][WO_FT]["summary"]
+    lines = [
+        f"### Closed loop ({suite}, {res['episodes']} episodes of {res['duration_s']:g} s per planner)",
+        "",
+        f"Every planner drives the same seeded episodes (docs/closed_loop.md); the style oracle moves from w/o FT "
+        f"toward the `{target}` profile on the same episodes. w/o FT: PDMS {wo['pdms']:.3f}, at-fault collisions "
+        f"{wo['collision_rate']:.3f}, off-road {wo['offroad_rate']:.3f}, {wo['mean_speed']:.2f} m/s, headway median "
+        f"{wo['headway_median']:.2f} s. Profiles: "
+        + ", ".join(
+            f"{n} {p['mean_speed']:.2f} m/s, headway {p['headway_median']:.2f} s"
+            for n, p in res["style"]["profiles"].items()
+        )
+        + ". Each row is the mean over the seeds it drives (`seeds`: every seed of the row, or the first N "
+        "of a row in `closed_loop.seeds`) with a 95 % interval.",
+        "",
+        "| model | seeds | PDMS | DAC | at-fault collision rate | off-road rate | mean speed - w/o FT (m/s) "
+        "| median headway - w/o FT (s) | lane changes / episode | toward the style (speed and headway) "
+        "| toward (all) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for tag, names in res["groups"].items():
+        f = seed_figures(res, names, ci95)
+
+        def c(key, d=3, f=f):
+            return fmt(f.get(key), d)
+
+        lines.append(
+            f"| {closed_loop_row_name(cfg, tag)} | {len(names)} | {c('pdms')} | {c('dac')} | {c('collision_rate')} | "
+            f"{c('offroad_rate')} | {c('delta_speed', 2)} | {c('delta_headway', 2)} | {c('lane_changes', 2)} | "
+            f"{c('toward_both', 2)} | {c('toward_all', 2)} |"
+        )
+    return lines

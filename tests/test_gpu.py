@@ -173,7 +173,7 @@ def test_reward_model_recipe_with_bf16_on_cpu(tiny_run, tmp_path):
 
 
 def test_bad_device_and_amp_values_are_refused(tiny_run, tmp_path):
-    with pytest.raises(ValueError, match="amp must be one of"):
+    with pytest.raises(ValueError, match=r"amp=.fp8.: expected .none. \| .bf16."):
         finetune(_ft_args(tiny_run, tmp_path / "a", "amp=fp8"))
     with pytest.raises(ValueError, match="device must be"):
         finetune(_ft_args(tiny_run, tmp_path / "b", "device=tpu"))

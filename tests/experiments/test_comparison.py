@@ -99,7 +99,12 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     assert set(points) == {"0.05 (RL alone)", "0 (RL no floor)"}  # a point equal to a row is that row's job
     assert (out / "figures" / "ablation_floor_aggressive.png").is_file()  # a numeric ablation is plotted
     text = (tmp_path / "results.md").read_text()
-    assert "Code version `" in text and "EM ADE" in text and "oracle wins" in text
+    assert (
+        "Written by `recipes/experiments/results.py` on " in text
+        and "; code version `" in text
+        and "EM ADE" in text
+        and "oracle wins" in text
+    )
     assert "### Ablation: floor (aggressive)" in text and "beta = 5.0" in text
     assert "### Closed loop (highway, 2 episodes of 1 s per planner)" in text and "| RL last | 2 |" in text
     assert "Each row is the mean over the seeds it drives" in text

@@ -48,5 +48,7 @@ summary = finetune(
         "progress": False,
     }
 )
-print(f"{summary['objective']}: {summary['iterations']} iterations, test min_ade "
-      f"{summary['before']['test/min_ade']:.3f} -> {summary['after']['test/min_ade']:.3f}")
+print(
+    f"{summary['objective']}: {summary['iterations']} iterations, test min_ade "
+    f"{summary['before']['test/min_ade']:.3f} -> {summary['after']['test/min_ade']:.3f}"
+)

@@ -174,6 +174,76 @@ def test_fuzz_dataset_cards_and_memmaps(tmp_path_factory, dataset_dir, card_edit
     assert _rss_kib() < RSS_BOUND_KIB
 
 
+FLOAT_FIELDS = ["future.memmap", "ego/state.memmap", "ego/history.memmap", "agents/pose.memmap"]
+
+
+@budget(60)
+@given(
+    field=st.sampled_from(FLOAT_FIELDS),
+    value=st.sampled_from([float("nan"), float("inf"), float("-inf")]),
+    where=st.lists(st.integers(min_value=0, max_value=10**6), min_size=1, max_size=5),
+)
+def test_fuzz_nan_content(tmp_path_factory, dataset_dir, field, value, where):
+    """A dataset of the right sizes with NaN or inf written anywhere in a float field: refused on opening,
+    the file named (a NaN never reaches training)."""
+    import shutil
+
+    import numpy as np
+
+    d = tmp_path_factory.mktemp("dsn") / "ds"
+    shutil.copytree(dataset_dir, d)
+    f = d / "train" / field
+    if not f.is_file():
+        _record("nan_content", "no such field")
+        return
+    arr = np.memmap(f, dtype=np.float32, mode="r+")
+    for w in where:
+        arr[w % arr.size] = value
+    arr.flush()
+    with pytest.raises(DatasetError, match=f"{field}: .* non-finite"):
+        SceneDataset(d).split("train")
+    _record("nan_content", "DatasetError")
+    assert _rss_kib() < RSS_BOUND_KIB
+
+
+SPARSE_CAR = """<dynamicObstacle id="{oid}"><type>car</type>
+<shape><rectangle><length>4.5</length><width>1.8</width></rectangle></shape>
+<initialState><position><point><x>0</x><y>1.7</y></point></position><orientation><exact>0</exact></orientation>
+<time><exact>{t0}</exact></time><velocity><exact>10</exact></velocity></initialState>
+<trajectory>{states}</trajectory></dynamicObstacle>"""
+
+
+@st.composite
+def sparse_recordings(draw) -> str:
+    """Cars with dense tracks at time steps spread over up to 1e7 steps (a small file, a long recording)."""
+    cars = []
+    for i in range(draw(st.integers(min_value=1, max_value=8))):
+        t0 = draw(st.integers(min_value=0, max_value=9_999_000))
+        n = draw(st.integers(min_value=1, max_value=80))
+        states = "".join(STATE.format(x=k, t=t0 + k, v=10) for k in range(1, n))
+        cars.append(
+            SPARSE_CAR.format(oid=draw(st.integers(min_value=0, max_value=12)) if i else 100, t0=t0, states=states)
+        )
+    head = XML.split("<dynamicObstacle")[0].format(dt=0.1, lx=0, ry=0)
+    return head + "".join(cars) + "</commonRoad>\n"
+
+
+@budget(30)
+@given(text=sparse_recordings())
+def test_fuzz_sparse_time(tmp_path_factory, text):
+    """Sparse recordings parse (or fail with the file named) without allocating for their empty time."""
+    f = tmp_path_factory.mktemp("sparse") / "s.xml"
+    f.write_text(text)
+    before = _rss_kib()
+    try:
+        rec = parse_commonroad(f)
+        assert rec.valid.shape[1] <= rec.valid.sum() + 400 * rec.num_agents  # frames: states and gaps, no more
+        _record("sparse_time", "ok")
+    except CommonRoadError:
+        _record("sparse_time", "CommonRoadError")
+    assert _rss_kib() - before < 500_000 and _rss_kib() < RSS_BOUND_KIB
+
+
 @pytest.fixture(scope="module")
 def checkpoint_dir(tmp_path_factory, highway_scenes):
 

@@ -175,7 +175,7 @@ def test_reward_model_recipe_with_bf16_on_cpu(tiny_run, tmp_path):
 def test_bad_device_and_amp_values_are_refused(tiny_run, tmp_path):
     with pytest.raises(ValueError, match=r"amp=.fp8.: expected .none. \| .bf16."):
         finetune(_ft_args(tiny_run, tmp_path / "a", "amp=fp8"))
-    with pytest.raises(ValueError, match="device must be"):
+    with pytest.raises(ValueError, match=r"device='tpu': must be cpu, cuda, cuda:N or auto"):
         finetune(_ft_args(tiny_run, tmp_path / "b", "device=tpu"))
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="CUDA is not available"):

@@ -41,7 +41,7 @@ def run_cli(args, capsys):
             "must be > 0.0",
         ),
         (["data", "highway", "--style", "normal", "--scenes", "4", "--out", "X", "--max-agents", "0"], "--max-agents"),
-        (["data", "commonroad", "a.xml", "--out", "X", "--stride", "0"], "--stride: must be > 0.0"),
+        (["data", "commonroad", "a.xml", "--out", "X", "--stride", "0"], "--stride: must be >= 0.05"),
         (["label", "serve", "--study", "S", "--port", "70000"], "--port: must be <= 65535"),
         (
             [

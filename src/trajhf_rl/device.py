@@ -29,7 +29,10 @@ def resolve_device(name: str, local_rank: int = 0, key: str = "device") -> torch
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
             raise RuntimeError(f"{key}={name} but CUDA is not available here")
-        return torch.device("cuda", local_rank) if name == "cuda" else torch.device(name)
+        dev = torch.device("cuda", local_rank) if name == "cuda" else torch.device(name)
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{key}={name}: this machine has CUDA devices 0..{torch.cuda.device_count() - 1}")
+        return dev
     if name != "cpu":
         raise ValueError(f"{key} must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {name!r}")
     return torch.device(name)

@@ -17,10 +17,10 @@ from .helpers import make_study
 
 @pytest.fixture()
 def live(tmp_path, highway_scenes):
-    """An in-process server with a short socket timeout and 3 connection slots."""
+    """An in-process server with a short request deadline, 3 handler threads and 3 open connections."""
     path = tmp_path / "study"
     tokens = make_study(path, highway_scenes, n=3, annotators=["ann1", "ann2"])
-    srv = StudyServer(("127.0.0.1", 0), Study(path), timeout_s=0.6, max_connections=3)
+    srv = StudyServer(("127.0.0.1", 0), Study(path), timeout_s=0.6, max_connections=3, max_open=3, max_per_peer=3)
     th = threading.Thread(target=srv.serve_forever, daemon=True)
     th.start()
     yield srv, tokens, path
@@ -116,8 +116,8 @@ def test_silent_clients_time_out_and_connections_are_bounded(live):
         s.sendall(b"GET /healthz HTTP/1.1\r\n")  # a partial request, then silence
     time.sleep(0.2)
     fourth = raw(srv, b"GET /healthz HTTP/1.1\r\n" + host(srv) + b"\r\n")
-    assert fourth.startswith(b"HTTP/1.1 503")  # every slot is held by a silent client
-    time.sleep(1.0)  # past the 0.6 s socket timeout: the silent clients are dropped
+    assert fourth.startswith(b"HTTP/1.1 503")  # every open-connection slot is held by a silent client
+    time.sleep(1.0)  # past the 0.6 s request deadline: the silent clients are dropped
     for s in idle:
         s.settimeout(2)
         assert s.recv(100) == b""  # closed by the server

@@ -126,7 +126,7 @@ def test_ppo_critic_warmup_leaves_the_policy_unchanged(setup, tmp_path):
 
 
 def test_data_fraction_subsets_the_train_split(setup, tmp_path):
-    with pytest.raises(ValueError, match=r"data_fraction must be in \(0, 1\]"):
+    with pytest.raises(ValueError, match=r"data_fraction=0.0: must be in \(0, 1\]"):
         finetune([*args(setup, tmp_path / "bad"), "data_fraction=0"])
     s = finetune([*args(setup, tmp_path / "half", iters=1), "data_fraction=0.5"])
     assert "test/min_ade" in s["after"]

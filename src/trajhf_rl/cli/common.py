@@ -44,6 +44,9 @@ NONNEG_INT = _bounded(int, 0)
 POS_FLOAT = _bounded(float, 0.0, strict_lo=True)
 PORT = _bounded(int, 0, 65535)
 FRACTION = _bounded(float, 0.0, 1.0)
+STRIDE_S = _bounded(float, 0.05, 600.0)  # seconds between scenes: at least a recording step, at most 10 min
+MAX_SCENES = 10_000_000  # scenes one dataset command writes (about 30 GB at 3 KB a scene)
+SCENES = _bounded(int, 1, MAX_SCENES)
 
 
 def _add_schema_args(p: argparse.ArgumentParser) -> None:

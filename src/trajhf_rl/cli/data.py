@@ -8,7 +8,18 @@ import logging
 from pathlib import Path
 
 from trajhf_rl import stages
-from trajhf_rl.cli.common import DEFAULT_STYLES, FRACTION, POS_FLOAT, POS_INT, _add_schema_args, _card_summary, _schema
+from trajhf_rl.cli.common import (
+    DEFAULT_STYLES,
+    FRACTION,
+    MAX_SCENES,
+    POS_FLOAT,
+    POS_INT,
+    SCENES,
+    STRIDE_S,
+    _add_schema_args,
+    _card_summary,
+    _schema,
+)
 from trajhf_rl.stages import MIXTURE
 
 log = logging.getLogger("trajhf_rl")
@@ -74,6 +85,8 @@ def cmd_data_info(args: argparse.Namespace) -> int:
     from trajhf_rl.data.dataset import SceneDataset
 
     ds = SceneDataset(args.path)
+    for split in ds.card.get("splits") or {}:  # what training checks: sizes on disk, the card's counts, values
+        ds.split(split)
     if args.json:
         print(json.dumps(ds.card))
     else:
@@ -130,7 +143,7 @@ def add_data_commands(sub) -> None:
         required=True,
         help="style name in envs/styles, a YAML path, or a mixture 'normal:0.7,aggressive:0.3'",
     )
-    h.add_argument("--scenes", type=POS_INT, required=True)
+    h.add_argument("--scenes", type=SCENES, required=True, help=f"scenes to generate (at most {MAX_SCENES:,})")
     h.add_argument("--out", required=True)
     h.add_argument("--suite", default="highway", help="scenario suite in envs/suites (or a YAML path)")
     h.add_argument("--workers", type=POS_INT, default=1)
@@ -147,7 +160,7 @@ def add_data_commands(sub) -> None:
     c = data.add_parser("commonroad", help="scenes from CommonRoad XML recordings (NGSIM)")
     c.add_argument("paths", nargs="+", help="XML files or folders of them")
     c.add_argument("--out", required=True)
-    c.add_argument("--stride", type=POS_FLOAT, default=0.5, help="seconds between scenes of one ego")
+    c.add_argument("--stride", type=STRIDE_S, default=0.5, help="seconds between scenes of one ego (0.05..600)")
     c.add_argument("--seed", type=int, default=0, help="seed of the train/val/test split")
     _add_schema_args(c)
     c.set_defaults(func=cmd_data_commonroad)
@@ -183,7 +196,7 @@ def add_data_commands(sub) -> None:
 
     d = data.add_parser("defaults", help="the default datasets: highway normal/aggressive/defensive (+ NGSIM)")
     d.add_argument("--out", default="data")
-    d.add_argument("--scenes", type=POS_INT, default=1000, help="scenes per style")
+    d.add_argument("--scenes", type=SCENES, default=1000, help="scenes per style")
     d.add_argument(
         "--mixture-scenes", type=int, default=4000, help="scenes of the 70/15/15 pretraining mixture (0: none)"
     )

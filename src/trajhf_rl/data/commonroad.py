@@ -11,6 +11,7 @@ smoothed speed, smoothed again.
 from __future__ import annotations
 
 import logging
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -39,7 +40,10 @@ MAX_SPEED = 100.0  # m/s
 MAX_ACC = 100.0  # m/s^2
 MAX_DT = 10.0  # s per time step
 MAX_TIME_STEP = 10_000_000  # the largest time step index accepted at all
-MAX_CELLS = 50_000_000  # obstacles x frames of the dense track arrays (about 2 GB of float64)
+MAX_BOUND_POINTS = 20_000  # points of one lanelet bound (NGSIM's have tens)
+MAX_CELLS = 10_000_000  # obstacles x frames of the dense track arrays
+BYTES_PER_CELL = 100  # what a cell costs with the smoothing's and gradient's temporaries (measured: ~90)
+GAP_S = 20.0  # empty frames put between two stretches of recorded time (longer than any scene's window)
 
 
 def _finite(values, where: str, what: str, bound: float) -> None:
@@ -80,6 +84,8 @@ def _points(el: ET.Element | None, where: str) -> np.ndarray:
             raise CommonRoadError(f"{where}: point {i} lacks a numeric <x>/<y>") from e
     if len(pts) < 2:
         raise CommonRoadError(f"{where}: expected at least 2 points, found {len(pts)}")
+    if len(pts) > MAX_BOUND_POINTS:
+        raise CommonRoadError(f"{where}: {len(pts)} points, more than the {MAX_BOUND_POINTS} a lane bound may have")
     return np.asarray(pts, dtype=float)
 
 
@@ -105,11 +111,91 @@ def _resample_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return resample_polyline(a, n), resample_polyline(b, n)
 
 
+_DTD = re.compile(rb"<!\s*(doctype|entity)", re.I)
+
+
+def refuse_dtd(path: Path, chunk: int = 1 << 20) -> None:
+    """Refuse a file with a document type declaration or an entity declaration (CommonRoad files have
+    neither): entities are how XML bombs (billion laughs, quadratic blow-up) and external-entity reads
+    work, and refusing the declaration refuses them all before the parser sees one. UTF-16 and UTF-32
+    files are read decoded; the scan reads the file in 1 MB chunks.
+
+    Examples:
+        >>> import tempfile
+        >>> f = Path(tempfile.mkdtemp()) / "bomb.xml"
+        >>> _ = f.write_text('<?xml version="1.0"?><!DOCTYPE r [<!ENTITY a "x">]><commonRoad>&a;</commonRoad>')
+        >>> refuse_dtd(f)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        trajhf_rl.data.commonroad.CommonRoadError: ...bomb.xml: a <!DOCTYPE> or <!ENTITY> declaration...
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+        fh.seek(0)
+        encoding = None
+        if head[:2] in (b"\xff\xfe", b"\xfe\xff") or head[:4] in (b"\x00\x00\xfe\xff", b"\xff\xfe\x00\x00"):
+            encoding = "utf-32" if head[:4] in (b"\x00\x00\xfe\xff", b"\xff\xfe\x00\x00") else "utf-16"
+        elif b"\x00" in head:  # UTF-16/32 without a byte-order mark
+            encoding = "utf-16-le" if head[1:2] == b"\x00" else "utf-16-be"
+        if encoding:
+            text = fh.read().decode(encoding, errors="replace").encode("utf-8")
+            chunks = [text]
+        else:
+            chunks = iter(lambda: fh.read(chunk), b"")
+        tail = b""
+        for c in chunks:
+            if _DTD.search(tail + c):
+                raise CommonRoadError(
+                    f"{path}: a <!DOCTYPE> or <!ENTITY> declaration; CommonRoad files have none, and entity "
+                    "expansion is refused (docs/security.md)"
+                )
+            tail = c[-16:]
+
+
+def compact_time(tracks: list, pad: int) -> tuple:
+    """The recording's frames: the time steps some track covers (each track's first to last step), with
+    ``pad`` empty frames between two stretches no track joins, so sparse obstacles spread over a long
+    time allocate no frames for the empty time between them. Returns ``(frame_of, time_steps)``:
+    a function from time steps to frame indices, and every frame's time step (-1 in a gap).
+
+    Examples:
+        >>> rows = lambda a, b: np.arange(a, b + 1, dtype=float)[:, None].repeat(6, 1)
+        >>> tracks = [(0, "car", (4, 2), rows(10, 12)), (1, "car", (4, 2), rows(10**6, 10**6))]
+        >>> frame_of, steps = compact_time(tracks, 2)
+        >>> steps.tolist(), frame_of(np.array([12, 10**6])).tolist()
+        ([10, 11, 12, -1, -1, 1000000], [2, 5])
+    """
+    spans = sorted((int(r[:, 0].min()), int(r[:, 0].max())) for *_, r in tracks)
+    merged: list[list[int]] = []
+    for a, b in spans:
+        if merged and a <= merged[-1][1] + 1:
+            merged[-1][1] = max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    starts, offsets, parts, at = [], [], [], 0
+    for i, (a, b) in enumerate(merged):
+        if i:
+            parts.append(np.full(pad, -1, dtype=np.int64))
+            at += pad
+        starts.append(a)
+        offsets.append(at)
+        parts.append(np.arange(a, b + 1, dtype=np.int64))
+        at += b - a + 1
+    starts_a, offsets_a = np.asarray(starts), np.asarray(offsets)
+
+    def frame_of(t: np.ndarray) -> np.ndarray:
+        seg = np.searchsorted(starts_a, t, side="right") - 1
+        return offsets_a[seg] + (t - starts_a[seg])
+
+    return frame_of, np.concatenate(parts)
+
+
 def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
     """Parse one CommonRoad XML file into a :class:`Recording` (vehicles only, smoothed)."""
     path = Path(path)
     if not path.is_file():
         raise CommonRoadError(f"{path}: file not found")
+    refuse_dtd(path)
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
@@ -150,24 +236,31 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
             continue
         if tr is not None:
             tracks.append(tr)
+    ids = [t[0] for t in tracks]
+    if len(set(ids)) != len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        raise CommonRoadError(f"{path}: obstacle id(s) {dup[:5]} appear more than once; ids must be unique")
     if not tracks:
         extra = f" ({len(skipped)} skipped; the first: {skipped[0]})" if skipped else ""
         raise CommonRoadError(f"{path}: no usable dynamic vehicle obstacles{extra}")
-    t0 = int(min(tr[3][:, 0].min() for tr in tracks))
-    n_frames = int(max(tr[3][:, 0].max() for tr in tracks)) - t0 + 1
-    a_n = len(tracks)
-    if a_n * n_frames > MAX_CELLS:  # frames are bounded by the recording itself: its first and last time step
+    frame_of, time_steps = compact_time(tracks, pad=int(round(GAP_S / dt)))
+    n_frames, a_n = len(time_steps), len(tracks)
+    if a_n * n_frames > MAX_CELLS:  # frames: the time steps some obstacle is present at, not the empty time between
         raise CommonRoadError(
-            f"{path}: {a_n} obstacles over {n_frames} time steps exceed the {MAX_CELLS:g}-cell limit of one recording"
+            f"{path}: {a_n} obstacles over {n_frames} occupied time steps exceed the {MAX_CELLS:g}-cell limit of one "
+            f"recording (about {BYTES_PER_CELL * MAX_CELLS / 1e9:.0f} GB with the smoothing's temporaries)"
         )
-    xy = np.zeros((a_n, n_frames, 2))
-    heading = np.zeros((a_n, n_frames))
-    speed = np.zeros((a_n, n_frames))
-    acc = np.full((a_n, n_frames), np.nan)
-    valid = np.zeros((a_n, n_frames), bool)
+    try:
+        xy = np.zeros((a_n, n_frames, 2))
+        heading = np.zeros((a_n, n_frames))
+        speed = np.zeros((a_n, n_frames))
+        acc = np.full((a_n, n_frames), np.nan)
+        valid = np.zeros((a_n, n_frames), bool)
+    except MemoryError:
+        raise CommonRoadError(f"{path}: {a_n} obstacles over {n_frames} time steps do not fit in memory") from None
     size = np.zeros((a_n, 2))
     for i, (_, _, sz, rows) in enumerate(tracks):
-        f = rows[:, 0].astype(int) - t0
+        f = frame_of(rows[:, 0].astype(np.int64))
         xy[i, f] = rows[:, 1:3]
         heading[i, f] = np.unwrap(rows[:, 3])
         speed[i, f] = rows[:, 4]
@@ -198,7 +291,7 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
     rec.ego_candidates = np.array([t[1] in EGO_TYPES for t in tracks])  # type: ignore[attr-defined]
     rec.version = version  # type: ignore[attr-defined]
     rec.skipped = skipped  # type: ignore[attr-defined]
-    rec.first_time_step = t0  # type: ignore[attr-defined]
+    rec.time_steps = time_steps  # type: ignore[attr-defined]  # frame -> CommonRoad time step (-1: a gap)
     return rec
 
 
@@ -281,6 +374,8 @@ def commonroad_scenes(
         t = time.perf_counter()
         rec = parse_commonroad(f)
         step = int(round(stride_s / rec.dt))
+        if not (np.isfinite(stride_s) and step >= 1):
+            raise CommonRoadError(f"{f}: a stride of {stride_s!r} s is shorter than the recording's {rec.dt:g} s step")
         n = 0
         for ego in range(rec.num_agents):
             if not rec.ego_candidates[ego]:
@@ -293,7 +388,7 @@ def commonroad_scenes(
                 s[SCENE.style] = np.int64(0)
                 s[SCENE.source] = np.int64(1)
                 s[SCENE.recording_id] = np.int64(fi * 1_000_000 + int(rec.agent_ids[ego]))
-                s[SCENE.time] = np.float32((f0 + rec.first_time_step) * rec.dt)
+                s[SCENE.time] = np.float32(rec.time_steps[f0] * rec.dt)
                 scenes.append(s)
                 n += 1
         per_file.append(

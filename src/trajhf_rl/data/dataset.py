@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict
 
 from trajhf_rl.data.schema import SCHEMA_VERSION, SceneSchema, validate
+from trajhf_rl.jsonio import read_json
 from trajhf_rl.keys import PREF, SCENE
 
 SPLITS = ("train", "val", "test")
@@ -219,6 +220,37 @@ _DTYPE_BYTES = {
 }
 
 
+def check_finite(td: TensorDict, folder: Path, chunk_elements: int = 1 << 22) -> None:
+    """Every floating-point value of a split is finite: a NaN or infinity in a scene file would train a
+    planner into NaN weights without an error. Read in chunks (a few MB at a time); the error names the
+    file, the first bad scene and how many values are bad.
+
+    Examples:
+        >>> from trajhf_rl.data.schema import empty_scenes
+        >>> td = empty_scenes(3)
+        >>> td["future"][1, 0, 0] = float("nan")
+        >>> check_finite(td, Path("ds/train"))
+        Traceback (most recent call last):
+        ...
+        trajhf_rl.data.dataset.DatasetError: ds/train/future.memmap: 1 non-finite value(s), the first in scene 1
+    """
+    for key, leaf in td.items(include_nested=True, leaves_only=True):
+        if not leaf.is_floating_point() or leaf.numel() == 0:
+            continue
+        rows = max(1, chunk_elements // max(1, leaf[0].numel()))
+        for i in range(0, leaf.shape[0], rows):
+            bad = ~torch.isfinite(leaf[i : i + rows])
+            if bad.any():
+                name = "/".join(key) if isinstance(key, tuple) else key
+                first = i + int(bad.reshape(bad.shape[0], -1).any(-1).nonzero()[0])
+                total = int(bad.sum()) + sum(
+                    int((~torch.isfinite(leaf[j : j + rows])).sum()) for j in range(i + rows, leaf.shape[0], rows)
+                )
+                raise DatasetError(
+                    f"{Path(folder) / name}.memmap: {total} non-finite value(s), the first in scene {first}"
+                )
+
+
 def check_memmaps(folder: Path) -> int:
     """Check a memory-mapped split before anything opens it: every ``meta.json`` parses, every leaf's
     ``.memmap`` file exists and has exactly the bytes its shape and dtype need, and every leaf has the
@@ -230,11 +262,9 @@ def check_memmaps(folder: Path) -> int:
     def walk(d: Path) -> None:
         meta_file = d / "meta.json"
         try:
-            meta = json.loads(meta_file.read_text())
+            meta = read_json(meta_file, DatasetError)
         except FileNotFoundError:
             raise DatasetError(f"{meta_file}: missing (the split is incomplete)") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise DatasetError(f"{meta_file}: not valid JSON ({e})") from None
         if not isinstance(meta, dict):
             raise DatasetError(f"{meta_file}: expected a JSON object, got {type(meta).__name__}")
         for key, entry in meta.items():
@@ -288,10 +318,7 @@ class SceneDataset:
         card = self.path / CARD
         if not card.is_file():
             raise DatasetError(f"{self.path}: not a dataset (no {CARD}; an interrupted write leaves none)")
-        try:
-            self.card = json.loads(card.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{card}: not valid JSON ({e})") from e
+        self.card = read_json(card, DatasetError)
         if not isinstance(self.card, dict):
             raise DatasetError(f"{card}: expected a JSON object, got {type(self.card).__name__}")
         for field in ("schema_version", "schema", "num_scenes"):
@@ -324,9 +351,11 @@ class SceneDataset:
             if want is not None and rows != want:
                 raise DatasetError(f"{d}: {rows} scenes on disk, the card ({self.path / CARD}) says {want}")
             try:
-                self._splits[name] = TensorDict.load_memmap(d)
+                td = TensorDict.load_memmap(d)
             except Exception as e:  # anything check_memmaps did not foresee: name the split, never a traceback
                 raise DatasetError(f"{d}: cannot be read ({type(e).__name__}: {e})") from e
+            check_finite(td, d)
+            self._splits[name] = td
         return self._splits[name]
 
     def __len__(self) -> int:

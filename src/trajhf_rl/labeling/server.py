@@ -15,12 +15,17 @@ annotator's queue and answers):
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import re
+import selectors
+import socket
 import sys
 import threading
+import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from html import escape
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -33,8 +38,11 @@ log = logging.getLogger(__name__)
 TOKEN_RE = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
 PAIR_RE = re.compile(r"^[0-9a-f]{24}$")
 MAX_BODY = 2048
-SOCKET_TIMEOUT_S = 10.0  # a client that sends nothing for this long is dropped
-MAX_CONNECTIONS = 64  # concurrent connections; further ones get 503 and are closed
+SOCKET_TIMEOUT_S = 10.0  # a request must arrive whole within this long, or its connection is dropped
+MAX_CONNECTIONS = 16  # handler threads: requests answered at once (idle connections take none)
+MAX_OPEN = 512  # open connections; further ones (or more than half of them from one address) get 503
+MAX_HEADER = 16384  # bytes of request line and headers
+REQUEST_TOO_LARGE = b"HTTP/1.1 431 Request Header Fields Too Large\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
 SECURITY_HEADERS = {
     "Cache-Control": "no-store",
     "X-Content-Type-Options": "nosniff",
@@ -71,6 +79,20 @@ KEYS_JS = """
 """
 
 
+class _SocketWriter(io.BufferedIOBase):
+    """The handler's ``wfile``: every write goes to the socket at once."""
+
+    def __init__(self, sock: socket.socket):
+        self._sock = sock
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, b) -> int:
+        self._sock.sendall(b)
+        return len(b)
+
+
 def _page(title: str, body: str) -> bytes:
     return (
         f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{escape(title)}</title>'
@@ -79,10 +101,44 @@ def _page(title: str, body: str) -> bytes:
     ).encode()
 
 
+class _Conn:
+    """An open connection: its socket, peer, the bytes read of its next request and the deadline by
+    which that request must be complete."""
+
+    __slots__ = ("sock", "addr", "buf", "deadline")
+
+    def __init__(self, sock: socket.socket, addr, buf: bytes, deadline: float):
+        self.sock, self.addr, self.buf, self.deadline = sock, addr, bytearray(buf), deadline
+
+
+def _request_complete(buf: bytearray) -> bool:
+    """Whether ``buf`` holds a whole request: its headers and, with a valid Content-Length of at most
+    ``MAX_BODY``, its body (an invalid or oversized length is the handler's to refuse, at once)."""
+    end = buf.find(b"\r\n\r\n")
+    if end < 0:
+        return False
+    for line in bytes(buf[:end]).split(b"\r\n")[1:]:
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            value = value.strip()
+            if value.isdigit() and len(value) <= 9 and int(value) <= MAX_BODY:
+                return len(buf) >= end + 4 + int(value)
+            return True
+    return True
+
+
 class StudyServer(ThreadingHTTPServer):
-    """The study's HTTP server: one thread per connection, at most ``max_connections`` at once, each
-    socket timing out after ``timeout_s`` of silence; ``allowed_hosts`` (default: the bound address,
-    ``localhost`` and ``127.0.0.1``, with the port) are the ``Host`` headers it answers."""
+    """The study's HTTP server.
+
+    One reader thread holds every open connection in a selector and reads each request (its headers,
+    then a body of at most ``MAX_BODY`` bytes) without a thread of its own; only a complete request
+    goes to one of ``max_connections`` handler threads. A request must arrive whole within
+    ``timeout_s`` of the connection starting to wait for it: a total deadline, so a client that sends
+    one byte a second is dropped as a silent one is, and neither can hold a handler. At most
+    ``max_open`` connections are open at once and ``max_per_peer`` (default half of them) from one
+    address; further ones get 503. ``allowed_hosts`` (default: the bound address, ``localhost`` and
+    ``127.0.0.1``, with the port) are the ``Host`` headers it answers.
+    """
 
     daemon_threads = True
 
@@ -94,46 +150,176 @@ class StudyServer(ThreadingHTTPServer):
         *,
         timeout_s: float = SOCKET_TIMEOUT_S,
         max_connections: int = MAX_CONNECTIONS,
+        max_open: int = MAX_OPEN,
+        max_per_peer: int | None = None,
         allowed_hosts: list[str] | None = None,
     ):
+        study.connect().close()  # the answers' database must be there before anyone is served
         super().__init__(addr, StudyHandler)
-        self.study, self.quiet, self.timeout_s = study, quiet, timeout_s
+        self.study, self.quiet, self.timeout_s = study, quiet, float(timeout_s)
         _ = study.scenes, study.plans  # load once, before any request thread reads them
         self.render_lock = threading.Lock()
-        self.slots = threading.BoundedSemaphore(max_connections)
+        self.max_open = int(max_open)
+        self.max_per_peer = int(max_per_peer) if max_per_peer is not None else max(1, self.max_open // 2)
+        self.handlers = ThreadPoolExecutor(max_workers=int(max_connections), thread_name_prefix="study-handler")
+        self._lock = threading.Lock()
+        self._open = 0
+        self._peers: dict[str, int] = {}
+        self._inbox: list[_Conn] = []
+        self._stop = threading.Event()
+        self._selector = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._selector.register(self._wake_r, selectors.EVENT_READ, None)
+        self._reader = threading.Thread(target=self._read_loop, name="study-reader", daemon=True)
+        self._reader.start()
         h, p = self.server_address[:2]
         names = {str(h), "localhost", "127.0.0.1", "[::1]"} if allowed_hosts is None else set(allowed_hosts)
         self.allowed_hosts = {n.lower() for n in names} | {f"{n}:{p}".lower() for n in names}
 
+    # a connection: accepted -> read in the selector -> handled on a handler thread -> back to the selector
     def process_request(self, request, client_address):
-        if not self.slots.acquire(blocking=False):  # too many open connections: refuse this one at once
+        peer = str(client_address[0])
+        with self._lock:
+            full = self._open >= self.max_open or self._peers.get(peer, 0) >= self.max_per_peer
+            if not full:
+                self._open += 1
+                self._peers[peer] = self._peers.get(peer, 0) + 1
+        if full:  # too many open connections, or from this peer: refuse this one at once
             try:
                 request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
             except OSError:
                 pass
             self.shutdown_request(request)
             return
-        try:
-            super().process_request(request, client_address)
-        except BaseException:
-            self.slots.release()
-            raise
+        self._wait_for_request(_Conn(request, client_address, b"", time.monotonic() + self.timeout_s))
 
-    def process_request_thread(self, request, client_address):
+    def _wait_for_request(self, conn: _Conn) -> None:
+        with self._lock:
+            self._inbox.append(conn)
         try:
-            super().process_request_thread(request, client_address)
-        finally:
-            self.slots.release()
+            self._wake_w.send(b"\0")
+        except OSError:
+            pass
+
+    def _close(self, conn: _Conn) -> None:
+        peer = str(conn.addr[0])
+        with self._lock:
+            self._open -= 1
+            self._peers[peer] = self._peers.get(peer, 1) - 1
+            if self._peers[peer] <= 0:
+                del self._peers[peer]
+        try:
+            conn.sock.close()
+        except OSError:
+            pass
+
+    def _dispatch(self, conn: _Conn) -> None:
+        try:
+            self._selector.unregister(conn.sock)
+        except (KeyError, ValueError):
+            pass
+        conn.sock.setblocking(True)
+        conn.sock.settimeout(self.timeout_s)  # writing the response to a client that does not read
+        self.handlers.submit(self._handle, conn)
+
+    def _handle(self, conn: _Conn) -> None:
+        try:
+            handler = StudyHandler(conn, conn.addr, self)
+        except Exception:  # a broken connection (reset mid-response, ...): drop it
+            self._close(conn)
+            return
+        if handler.close_connection or self._stop.is_set():
+            self._close(conn)
+            return
+        conn.buf = bytearray(handler.rfile.read())  # a pipelined next request, if any
+        conn.deadline = time.monotonic() + self.timeout_s
+        conn.sock.setblocking(False)
+        self._wait_for_request(conn)
+
+    def _read_loop(self) -> None:
+        while not self._stop.is_set():
+            for key, _ in self._selector.select(timeout=0.1):
+                if key.data is None:  # woken: connections to take in
+                    try:
+                        while self._wake_r.recv(4096):
+                            pass
+                    except (BlockingIOError, OSError):
+                        pass
+                    continue
+                conn = key.data
+                try:
+                    chunk = conn.sock.recv(65536)
+                except BlockingIOError:
+                    continue
+                except OSError:
+                    chunk = b""
+                if not chunk:  # the client closed
+                    self._selector.unregister(conn.sock)
+                    self._close(conn)
+                    continue
+                conn.buf += chunk
+                if _request_complete(conn.buf):
+                    self._dispatch(conn)
+                elif len(conn.buf) > MAX_HEADER:  # headers this long are no request of ours
+                    self._selector.unregister(conn.sock)
+                    try:
+                        conn.sock.sendall(REQUEST_TOO_LARGE)
+                    except OSError:
+                        pass
+                    self._close(conn)
+            with self._lock:
+                new, self._inbox = self._inbox, []
+            for conn in new:
+                if _request_complete(conn.buf):
+                    conn.sock.setblocking(True)
+                    conn.sock.settimeout(self.timeout_s)
+                    self.handlers.submit(self._handle, conn)
+                else:
+                    conn.sock.setblocking(False)
+                    self._selector.register(conn.sock, selectors.EVENT_READ, conn)
+            now = time.monotonic()
+            for key in list(self._selector.get_map().values()):
+                if key.data is not None and now >= key.data.deadline:  # silent or dripping: dropped
+                    self._selector.unregister(key.fileobj)
+                    self._close(key.data)
+
+    def server_close(self) -> None:
+        self._stop.set()
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:
+            pass
+        self._reader.join(timeout=2.0)
+        for key in list(self._selector.get_map().values()):
+            if key.data is not None:
+                self._close(key.data)
+        self._selector.close()
+        self._wake_r.close()
+        self._wake_w.close()
+        self.handlers.shutdown(wait=False, cancel_futures=True)
+        super().server_close()
 
 
 class StudyHandler(BaseHTTPRequestHandler):
+    """One request of a connection, read whole by :class:`StudyServer`'s reader thread."""
+
     server: StudyServer
     server_version = "trajhf-label/1"
     protocol_version = "HTTP/1.1"  # keep-alive; every response carries a Content-Length
 
     def setup(self) -> None:
-        self.timeout = self.server.timeout_s  # StreamRequestHandler sets it on the socket
-        super().setup()
+        conn: _Conn = self.request
+        self.connection = conn.sock
+        self.rfile = io.BytesIO(bytes(conn.buf))
+        self.wfile = _SocketWriter(conn.sock)
+
+    def handle(self) -> None:
+        self.close_connection = True
+        self.handle_one_request()
+
+    def finish(self) -> None:
+        pass  # the server keeps the connection for its next request, or closes it
 
     def handle_one_request(self) -> None:
         try:

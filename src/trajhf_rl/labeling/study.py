@@ -21,6 +21,7 @@ import json
 import os
 import random
 import secrets
+import shutil
 import sqlite3
 import time
 from dataclasses import dataclass
@@ -368,7 +369,16 @@ class Study:
         td.set(PREF.rejected, _with_heading(torch.stack(rejected)))
         td.set(PREF.raw, td.get(PREF.rejected).clone())
         td.set(SCENE.scene_id, torch.arange(len(rows)))
-        td.memmap_(Path(out))
+        # written whole into a hidden sibling, then renamed: a killed export leaves no partial folder
+        tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            td.memmap_(tmp)
+            if out.is_dir():  # the empty folder the caller made
+                out.rmdir()
+            tmp.rename(out)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
         return len(rows)
 
 

@@ -10,6 +10,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from trajhf_rl.data.schema import SCHEMA_VERSION
+from trajhf_rl.jsonio import read_json
 
 
 class CheckpointError(ValueError):
@@ -35,10 +36,7 @@ def read_checkpoint(path: str | Path, kind: str, expected_model: str | None = No
     cfg_file, weights = path / "config.json", path / "model.safetensors"
     if not cfg_file.is_file() or not weights.is_file():
         raise CheckpointError(f"{path}: not a {kind} checkpoint (needs config.json and model.safetensors)")
-    try:
-        cfg = json.loads(cfg_file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{cfg_file}: not valid JSON ({e})") from None
+    cfg = read_json(cfg_file, CheckpointError)
     if not isinstance(cfg, dict):
         raise CheckpointError(f"{cfg_file}: expected a JSON object, got {type(cfg).__name__}")
     held = cfg.get("trajhf_rl_model")

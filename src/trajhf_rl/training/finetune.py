@@ -81,7 +81,7 @@ def offline_stage(cfg, obj, opt, planner, info, logger, it, steps, seed, checkpo
             out = obj.loss(data[shard_batch(order[step], info)].to(device))
         if step == it:
             check_losses(obj.name, out)
-        optimizer_step(obj.total(out, step), opt, obj.params, info=info)
+        optimizer_step(obj.total(out, step), opt, obj.params, info=info, where=_where(obj.name, step + 1, order[step]))
         it = step + 1
         m = {f"train/{k}": v.item() for k, v in out.items()}
         if info.is_main and (it % int(cfg["eval"]["every"]) == 0 or it == steps):
@@ -92,6 +92,13 @@ def offline_stage(cfg, obj, opt, planner, info, logger, it, steps, seed, checkpo
         if it % int(cfg["checkpoint"]["every"]) == 0:
             checkpoint()
     return it
+
+
+def _where(what: str, step: int, idx) -> str:
+    """A training step and the scenes of its batch, for the error of a non-finite loss."""
+    idx = [int(i) for i in idx]
+    shown = ", ".join(map(str, idx[:4])) + (", ..." if len(idx) > 4 else "")
+    return f"{what} step {step} (batch of {len(idx)} scenes: {shown})"
 
 
 def train_tail(path: Path, iterations: int, last: int = 10) -> dict:
@@ -394,7 +401,14 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
                 total = obj.total(losses, it)
                 m["time/loss"] = time.perf_counter() - t0
                 t0 = time.perf_counter()
-                optimizer_step(total, opt, obj.params, info=info, grad_clip=float(oc["grad_clip"]))
+                optimizer_step(
+                    total,
+                    opt,
+                    obj.params,
+                    info=info,
+                    grad_clip=float(oc["grad_clip"]),
+                    where=f"{obj.name} iteration {it + 1}",
+                )
                 m["time/backward"] = time.perf_counter() - t0
             it += 1
             m["train/lr"] = float(opt.param_groups[0]["lr"])
@@ -447,7 +461,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
             planner.train()
             with autocast(device, amp):
                 loss = planner.eps_loss(train[shard_batch(order[step], info)].to(device), generator=g).mean()
-            optimizer_step(loss, ropt, obj.params, info=info)
+            optimizer_step(loss, ropt, obj.params, info=info, where=_where("refresh", step + 1, order[step]))
             logger.log_metrics({"refresh/loss": loss.item()}, step=iterations + step + 1)
         refresh_step = n_refresh
     stage = "done"

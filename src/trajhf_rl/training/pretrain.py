@@ -102,6 +102,8 @@ def pretrain(cfg: Mapping | Sequence[str] | None = None) -> dict:
     check_divisible(int(cfg["train"]["batch_size"]), info)
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
+    if info.is_main:  # first: a resumed run with another config stops here, before anything is built
+        record_config(out, cfg, force=bool(cfg["force_resume"]))
     seed_everything(int(cfg["seed"]))  # the same initial weights on every rank
     device = resolve_device(cfg["train"]["device"], info)
     gen = torch.Generator(device=device).manual_seed(int(cfg["seed"]) * 1000 + info.rank)  # per-rank noise
@@ -125,10 +127,9 @@ def pretrain(cfg: Mapping | Sequence[str] | None = None) -> dict:
     tc = cfg["train"]
     steps = int(tc["steps"])
     opt = torch.optim.AdamW(planner.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc["lr"], total_steps=steps, pct_start=0.1)
+    pct = 0.1 if abs(0.1 * steps - 1.0) > 1e-9 else 0.2  # OneCycleLR divides by (pct x steps - 1)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc["lr"], total_steps=max(steps, 1), pct_start=pct)
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else None
-    if info.is_main:
-        record_config(out, cfg, force=bool(cfg["force_resume"]))
     loss_module = _EpsLoss(planner, gen)
     if info.enabled:
         loss_module = torch.nn.parallel.DistributedDataParallel(loss_module)
@@ -181,7 +182,9 @@ def pretrain(cfg: Mapping | Sequence[str] | None = None) -> dict:
                 loss = loss_module(batch)
             loss = loss.float()
             # DDP (when distributed) all-reduces the gradients in backward: no explicit all-reduce here
-            gnorm = optimizer_step(loss, opt, planner.parameters(), grad_clip=float(tc["grad_clip"]))
+            idx = [int(i) for i in batches[batch_in_epoch]]
+            where = f"pretrain step {step + 1} (epoch {epoch}, scenes {', '.join(map(str, idx[:4]))}, ...)"
+            gnorm = optimizer_step(loss, opt, planner.parameters(), grad_clip=float(tc["grad_clip"]), where=where)
             sched.step()
             step += 1
             batch_in_epoch += 1

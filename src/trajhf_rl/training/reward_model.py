@@ -147,7 +147,9 @@ def fit(
             with autocast(device, amp):
                 out_td = loss_fn(batch)
             loss = out_td["loss_bt"] + out_td["loss_margin"]
-            optimizer_step(loss, opt, model.parameters(), info=info)
+            optimizer_step(
+                loss, opt, model.parameters(), info=info, where=f"reward model epoch {epoch} step {step + 1}"
+            )
             step += 1
             if logger is not None:
                 logger.log_metrics(

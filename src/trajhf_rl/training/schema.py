@@ -21,10 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, Union
 
 from trajhf_rl.training.config import ConfigError
@@ -32,6 +35,34 @@ from trajhf_rl.training.config import ConfigError
 Amp = Literal["none", "bf16"]
 Logger = Literal["csv", "tensorboard", "wandb", "mlflow", "trackio"]
 Threads = Union[int, Literal["auto"]]  # noqa: UP007  (a Literal in a | union reads badly in the errors)
+
+
+# -- bounds: a field's allowed values beyond its type (checked by check_config, named in its errors)
+
+
+def _bound(says: str, ok):
+    """A factory of fields (one new ``dataclasses.field`` per use) with this bound."""
+    return lambda: dataclasses.field(metadata={"says": says, "ok": ok})
+
+
+def _finite(x) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x)
+
+
+GE0 = _bound(">= 0", lambda x: _finite(x) and x >= 0)
+GE1 = _bound(">= 1", lambda x: _finite(x) and x >= 1)
+GT0 = _bound("> 0 (finite)", lambda x: _finite(x) and x > 0)
+UNIT = _bound("in [0, 1]", lambda x: _finite(x) and 0 <= x <= 1)
+FRAC = _bound("in (0, 1]", lambda x: _finite(x) and 0 < x <= 1)
+BETA = _bound("in [0, 1)", lambda x: _finite(x) and 0 <= x < 1)
+LR = _bound("in (0, 10]", lambda x: _finite(x) and 0 < x <= 10)
+T = _bound("in 1..1000 (denoising steps)", lambda x: _finite(x) and 1 <= x <= 1000)
+DEVICE = _bound("cpu, cuda, cuda:N or auto", lambda x: bool(re.fullmatch(r"cpu|auto|cuda(:\d{1,3})?", str(x))))
+PATH = _bound("a path", lambda x: bool(str(x)) and "\0" not in str(x))
+OUT = _bound(
+    "a folder path (not an existing file)",
+    lambda x: bool(str(x)) and "\0" not in str(x) and not (Path(str(x)).exists() and not Path(str(x)).is_dir()),
+)
 
 
 class _Typed:
@@ -68,14 +99,14 @@ class _Typed:
 @dataclass
 class PretrainModel:
     head: Literal["diffusion", "regression"]
-    dim: int
-    depth: int
-    heads: int
-    T: int
+    dim: int = GE1()
+    depth: int = GE1()
+    heads: int = GE1()
+    T: int = T()
     schedule: Literal["cosine", "linear"]
     variance: Literal["posterior", "beta"]
-    clip_x0: float
-    bev_channels: list[int]
+    clip_x0: float = GT0()
+    bev_channels: list[int] = GE1()
     use_bev: bool
     use_agents: bool
     use_lanes: bool
@@ -84,32 +115,32 @@ class PretrainModel:
 
 @dataclass
 class PretrainTrain:
-    steps: int
-    batch_size: int
-    lr: float
-    weight_decay: float
-    grad_clip: float
-    num_threads: Threads
-    device: str
+    steps: int = GE0()
+    batch_size: int = GE1()
+    lr: float = LR()
+    weight_decay: float = GE0()
+    grad_clip: float = GT0()
+    num_threads: Threads = GE1()
+    device: str = DEVICE()
     amp: Amp
 
 
 @dataclass
 class EvalEvery:
-    every: int
-    k: int
-    max_scenes: int
+    every: int = GE1()
+    k: int = GE1()
+    max_scenes: int = GE1()
 
 
 @dataclass
 class CheckpointEvery:
-    every: int
+    every: int = GE1()
 
 
 @dataclass
 class Distributed:
     backend: str | None
-    timeout_s: float
+    timeout_s: float = GT0()
 
 
 @dataclass
@@ -122,8 +153,8 @@ class PretrainConfig(_Typed):
     """
 
     CONFIG: typing.ClassVar[str] = "pretrain"
-    data: str
-    out: str
+    data: str = PATH()
+    out: str = OUT()
     seed: int
     model: PretrainModel
     train: PretrainTrain
@@ -141,26 +172,26 @@ class PretrainConfig(_Typed):
 @dataclass
 class Autoencoder:
     enabled: bool
-    epochs: int
-    lr: float
-    batch_size: int
-    delta: float
-    smooth_weight: float
+    epochs: int = GE0()
+    lr: float = LR()
+    batch_size: int = GE1()
+    delta: float = GE0()
+    smooth_weight: float = GE0()
 
 
 @dataclass
 class RewardModelSection:
-    dim: int
-    heads: int
-    hidden: int
+    dim: int = GE1()
+    heads: int = GE1()
+    hidden: int = GE1()
     style_features: bool
-    margin: float
-    lr: float
-    batch_size: int
-    epochs: int
-    patience: int
+    margin: float = GE0()
+    lr: float = LR()
+    batch_size: int = GE1()
+    epochs: int = GE0()
+    patience: int = GE1()
     freeze_encoder: bool
-    weight_decay: float
+    weight_decay: float = GE0()
     mirror: bool
     hard_negatives: bool
     raw_negatives: bool
@@ -178,17 +209,17 @@ class TrainRewardModelConfig(_Typed):
     CONFIG: typing.ClassVar[str] = "reward_model"
     planner: str
     dp: str
-    out: str
+    out: str = OUT()
     seed: int
-    q: int
-    data_fraction: float
+    q: int = GE1()
+    data_fraction: float = FRAC()
     autoencoder: Autoencoder
     reward_model: RewardModelSection
-    device: str
+    device: str = DEVICE()
     amp: Amp
-    cv_folds: int
+    cv_folds: int = GE0()
     logger: Logger
-    threads: Threads
+    threads: Threads = GE1()
     progress: bool
 
 
@@ -197,18 +228,18 @@ class TrainRewardModelConfig(_Typed):
 
 @dataclass
 class SafetyWeights:
-    collision: float
-    drivable_area: float
-    ttc: float
-    comfort: float
+    collision: float = GE0()
+    drivable_area: float = GE0()
+    ttc: float = GE0()
+    comfort: float = GE0()
 
 
 @dataclass
 class Optimiser:
     """``train``: the optimiser of every objective."""
 
-    lr: float
-    betas: list[float]
+    lr: float = LR()
+    betas: list[float] = BETA()
     train_encoder: bool
 
 
@@ -216,88 +247,88 @@ class Optimiser:
 class Online:
     """``online``: the collector loop of the objectives trained from denoising chains (grpo, ppo)."""
 
-    iterations: int
-    num_scenes: int
-    group_size: int
+    iterations: int = GE0()
+    num_scenes: int = GE1()
+    group_size: int = GE1()
     shared_noise: bool
     reward_on: Literal["mean", "sample"]
-    std_floor: float
-    epochs: int
-    grad_clip: float
-    lr_warmup: int
+    std_floor: float = GE0()
+    epochs: int = GE1()
+    grad_clip: float = GT0()
+    lr_warmup: int = GE0()
     extra_data: str | list[str] | None
     extra_split: str
-    extra_share: float
+    extra_share: float = UNIT()
 
 
 @dataclass
 class Offline:
     """``offline``: the dataset loop of sl and dpo."""
 
-    steps: int
-    batch_size: int
+    steps: int = GE0()
+    batch_size: int = GE1()
 
 
 @dataclass
 class GRPO:
     """``grpo``: DPGRPO (docs/dpgrpo.md)."""
 
-    gamma: float
-    alpha: float
+    gamma: float = UNIT()
+    alpha: float = GE0()
     regularizer: Literal["bc", "kl", "fkl"]
     regularizer_data: str | None
-    regularizer_scenes: int
-    regularizer_extra_weight: float | None
-    adv_std_floor: float
-    rl_steps: int | None
-    clip_epsilon: float | None
-    bc_chains: int
+    regularizer_scenes: int = GE0()
+    regularizer_extra_weight: float | None = GE0()
+    adv_std_floor: float = GE0()
+    rl_steps: int | None = GE1()
+    clip_epsilon: float | None = GT0()
+    bc_chains: int = GE1()
 
 
 @dataclass
 class PPO:
     """``ppo``: clipped PPO with a critic, GAE and a KL to the reference."""
 
-    gamma: float
-    clip_epsilon: float
-    kl_coef: float
-    lmbda: float
-    critic_warmup: int
+    gamma: float = UNIT()
+    clip_epsilon: float = GT0()
+    kl_coef: float = GE0()
+    lmbda: float = UNIT()
+    critic_warmup: int = GE0()
 
 
 @dataclass
 class DPO:
     """``dpo``: Diffusion-DPO on preference pairs."""
 
-    beta: float
+    beta: float = GT0()
     pairs: str | None
-    q: int
+    q: int = GE1()
 
 
 @dataclass
 class Refresh:
-    steps: int
-    batch_size: int
-    lr: float
+    steps: int = GE0()
+    batch_size: int = GE1()
+    lr: float = LR()
 
 
 @dataclass
 class FinetuneEval:
-    every: int
-    k: int
-    max_scenes: int
-    test_max_scenes: int
+    every: int = GE1()
+    k: int = GE1()
+    max_scenes: int = GE1()
+    test_max_scenes: int = GE1()
 
 
 @dataclass
 class Select:
-    every: int
-    max_ratio: float
+    every: int = GE0()
+    max_ratio: float = GT0()
     metric: Literal["em_ade", "mean_ade", "min_ade"]
     normal_data: str | None
     normal_splits: list[str]
-    clip: float | None
-    max_scenes: int
+    clip: float | None = GT0()
+    max_scenes: int = GE1()
 
 
 @dataclass
@@ -317,14 +348,14 @@ class FinetuneConfig(_Typed):
     pretrained: str | None
     data: str | None
     eval_data: str | None
-    out: str
+    out: str = OUT()
     seed: int
-    data_fraction: float
+    data_fraction: float = FRAC()
     objective: str
     reward: Literal["ade", "style_rule", "rm"]
     reward_model: str | None
     reward_form: Literal["raw", "sigmoid", "peak"]
-    reward_temperature: float
+    reward_temperature: float = GT0()
     style: str
     safety: SafetyWeights
     train: Optimiser
@@ -337,10 +368,10 @@ class FinetuneConfig(_Typed):
     eval: FinetuneEval
     select: Select
     checkpoint: CheckpointEvery
-    device: str
+    device: str = DEVICE()
     amp: Amp
     logger: Logger
-    threads: Threads
+    threads: Threads = GE1()
     progress: bool
     force_resume: bool
 
@@ -353,41 +384,41 @@ class PipelineData:
     setting: Literal["switch", "normal", "mixture"]
     mixture: str | None
     commonroad_pretrain: Literal["normal", "all"]
-    mixture_scenes: int
-    style_scenes: int
-    normal_scenes: int
-    workers: int
+    mixture_scenes: int = GE1()
+    style_scenes: int = GE1()
+    normal_scenes: int = GE1()
+    workers: int = GE1()
 
 
 @dataclass
 class PipelineMine:
-    reject_below: float
+    reject_below: float = GE0()
     split: str
 
 
 @dataclass
 class SafetyRounds:
-    rounds: int
-    episodes: int
-    keep_passing: float
-    share: float
+    rounds: int = GE0()
+    episodes: int = GE1()
+    keep_passing: float = UNIT()
+    share: float = UNIT()
     weights: dict[str, float]
-    duration_s: float
-    workers: int
+    duration_s: float = GT0()
+    workers: int = GE1()
 
 
 @dataclass
 class PipelineEvaluate:
-    k: int
-    max_scenes: int
+    k: int = GE1()
+    max_scenes: int = GE1()
 
 
 @dataclass
 class PipelineClosedLoop:
-    episodes: int
-    duration_s: float
+    episodes: int = GE0()
+    duration_s: float = GT0()
     suite: str
-    workers: int
+    workers: int = GE1()
     safety_select: bool
 
 
@@ -416,14 +447,14 @@ class PipelineConfig(_Typed):
         )
 
     style: str
-    out: str
+    out: str = OUT()
     seed: int
     preset: str | None
     force_resume: bool
     until: Literal["data", "pretrain", "mine", "reward_model", "judge_model", "finetune"] | None
-    threads: Threads
+    threads: Threads = GE1()
     parallel: bool
-    device: str
+    device: str = DEVICE()
     amp: Amp
     logger: Logger
     progress: bool
@@ -558,7 +589,16 @@ def check_config(schema, cfg: Mapping, *, prefix: str = "") -> dict:
     missing = [k for k in hints if k not in cfg]
     if missing:
         raise ConfigError(f"missing key(s) {', '.join(prefix + k for k in missing)}")
-    return {k: _check(tp, cfg[k], prefix + k) for k, tp in hints.items()}
+    out = {k: _check(tp, cfg[k], prefix + k) for k, tp in hints.items()}
+    for f in dataclasses.fields(schema):
+        says, ok = f.metadata.get("says"), f.metadata.get("ok")
+        if ok is None or out[f.name] is None or out[f.name] == "auto":
+            continue
+        values = out[f.name] if isinstance(out[f.name], list) else [out[f.name]]
+        for v in values:
+            if not ok(v):
+                raise ConfigError(f"{prefix}{f.name}={v!r}: must be {says}")
+    return out
 
 
 def _build(cls, data: dict):

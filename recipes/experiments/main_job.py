@@ -52,14 +52,18 @@ def compare(mine: dict, other: dict) -> list[str]:
     return lines
 
 
-def compare_folders(new: Path, old: Path, write: str | None) -> dict:
+def compare_folders(
+    new: Path, old: Path, write: str | None, versions: list[str] | None = None, ran: str | None = None
+) -> dict:
     """A page comparing two pipeline folders' reports figure by figure (``--reports NEW OLD``)."""
     a, b = (json.loads((f / "report" / "results.json").read_text()) for f in (new, old))
     lines = compare(a, b)
     page = [
-        f"New: `{new}` (its recorded config's hash above); old: `{old}`. Every numeric figure of the old "
+        f"New: `{new}`{f' (code {versions[0]})' if versions else ''}, its recorded config's hash above; old: "
+        f"`{old}`{f' (code {versions[1]})' if versions else ''}. Every numeric figure of the old "
         "report against the new one (wall-clock timings left out):",
         "",
+        *([f"Both ran `{ran}`.", ""] if ran else []),
         *lines,
         "",
     ]
@@ -91,9 +95,11 @@ def main(argv: list[str] | None = None) -> dict:
         default=None,
         help="only compare two finished pipeline folders (the same settings on two code versions)",
     )
+    ap.add_argument("--versions", nargs=2, metavar=("NEW", "OLD"), default=None, help="the code versions of --reports")
+    ap.add_argument("--ran", default=None, help="the command both --reports runs ran (for the page)")
     args = ap.parse_args(argv)
     if args.reports:
-        return compare_folders(*map(Path, args.reports), args.write)
+        return compare_folders(*map(Path, args.reports), args.write, args.versions, args.ran)
     work = Path(args.work)
     if work.exists():
         raise SystemExit(f"{work} exists: pick an empty --work folder (the job runs on a clean clone)")

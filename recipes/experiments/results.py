@@ -13,11 +13,13 @@ import sys
 from pathlib import Path
 
 from trajhf_rl.experiments.comparison import load_comparison_config, run_comparison
+from trajhf_rl.training.entrypoints import show_logs
 
 DEFAULT_CONFIG = Path(__file__).with_name("results.yaml")
 
 
 def main(argv: list[str] | None = None) -> dict:
+    show_logs("trajhf_rl.experiments")  # the progress lines
     cfg = load_comparison_config(DEFAULT_CONFIG, sys.argv[1:] if argv is None else argv)
     results = run_comparison(cfg)
     print((Path(cfg["out"]) / "results.md").read_text())

@@ -19,6 +19,7 @@ Examples:
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -60,8 +61,11 @@ from trajhf_rl.experiments.tables import (
 PIPELINE_NEEDS = ("pretrain/model", "dp", "reward_model/model", "data/{style}", "data/normal")
 
 
+log = logging.getLogger("trajhf_rl.experiments")
+
+
 def _say(msg: str) -> None:
-    print(f"[experiment] {msg}", flush=True)
+    log.info("[experiment] %s", msg)
 
 
 def load_comparison_config(path: str | Path, overrides: list[str] | None = None) -> dict:

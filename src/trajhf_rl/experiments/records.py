@@ -10,6 +10,7 @@ Examples:
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -69,7 +70,9 @@ def load_record(cfg: dict, style: str) -> dict | None:
         )
     f = record_path(cfg, style)
     if not f.is_file():
-        print(f"[experiment] {f}: no record of style {style!r} yet, left out of the report", flush=True)
+        logging.getLogger("trajhf_rl.experiments").info(
+            "[experiment] %s: no record of style %r yet, left out of the report", f, style
+        )
         return None
     rec = json.loads(f.read_text())
     for key, now in (("code_key", provenance.code_key()), ("config_hash", config_hash(cfg))):

@@ -808,6 +808,16 @@ def selection_line(sel: dict | None) -> str | None:
     return out + "."
 
 
+def _judge_cells(r: dict, key: str) -> list[str]:
+    """A judge's cells of the report: decisive win rate (sign-test p), wins / losses / ties, BOE."""
+    if key not in r:
+        return ["-", "-", "-"]
+    d = r.get(f"{key}_decisive")  # absent when the judge decided no scene (every one a tie)
+    decisive = "-" if d is None else f"{d:.3f} (p {r[f'{key}_sign_p']:.2g})"
+    split = " / ".join(f"{r[f'{key}_{f}']:.2f}" for f in ("wins", "losses", "ties"))
+    return [decisive, split, f"{r[key]:.3f}"]
+
+
 def report_markdown(res: dict) -> str:
     lines = [f"# TrajHF pipeline: style `{res['style']}`", ""]
     labels = {"normal_future": f"normal-future (the {res['style']} split's scenes, the normal counterfactual future)"}
@@ -816,15 +826,20 @@ def report_markdown(res: dict) -> str:
             f"## {labels.get(split, split)} test split",
             "",
             "| model | minADE | meanADE | minFDE | meanFDE | Diversity | EM ADE | EM FDE | mean speed (GT "
-            f"{row['speed_gt_mean']:.2f}) | BOE vs w/o FT (oracle) | BOE (reward-model judge) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            f"{row['speed_gt_mean']:.2f}) | oracle vs w/o FT: decisive wins (sign-test p) | wins / losses / ties | "
+            "BOE (wins + ties) | reward-model judge: decisive wins (p) | BOE |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name in ("w/o FT", res.get("finetuned", "DPGRPO")):
             r = row[name]
-            b = f"{r['boe_oracle']:.3f}" if "boe_oracle" in r else "-"
-            bj = f"{r['boe_rm_judge']:.3f}" if "boe_rm_judge" in r else "-"
             lines.append(
-                f"| {name} | " + " | ".join(f"{r[m]:.3f}" for m in METRICS) + f" | {r['speed_mean']:.2f} | {b} | {bj} |"
+                f"| {name} | "
+                + " | ".join(f"{r[m]:.3f}" for m in METRICS)
+                + f" | {r['speed_mean']:.2f} | "
+                + " | ".join(_judge_cells(r, "boe_oracle"))
+                + " | "
+                + " | ".join(c for i, c in enumerate(_judge_cells(r, "boe_rm_judge")) if i != 1)
+                + " |"
             )
         lines.append("")
     rm = res["reward_model"]

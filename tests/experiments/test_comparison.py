@@ -88,6 +88,9 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
     assert 0 <= rows["SL"]["boe_oracle"]["mean"] <= 1
     b = rows["RL alone"]
     assert b["boe_oracle"]["mean"] == pytest.approx(b["boe_oracle_wins"]["mean"] + b["boe_oracle_ties"]["mean"])
+    shares = [b[f"boe_oracle_{k}"]["mean"] for k in ("wins", "losses", "ties")]
+    assert sum(shares) == pytest.approx(1.0)  # every scene is a win, a loss or a tie
+    assert 0.0 <= b["boe_oracle_sign_p"]["mean"] <= 1.0
     assert rows["RL alone"]["kl_ref"]["n"] == 2 and "kl_ref" not in rows["SL"]  # RL diagnostics, RL rows only
     # the checkpoint selection (experiment.yaml: every 10, here at 0 and the last of 2 iterations or steps)
     for r in ("RL alone", "SL"):
@@ -103,7 +106,8 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "Written by `recipes/experiments/results.py` on " in text
         and "; code version `" in text
         and "EM ADE" in text
-        and "oracle wins" in text
+        and "oracle decisive wins" in text
+        and "oracle wins / losses / ties" in text
     )
     assert "### Ablation: floor (aggressive)" in text and "beta = 5.0" in text
     assert "### Closed loop (highway, 2 episodes of 1 s per planner)" in text and "| RL last | 2 |" in text

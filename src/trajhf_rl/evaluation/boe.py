@@ -21,25 +21,35 @@ from trajhf_rl.data.style_stats import style_statistics
 
 def boe(judgments: torch.Tensor) -> dict:
     """judgments [E, N] in {-1, 0, +1} (E evaluators, N scenes) -> BOE per evaluator and mean, with
-    the shares of strict wins and of ties beside it (``boe = wins + ties``: a model identical to its
-    reference scores BOE 1 with no wins).
+    the shares of strict wins, losses and ties beside it (``boe = wins + ties``: a model identical to
+    its reference scores BOE 1 with no wins), and the decisive judgment: the win rate among the
+    decided scenes ``decisive = wins / (wins + losses)`` and its two-sided sign-test p-value
+    (``sign_p``, ties left out; NaN and 1.0 when every scene is a tie).
 
     Examples:
         >>> r = boe(torch.tensor([[1, 0, -1, 1], [1, 1, 1, -1]]))
-        >>> r["boe"], r["wins"], r["ties"]
-        (0.75, 0.625, 0.125)
+        >>> r["boe"], r["wins"], r["ties"], r["losses"], r["decisive"]
+        (0.75, 0.625, 0.125, 0.25, 0.7142857142857143)
+        >>> round(r["sign_p"], 3)  # 5 wins, 2 losses
+        0.453
     """
     if judgments.ndim == 1:
         judgments = judgments.unsqueeze(0)
     if not ((judgments == -1) | (judgments == 0) | (judgments == 1)).all():
         raise ValueError("judgments must be -1, 0 or +1")
     per = (judgments >= 0).float().mean(-1)
+    n_win, n_loss = int((judgments > 0).sum()), int((judgments < 0).sum())
+    from scipy import stats
+
     return {
         "boe": float(per.mean()),
         "per_evaluator": per.tolist(),
         "scenes": int(judgments.shape[-1]),
         "ties": float((judgments == 0).float().mean()),
         "wins": float((judgments > 0).float().mean()),
+        "losses": float((judgments < 0).float().mean()),
+        "decisive": n_win / (n_win + n_loss) if n_win + n_loss else float("nan"),
+        "sign_p": float(stats.binomtest(n_win, n_win + n_loss, 0.5).pvalue) if n_win + n_loss else 1.0,
     }
 
 

@@ -33,7 +33,8 @@ def compare_planners(
 
     Returns ``(rows, plans)``: ``rows[name]`` holds min/mean ADE/FDE, diversity, EM ADE/FDE, the
     mean speed of the EM plans, and, for every model but ``reference``, ``boe_oracle`` (the style
-    oracle judge) and ``boe_rm_judge`` (when ``judge_model`` is given) against the reference;
+    oracle judge) and ``boe_rm_judge`` (when ``judge_model`` is given) against the reference, each with
+    its wins, losses, ties, decisive win rate and sign-test p-value (:func:`judgment_figures`);
     ``plans[name] = (EM plans [N, L, 3], samples [N, K, L, 3])``. ``rows["speed_gt_mean"]`` is the
     ground truth's mean speed. ``oracle_statistics``: the style oracle's ``{statistic: scale}`` (a
     style file's ``oracle:`` section; ``None``: speed and headway).
@@ -51,14 +52,33 @@ def compare_planners(
         for name in models:
             if name == reference:
                 continue
-            rows[name]["boe_oracle"] = boe(
-                style_oracle_judge(test, plans[name][0], plans[reference][0], statistics=oracle_statistics)
-            )["boe"]
+            judges = {
+                "boe_oracle": style_oracle_judge(
+                    test, plans[name][0], plans[reference][0], statistics=oracle_statistics
+                )
+            }
             if judge_model is not None:
-                h = reward_model_judge(judge_model, test, plans[name][0], plans[reference][0])
-                rows[name]["boe_rm_judge"] = boe(h)["boe"]
+                judges["boe_rm_judge"] = reward_model_judge(judge_model, test, plans[name][0], plans[reference][0])
+            for key, h in judges.items():
+                rows[name].update(judgment_figures(key, boe(h)))
     rows["speed_gt_mean"] = float(style_statistics(test)["speed"].mean())
     return rows, plans
+
+
+JUDGMENT_FIGURES = ("wins", "losses", "ties", "decisive", "sign_p")
+
+
+def judgment_figures(key: str, b: dict) -> dict:
+    """A judge's figures as row keys: ``key`` (BOE), ``key_wins``, ``key_losses``, ``key_ties``,
+    ``key_decisive`` (wins / (wins + losses); left out when the judge decided no scene) and ``key_sign_p``.
+
+    Examples:
+        >>> judgment_figures("boe_oracle", {"boe": 0.8, "wins": 0.5, "losses": 0.2, "ties": 0.3,
+        ...                                 "decisive": 0.71, "sign_p": 0.04})["boe_oracle_decisive"]
+        0.71
+    """
+    out = {key: b["boe"], **{f"{key}_{f}": b[f] for f in JUDGMENT_FIGURES}}
+    return {k: v for k, v in out.items() if v == v}  # no decided scene: no decisive win rate (not NaN)
 
 
 def wasserstein_1d(a, b) -> float:

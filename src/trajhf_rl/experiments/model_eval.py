@@ -31,7 +31,7 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     """Metrics of one model (``tag`` "wo_ft" = the pretrained planner) on the test splits (``SPLITS``); cached."""
     from trajhf_rl.data.dataset import SceneDataset, counterfactual_scenes
     from trajhf_rl.evaluation.boe import boe, reward_model_judge, style_oracle_judge
-    from trajhf_rl.evaluation.comparison import compare_planners
+    from trajhf_rl.evaluation.comparison import compare_planners, judgment_figures
     from trajhf_rl.evaluation.metrics import displacement_metrics
     from trajhf_rl.keys import SCENE
     from trajhf_rl.modules.planner import load_planner
@@ -94,8 +94,7 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
                 ("boe_oracle", style_oracle_judge(test, plans[name][0], ref)),
                 ("boe_rm_judge", reward_model_judge(judge, test, plans[name][0], ref)),
             ):
-                b = boe(j)
-                rows[name][key], rows[name][f"{key}_wins"], rows[name][f"{key}_ties"] = b["boe"], b["wins"], b["ties"]
+                rows[name].update(judgment_figures(key, boe(j)))
         r = {k: v for k, v in rows[name].items() if k != "scenes"}
         r["speed_gt_mean"] = rows["speed_gt_mean"]
         if split == "style":  # the velocity distribution of the plans (and the ground truth) on the style split
@@ -132,9 +131,16 @@ AGG_KEYS = (
     "diversity",
     "boe_oracle",
     "boe_oracle_wins",
+    "boe_oracle_losses",
     "boe_oracle_ties",
+    "boe_oracle_decisive",
+    "boe_oracle_sign_p",
     "boe_rm_judge",
     "boe_rm_judge_wins",
+    "boe_rm_judge_losses",
+    "boe_rm_judge_ties",
+    "boe_rm_judge_decisive",
+    "boe_rm_judge_sign_p",
     "speed_mean",
 )
 

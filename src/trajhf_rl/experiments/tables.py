@@ -32,9 +32,11 @@ COLUMNS = (
     ("meanADE", "mean_ade", 3),
     ("minFDE", "min_fde", 3),
     ("Diversity", "diversity", 3),
-    ("BOE (oracle)", "boe_oracle", 2),
-    ("oracle wins", "boe_oracle_wins", 2),
-    ("oracle ties", "boe_oracle_ties", 2),
+    ("oracle decisive wins", "boe_oracle_decisive", 2),
+    ("oracle sign-test p", "boe_oracle_sign_p", 3),
+    ("oracle wins / losses / ties", ("boe_oracle_wins", "boe_oracle_losses", "boe_oracle_ties"), 2),
+    ("BOE (oracle, wins + ties)", "boe_oracle", 2),
+    ("RM judge decisive wins", "boe_rm_judge_decisive", 2),
     ("BOE (RM judge)", "boe_rm_judge", 2),
     ("mean speed", "speed_mean", 2),
     ("KL to ref", "kl_ref", 2),
@@ -46,8 +48,16 @@ COLUMNS = (
 def table(rows: dict[str, dict], first: str) -> list[str]:
     lines = [f"| {first} | " + " | ".join(c[0] for c in COLUMNS) + " |", "|---" * (len(COLUMNS) + 1) + "|"]
     for name, a in rows.items():
-        lines.append(f"| {name} | " + " | ".join(fmt(a.get(k), d) for _, k, d in COLUMNS) + " |")
+        lines.append(f"| {name} | " + " | ".join(_cell(a, k, d) for _, k, d in COLUMNS) + " |")
     return lines
+
+
+def _cell(a: dict, key, digits: int) -> str:
+    """A table cell: one figure, or several (a tuple of keys) as ``x / y / z`` means."""
+    if isinstance(key, tuple):
+        cells = [a.get(k) for k in key]
+        return "-" if not any(cells) else " / ".join("-" if c is None else f"{c['mean']:.{digits}f}" for c in cells)
+    return fmt(a.get(key), digits)
 
 
 def change(a: dict, b: dict, key: str) -> str:

@@ -219,12 +219,14 @@ def effective_config(cfg: Mapping | Sequence[str] | None = None, sources: dict |
     layers: list[tuple[str, set[str]]] = [(f"default ({DEFAULT_CONFIG.name})", set(flatten_config(out)))]
     if name:
         preset = preset_settings(str(name))
-        out = _config.apply_settings(out, preset, open_sections=STAGE_SECTIONS)
+        out = _config.apply_settings(out, preset, open_sections=STAGE_SECTIONS, typed=False)
         layers.append((f"preset {name}", set(flatten_config(preset))))
     if isinstance(cfg, Mapping):
-        out = _config.apply_settings(out, cfg, open_sections=STAGE_SECTIONS)
+        out = _config.apply_settings(out, cfg, open_sections=STAGE_SECTIONS, typed=False)
     elif cfg is not None:
-        out = _config.apply_overrides(out, [str(a) for a in cfg], strict=True, open_sections=STAGE_SECTIONS)
+        out = _config.apply_overrides(  # typed by PipelineConfig below
+            out, [str(a) for a in cfg], strict=True, open_sections=STAGE_SECTIONS, typed=False
+        )
     given = given_keys(cfg)
     out = check_config(PipelineConfig, out)  # types of every section but the stage sections (checked below)
     styled = with_style_settings(out, given)

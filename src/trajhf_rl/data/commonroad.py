@@ -114,42 +114,31 @@ def _resample_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray
 _DTD = re.compile(rb"<!\s*(doctype|entity)", re.I)
 
 
-def refuse_dtd(path: Path, chunk: int = 1 << 20) -> None:
-    """Refuse a file with a document type declaration or an entity declaration (CommonRoad files have
-    neither): entities are how XML bombs (billion laughs, quadratic blow-up) and external-entity reads
-    work, and refusing the declaration refuses them all before the parser sees one. UTF-16 and UTF-32
-    files are read decoded; the scan reads the file in 1 MB chunks.
+def refuse_dtd(data: bytes, path: Path) -> None:
+    """Refuse a file (its bytes ``data``) with a document type declaration or an entity declaration
+    (CommonRoad files have neither): entities are how XML bombs (billion laughs, quadratic blow-up) and
+    external-entity reads work, and refusing the declaration refuses them all before the parser sees
+    one. UTF-16 and UTF-32 files are scanned decoded.
 
     Examples:
-        >>> import tempfile
-        >>> f = Path(tempfile.mkdtemp()) / "bomb.xml"
-        >>> _ = f.write_text('<?xml version="1.0"?><!DOCTYPE r [<!ENTITY a "x">]><commonRoad>&a;</commonRoad>')
-        >>> refuse_dtd(f)  # doctest: +ELLIPSIS
+        >>> refuse_dtd(b'<?xml version="1.0"?><!DOCTYPE r [<!ENTITY a "x">]><commonRoad/>', Path("bomb.xml"))
         Traceback (most recent call last):
         ...
-        trajhf_rl.data.commonroad.CommonRoadError: ...bomb.xml: a <!DOCTYPE> or <!ENTITY> declaration...
+        trajhf_rl.data.commonroad.CommonRoadError: bomb.xml: a <!DOCTYPE> or <!ENTITY> declaration; ...
     """
-    with open(path, "rb") as fh:
-        head = fh.read(4)
-        fh.seek(0)
-        encoding = None
-        if head[:2] in (b"\xff\xfe", b"\xfe\xff") or head[:4] in (b"\x00\x00\xfe\xff", b"\xff\xfe\x00\x00"):
-            encoding = "utf-32" if head[:4] in (b"\x00\x00\xfe\xff", b"\xff\xfe\x00\x00") else "utf-16"
-        elif b"\x00" in head:  # UTF-16/32 without a byte-order mark
-            encoding = "utf-16-le" if head[1:2] == b"\x00" else "utf-16-be"
-        if encoding:
-            text = fh.read().decode(encoding, errors="replace").encode("utf-8")
-            chunks = [text]
-        else:
-            chunks = iter(lambda: fh.read(chunk), b"")
-        tail = b""
-        for c in chunks:
-            if _DTD.search(tail + c):
-                raise CommonRoadError(
-                    f"{path}: a <!DOCTYPE> or <!ENTITY> declaration; CommonRoad files have none, and entity "
-                    "expansion is refused (docs/security.md)"
-                )
-            tail = c[-16:]
+    head, encoding = data[:4], None
+    if head in (b"\x00\x00\xfe\xff", b"\xff\xfe\x00\x00"):
+        encoding = "utf-32"
+    elif head[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        encoding = "utf-16"
+    elif b"\x00" in head:  # UTF-16 without a byte-order mark
+        encoding = "utf-16-le" if head[1:2] == b"\x00" else "utf-16-be"
+    text = data.decode(encoding, errors="replace").encode("utf-8") if encoding else data
+    if _DTD.search(text):
+        raise CommonRoadError(
+            f"{path}: a <!DOCTYPE> or <!ENTITY> declaration; CommonRoad files have none, and entity "
+            "expansion is refused (docs/security.md)"
+        )
 
 
 def compact_time(tracks: list, pad: int) -> tuple:
@@ -195,9 +184,10 @@ def parse_commonroad(path: str | Path, *, smooth_s: float = 1.0) -> Recording:
     path = Path(path)
     if not path.is_file():
         raise CommonRoadError(f"{path}: file not found")
-    refuse_dtd(path)
+    data = path.read_bytes()  # read once: scanned for declarations, then parsed
+    refuse_dtd(data, path)
     try:
-        root = ET.parse(path).getroot()
+        root = ET.fromstring(data)
     except ET.ParseError as e:
         raise CommonRoadError(f"{path}: not well-formed XML ({e}); is the file truncated?") from e
     if root.tag != "commonRoad":

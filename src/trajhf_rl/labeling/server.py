@@ -215,6 +215,7 @@ class StudyServer(ThreadingHTTPServer):
             pass
 
     def _dispatch(self, conn: _Conn) -> None:
+        """A complete request: to a handler thread (out of the selector, if it was in it)."""
         try:
             self._selector.unregister(conn.sock)
         except (KeyError, ValueError):
@@ -271,10 +272,8 @@ class StudyServer(ThreadingHTTPServer):
             with self._lock:
                 new, self._inbox = self._inbox, []
             for conn in new:
-                if _request_complete(conn.buf):
-                    conn.sock.setblocking(True)
-                    conn.sock.settimeout(self.timeout_s)
-                    self.handlers.submit(self._handle, conn)
+                if _request_complete(conn.buf):  # a pipelined request, already read whole
+                    self._dispatch(conn)
                 else:
                     conn.sock.setblocking(False)
                     self._selector.register(conn.sock, selectors.EVENT_READ, conn)

@@ -34,7 +34,12 @@ def parse_value(raw: str, where: str = "") -> object:
 
 
 def apply_overrides(
-    cfg: dict, overrides: list[str], *, strict: bool = False, open_sections: tuple[str, ...] = ()
+    cfg: dict,
+    overrides: list[str],
+    *,
+    strict: bool = False,
+    open_sections: tuple[str, ...] = (),
+    typed: bool = True,
 ) -> dict:
     """Return a copy of ``cfg`` with ``a.b.c=value`` overrides applied (values parsed as YAML).
 
@@ -46,11 +51,13 @@ def apply_overrides(
         if "=" not in ov:
             raise ConfigError(f"override {ov!r} is not of the form key=value")
         key, raw = ov.split("=", 1)
-        _set(cfg, key.strip(), parse_value(raw, ov), strict=strict, open_sections=open_sections, where=ov)
+        _set(cfg, key.strip(), parse_value(raw, ov), strict=strict, open_sections=open_sections, where=ov, typed=typed)
     return cfg
 
 
-def apply_settings(cfg: dict, settings: Mapping, *, strict: bool = True, open_sections: tuple[str, ...] = ()) -> dict:
+def apply_settings(
+    cfg: dict, settings: Mapping, *, strict: bool = True, open_sections: tuple[str, ...] = (), typed: bool = True
+) -> dict:
     """Return a copy of ``cfg`` with ``settings`` applied: a mapping of dotted keys or nested sections
     with Python values (no YAML parsing), checked as :func:`apply_overrides` checks its overrides.
 
@@ -62,11 +69,13 @@ def apply_settings(cfg: dict, settings: Mapping, *, strict: bool = True, open_se
 
     cfg = copy.deepcopy(cfg)
     for key, value in flatten_config(dict(settings)).items():
-        _set(cfg, key, value, strict=strict, open_sections=open_sections, where=f"{key}={value!r}")
+        _set(cfg, key, value, strict=strict, open_sections=open_sections, where=f"{key}={value!r}", typed=typed)
     return cfg
 
 
-def _set(cfg: dict, key: str, value: object, *, strict: bool, open_sections: tuple[str, ...], where: str) -> None:
+def _set(
+    cfg: dict, key: str, value: object, *, strict: bool, open_sections: tuple[str, ...], where: str, typed: bool = True
+) -> None:
     parts = key.split(".")
     strict_here = strict and not (len(parts) > 1 and parts[0] in open_sections)
     node = cfg
@@ -78,7 +87,7 @@ def _set(cfg: dict, key: str, value: object, *, strict: bool, open_sections: tup
         node = node[p]
     if strict_here and parts[-1] not in node:
         raise ConfigError(f"override {where!r}: unknown key '{key}'")
-    if strict and parts[-1] in node:
+    if strict and typed and parts[-1] in node:  # typed=False: a schema checks the types afterwards
         value = _check_type(key, node[parts[-1]], value)
     node[parts[-1]] = value
 
@@ -113,9 +122,12 @@ def _check_type(key: str, default: object, value: object) -> object:
     return value
 
 
-def load_config(path: str | Path, overrides: list[str] | None = None, open_sections: tuple[str, ...] = ()) -> dict:
+def load_config(
+    path: str | Path, overrides: list[str] | None = None, open_sections: tuple[str, ...] = (), typed: bool = True
+) -> dict:
     """Read a YAML config and apply overrides; unknown keys in overrides are errors (except under
-    ``open_sections``, see :func:`apply_overrides`)."""
+    ``open_sections``, see :func:`apply_overrides`); ``typed``: each value is checked against the
+    type of the default it replaces (off when a schema checks the result)."""
     path = Path(path)
     try:
         cfg = yaml.safe_load(path.read_text()) or {}
@@ -123,7 +135,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None, open_secti
         raise ConfigError(f"{path}: config file not found") from e
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML ({e})") from e
-    return apply_overrides(cfg, overrides or [], strict=True, open_sections=tuple(open_sections))
+    return apply_overrides(cfg, overrides or [], strict=True, open_sections=tuple(open_sections), typed=typed)
 
 
 def given_keys(cfg: Mapping | Sequence[str] | None) -> set[str]:
@@ -166,11 +178,12 @@ def resolve_config(
         if schema is not None and not isinstance(cfg, schema):
             raise ConfigError(f"expected a {schema.__name__} (or a mapping), got a {type(cfg).__name__}")
         cfg = dataclasses.asdict(cfg)
+    typed = schema is None  # with a schema, its annotations type the values (not the defaults' types)
     if cfg is None or isinstance(cfg, Mapping):
         base = load_config(path, [], open_sections=open_sections)
-        out = apply_settings(base, cfg or {}, open_sections=tuple(open_sections))
+        out = apply_settings(base, cfg or {}, open_sections=tuple(open_sections), typed=typed)
     elif isinstance(cfg, str):
         raise ConfigError(f"expected a list of key=value overrides or a mapping, got the string {cfg!r}")
     else:
-        out = load_config(path, [str(a) for a in cfg], open_sections=open_sections)
+        out = load_config(path, [str(a) for a in cfg], open_sections=open_sections, typed=typed)
     return out if schema is None else schema.check_dict(out)

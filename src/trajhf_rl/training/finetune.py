@@ -280,9 +280,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
         if eds.schema != planner.schema:
             raise ValueError(f"{cfg['eval_data']}: scene schema differs from the planner's")
         test, style_val = eds.split("test"), eds.split("val")
-    frac = float(cfg["data_fraction"])
-    if not 0.0 < frac <= 1.0:
-        raise ValueError(f"data_fraction must be in (0, 1], got {frac}")
+    frac = float(cfg["data_fraction"])  # in (0, 1]: the typed config's range
     if frac < 1.0:  # the data-scale ablation: a seeded subset of the train split (RL scenes, SL/DPO data, refresh)
         n = train.batch_size[0]
         keep = torch.randperm(n, generator=torch.Generator().manual_seed(seed + 5))[: max(1, round(frac * n))]

@@ -240,9 +240,7 @@ def train_reward_model(cfg: Mapping | Sequence[str] | None = None) -> dict:
     for s, td in splits.items():
         if td.batch_size[0] == 0:
             raise ValueError(f"{cfg['dp']}: split '{s}' is empty; mine more preference scenes")
-    frac = float(cfg["data_fraction"])
-    if not 0.0 < frac <= 1.0:
-        raise ValueError(f"data_fraction must be in (0, 1], got {frac}")
+    frac = float(cfg["data_fraction"])  # in (0, 1]: the typed config's range
     if frac < 1.0:  # the data-scale ablation: a seeded subset of the train split (the finetune recipe's rule)
         n = splits["train"].batch_size[0]
         keep = torch.randperm(n, generator=torch.Generator().manual_seed(seed + 5))[: max(1, round(frac * n))]

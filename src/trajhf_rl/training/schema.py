@@ -518,11 +518,6 @@ def _check(tp, value, key: str):
         args = typing.get_args(tp)
         if value is None and type(None) in args:
             return None
-        if isinstance(value, str) and str not in args:  # "2" for int | 'auto': the text of an override
-            from trajhf_rl.training.config import parse_value
-
-            parsed = parse_value(value)
-            value = parsed if not isinstance(parsed, str) else value
         for a in args:
             if a is type(None):
                 continue

@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    planner = load_planner(args.checkpoint)
+    planner = load_planner(args.checkpoint, safety_select=False)
     store = SceneDataset(args.data).split("train")
     make_env = denoising_env_factory(args.checkpoint, args.data, num_scenes=args.scenes, group_size=args.k)
     per_env = args.scenes * args.k * planner.T

@@ -107,7 +107,7 @@ def main() -> None:
     args = ap.parse_args()
     args.kl_rows = args.kl_rows or None
     torch.set_num_threads(args.threads)
-    planner = load_planner(args.checkpoint)
+    planner = load_planner(args.checkpoint, safety_select=False)
     for p in planner.encoder.parameters():
         p.requires_grad_(False)
     train = SceneDataset(args.data).split("train")

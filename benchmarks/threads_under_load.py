@@ -45,7 +45,7 @@ def _step_times(kind: str, checkpoint: str, data: str, steps: int, threads: str)
 
     tuner = apply_threads(threads, every=20, probe=2)
     g = torch.Generator().manual_seed(0)
-    planner = load_planner(checkpoint)
+    planner = load_planner(checkpoint, safety_select=False)
     scenes = SceneDataset(data).split("train")[:512]
     n = scenes.batch_size[0]
     if kind == "pretrain":

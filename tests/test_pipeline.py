@@ -5,6 +5,8 @@ import pytest
 
 from tests.conftest import TINY
 from trajhf_rl import pipeline as pipeline_module
+from trajhf_rl.modules.planner import load_planner
+from trajhf_rl.modules.safety_select import SafetySelectedPlanner
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,11 +45,19 @@ def test_pipeline_end_to_end_and_resume(tiny_run):
     assert (out / "report" / "learning_curves.png").is_file() and "learning_curves.png" in (
         out / "report" / "results.md"
     ).read_text()
-    # the closed loop: both planners on the same 2 episodes, the finetuned one's style oracle against w/o FT
+    # the closed loop on the test seeds: the finetuned planner as it loads (it plans with safety selection, as
+    # its config.json says) against w/o FT driven the same way, and both without the selection
     cl = res["closed_loop"]
-    sel = f"{name} + safety selection"
-    assert set(cl["planners"]) == {"w/o FT", name, sel} and cl["style"]["baseline"] == "w/o FT"
+    sel, base = f"{name} + safety selection", "w/o FT + safety selection"
+    assert set(cl["planners"]) == {"w/o FT", base, name, sel} and cl["seeds"] == "test"
+    assert all(r["seed"] == 500_000 for r in cl["planners"].values())
     assert cl["planners"][sel]["safety_select"] and not cl["planners"][name]["safety_select"]
+    assert cl["planners"][base]["safety_select"] and cl["planners"][base]["checkpoint"] == str(
+        out / "baseline" / "model"
+    )
+    assert cl["style"]["oracle"][sel]["baseline"] == base and cl["style"]["oracle"][name]["baseline"] == "w/o FT"
+    assert isinstance(load_planner(out / "baseline" / "model"), SafetySelectedPlanner)
+    assert isinstance(load_planner(out / "safety" / "round1" / "finetune" / "model"), SafetySelectedPlanner)
     assert cl["style"]["oracle"][name]["target"] == "aggressive" and cl["style"]["oracle"][name]["episodes"] == 2
     md = (out / "report" / "results.md").read_text()
     assert "## Closed loop (highway, 2 episodes of 1 s" in md and "Closed-loop style oracle" in md

@@ -497,7 +497,9 @@ def _evaluate(cfg: dict, out: Path, final: Path, rounds: int, rmj: Path, log: di
     ec = cfg["evaluate"]
     ft_summary = json.loads((final / "summary.json").read_text())
     name = finetuned_name(ft_summary) + (f" + safety rounds ({rounds})" if rounds > 0 else "")
-    models = {"w/o FT": load_planner(pre / "model"), name: load_planner(final / "model")}
+    # open loop: the planners' own samples and EM plans (bare); the closed-loop table drives them as they load
+    bare = {"safety_select": False}
+    models = {"w/o FT": load_planner(pre / "model", **bare), name: load_planner(final / "model", **bare)}
     judge_model = load_reward_model(rmj / "model")
     oracle_stats = style_rules(style).oracle  # a user style's own oracle statistics (None: speed, headway)
     log.pop("_until", None)
@@ -527,13 +529,9 @@ def _evaluate(cfg: dict, out: Path, final: Path, rounds: int, rmj: Path, log: di
         )
         results["splits"][split_name] = row
     cc = cfg["closed_loop"]
-    if int(cc["episodes"]) > 0:  # the planners in the loop, and whether the finetuned one drives in the style
-        planners = {"w/o FT": pre / "model", name: final / "model"}
-        selected = []
-        if cc.get("safety_select", True):  # the finetuned planner also drives with safety selection of its samples
-            planners[f"{name} + safety selection"] = final / "model"
-            selected = [f"{name} + safety selection"]
-        results["closed_loop"] = closed_loop(cc, planners, style, out, progress, selected)
+    if int(cc["episodes"]) > 0:  # the planners in the loop, as they load, each against w/o FT driven the same way
+        planners, bases, overrides = closed_loop_planners(name, pre / "model", final / "model", out / "baseline", cc)
+        results["closed_loop"] = closed_loop(cc, planners, style, out, progress, bases, overrides)
     results["_summary"], results["_name"] = ft_summary, name
     return results
 
@@ -720,25 +718,60 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
     return results
 
 
+def closed_loop_planners(
+    name: str, pretrained: Path, final: Path, baseline_dir: Path, cc: dict
+) -> tuple[dict[str, Path], dict[str, str], dict[str, bool]]:
+    """The report's closed-loop rows: the finetuned planner as it loads and w/o FT driven the same way.
+
+    When the finetuned checkpoint plans with safety selection (``inference.safety_select``), the
+    pretrained planner is exported with the same setting to ``baseline_dir/model`` (what a user loads
+    as the baseline) and is its row's baseline; ``closed_loop.bare_rows`` adds both planners without
+    the selection, the bare finetuned one against bare w/o FT. Returns ``(planners, baselines,
+    safety_select overrides)`` for :func:`closed_loop`.
+    """
+    from trajhf_rl.modules.planner import copy_planner, saved_safety_select
+
+    terms = saved_safety_select(final)
+    if not terms:
+        return {"w/o FT": pretrained, name: final}, {name: "w/o FT"}, {}
+    copy_planner(pretrained, baseline_dir / "model", safety_select=list(terms))
+    sel, base = f"{name} + safety selection", "w/o FT + safety selection"
+    planners = {base: baseline_dir / "model", sel: final}
+    bases, overrides = {sel: base}, {}
+    if bool(cc.get("bare_rows", True)):
+        planners = {"w/o FT": pretrained, base: baseline_dir / "model", name: final, sel: final}
+        bases[name] = "w/o FT"
+        overrides[name] = False
+    return planners, bases, overrides
+
+
 def closed_loop(
-    cc: dict, checkpoints: dict, style: str, out: Path, progress: bool, selected: list | None = None
+    cc: dict,
+    checkpoints: dict,
+    style: str,
+    out: Path,
+    progress: bool,
+    baselines: dict[str, str],
+    safety_select: dict[str, bool] | None = None,
 ) -> dict:
-    """The report's closed-loop run: PDMS of the planners and the finetuned ones' style oracle against
-    w/o FT (``selected``: the planners that drive with safety selection of their samples); writes
+    """The report's closed-loop run on the test episode seeds (``closed_loop.seeds``): PDMS of the
+    planners and each finetuned one's style oracle against its baseline (``baselines``); writes
     ``report/closed_loop.json`` and the speed/headway distributions plot."""
-    from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop, save_closed_loop_plot
+    from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop, episode_seed, save_closed_loop_plot
 
     res, runs, profiles = compare_closed_loop(
         {k: str(v) for k, v in checkpoints.items()},
-        style={n: style for n in checkpoints if n != "w/o FT"},
-        safety_select=list(selected or []),
-        baseline="w/o FT",
+        style={n: style for n in baselines},
+        safety_select=dict(safety_select or {}),
+        baseline=baselines,
         episodes=int(cc["episodes"]),
         suite=str(cc["suite"]),
         duration_s=float(cc["duration_s"]),
+        seed=episode_seed(cc["seeds"]),
         workers=int(cc["workers"]),
         progress=progress,
     )
+    res["seeds"] = cc["seeds"]
     (out / "report").mkdir(exist_ok=True)
     (out / "report" / "closed_loop.json").write_text(jsonio.dumps(res, indent=2))
     res["plot"] = save_closed_loop_plot(runs, out / "report" / "closed_loop_distributions.png", profiles).name
@@ -871,8 +904,12 @@ def report_markdown(res: dict) -> str:
         from trajhf_rl.evaluation.closed_loop_eval import closed_loop_table, style_table
 
         lines += [
-            f"## Closed loop ({cl['suite']}, {cl['episodes']} episodes of {cl['duration_s']:g} s, replanning at "
-            f"{cl['replan_hz']:g} Hz)",
+            f"## Closed loop ({cl['suite']}, {cl['episodes']} episodes of {cl['duration_s']:g} s on the "
+            f"{cl.get('seeds', 'tuning')} seeds, replanning at {cl['replan_hz']:g} Hz)",
+            "",
+            "Each planner drives as its checkpoint loads; a row marked `+ safety selection` selects its K samples "
+            "by the safety checks before the EM aggregation, and its style is measured against w/o FT driven "
+            "the same way.",
             "",
             closed_loop_table({n: r["summary"] for n, r in cl["planners"].items()}),
             "",

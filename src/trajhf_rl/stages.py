@@ -123,7 +123,7 @@ def closed_loop_states_dataset(
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     if hard is not None and not 0.0 <= hard <= 1.0:
         raise ValueError(f"--hard-states must be a fraction in [0, 1], got {hard}")
-    planner = load_planner(checkpoint)
+    planner = load_planner(checkpoint, safety_select=False)
     schema = planner.schema
     t = time.perf_counter()
     td, summary = closed_loop_states(
@@ -391,7 +391,7 @@ def mine(
     ds = SceneDataset(data)
     source = ds.card.get("source")
     scenes = split_scenes(ds, split)
-    model = load_planner(planner) if planner else None
+    model = load_planner(planner, safety_select=False) if planner else None
     kept, info = mine_preferences(scenes, style, source, model, reject_below=reject_below, k=k)
     if kept.batch_size[0] < 3:
         raise DatasetError(f"only {kept.batch_size[0]} preference scenes survived the rules: {info['counts']}")

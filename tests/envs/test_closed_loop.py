@@ -333,9 +333,20 @@ def test_safety_selection_in_the_loop_and_on_the_command_line(tiny_planner_dir):
     base = [sys.executable, "-m", "trajhf_rl.cli", "eval", "closed-loop", "--episodes", "1", "--duration", "1"]
     base += ["--k", "2", "--quiet", "--checkpoint", f"plain={tiny_planner_dir}"]
     base += ["--checkpoint", f"sel={tiny_planner_dir}"]
-    r = subprocess.run([*base, "--safety-select", "sel", "--json"], capture_output=True, text=True, timeout=300)
+    cmd = [*base, "--safety-select", "sel", "--style", "aggressive", "--baseline", "sel=plain", "--seed", "test"]
+    r = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout[r.stdout.index("{") :])
-    assert res["planners"]["sel"]["safety_select"] is True and res["planners"]["plain"]["safety_select"] is False
+    assert res["planners"]["sel"]["safety_select"] and res["planners"]["plain"]["safety_select"] is None
+    assert res["planners"]["sel"]["seed"] == 500_000 and res["style"]["oracle"]["sel"]["baseline"] == "plain"
+    assert set(res["style"]["oracle"]) == {"sel"}
     bad = subprocess.run([*base, "--safety-select", "other"], capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "--safety-select other: not a planner of --checkpoint" in bad.stderr
+    both = subprocess.run(
+        [*base, "--safety-select", "sel", "--bare", "sel"], capture_output=True, text=True, timeout=60
+    )
+    assert both.returncode != 0 and "--safety-select and --bare both name ['sel']" in both.stderr
+    pair = subprocess.run([*base, "--baseline", "sel=nope", "--baseline", "plain=sel"], capture_output=True, text=True)
+    assert pair.returncode != 0 and "--baseline sel=nope: with several --baseline flags" in pair.stderr
+    seeds = subprocess.run([*base, "--seed", "later"], capture_output=True, text=True, timeout=60)
+    assert seeds.returncode != 0 and "expected an int or one of tuning, test" in seeds.stderr

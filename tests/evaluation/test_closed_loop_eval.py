@@ -66,7 +66,10 @@ def test_style_table_and_profile_summary():
         }
     }
     md = style_table(res)
-    assert "| tiny | aggressive | 1 | +0.00 ± nan | +6.00 |" in md and "| aggressive | 1 | 25.00 |" in md
+    assert (
+        "| tiny | the normal profile | aggressive | 1 | +0.00 ± nan | +6.00 |" in md
+        and "| aggressive | 1 | 25.00 |" in md
+    )
     assert style_table({}) == ""
 
 
@@ -107,7 +110,7 @@ def _fake_drivers(monkeypatch, calls):
     the checkpoint file's first byte, so a cached result can be told from a fresh one."""
     from trajhf_rl.evaluation import closed_loop_eval as cle
 
-    def fake_eval(path, *, episodes, seed, name=None, safety_select=False, **kw):
+    def fake_eval(path, *, episodes, seed, name=None, safety_select=None, **kw):
         calls.append(("planner", name, safety_select))
         v = float((Path(path) / "model.safetensors").read_bytes()[0])
         logs = [ep(seed + i, [v, v], [1.0, 1.0]) for i in range(episodes)]
@@ -126,6 +129,7 @@ def _ckpt(root: Path, name: str, byte: int) -> Path:
     d = root / name
     d.mkdir(exist_ok=True)
     (d / "model.safetensors").write_bytes(bytes([byte]))
+    (d / "config.json").write_text("{}")  # no inference field: drives bare as it loads
     return d
 
 
@@ -145,7 +149,7 @@ def test_compare_closed_loop_cache_drives_only_what_changed(tmp_path, monkeypatc
     calls.clear()
     c = _ckpt(tmp_path, "c", 30)  # one planner more, and b under a second name with safety selection
     r2, _, _ = cle.compare_closed_loop({"a": a, "b": b, "b+sel": b, "c": c}, safety_select=["b+sel"], **kw)
-    assert sorted(calls) == [("planner", "b+sel", True), ("planner", "c", False)]
+    assert sorted(calls) == [("planner", "b+sel", True), ("planner", "c", None)]
     assert r2["planners"]["b"]["summary"] == r1["planners"]["b"]["summary"]
     assert r2["planners"]["c"]["summary"]["mean_speed"] == 30.0
     assert r2["planners"]["b+sel"]["checkpoint"] == str(b)
@@ -154,7 +158,7 @@ def test_compare_closed_loop_cache_drives_only_what_changed(tmp_path, monkeypatc
     assert calls == []
     _ckpt(tmp_path, "b", 40)  # b retrained: it drives again, and the cache gives its new figures
     r3, _, _ = cle.compare_closed_loop({"a": a, "b": b}, **kw)
-    assert calls == [("planner", "b", False)]
+    assert calls == [("planner", "b", None)]
     assert r3["planners"]["b"]["summary"]["mean_speed"] == 40.0
     calls.clear()
     cle.compare_closed_loop({"a": a, "b": b}, **{**kw, "cache_key": "v2"})  # other code: everything again
@@ -170,10 +174,41 @@ def test_checkpoint_digest_follows_the_files(tmp_path):
     d = _ckpt(tmp_path, "m", 1)
     first = checkpoint_digest(d)
     assert checkpoint_digest(d) == first
-    (d / "config.json").write_text("{}")
+    (d / "config.json").write_text('{"a": 1}')
     second = checkpoint_digest(d)
     assert second != first
     _ckpt(tmp_path, "m", 2)
     assert checkpoint_digest(d) not in (first, second)
     with pytest.raises(FileNotFoundError, match="missing"):
         checkpoint_digest(tmp_path / "missing")
+
+
+def test_each_planner_against_its_own_baseline_as_it_loads(tmp_path, monkeypatch):
+    """A checkpoint that plans with safety selection drives with it unless overridden; each planner's
+    oracle is against the baseline named for it, and that baseline gets no oracle of its own."""
+    import json
+
+    calls: list = []
+    cle = _fake_drivers(monkeypatch, calls)
+    a, b = _ckpt(tmp_path, "a", 20), _ckpt(tmp_path, "b", 25)
+    a_sel, b_sel = _ckpt(tmp_path, "a_sel", 21), _ckpt(tmp_path, "b_sel", 28)
+    for d in (a_sel, b_sel):
+        (d / "config.json").write_text(json.dumps({"inference": {"safety_select": ["collision"]}}))
+    assert cle.effective_selection(b_sel, None) == ("collision",) and cle.effective_selection(b_sel, False) is None
+    res, _, _ = cle.compare_closed_loop(
+        {"a": a, "a+sel": a_sel, "b": b, "b+sel": b_sel, "b+sel bare": b_sel},
+        style="aggressive",
+        baseline={"b": "a", "b+sel": "a+sel", "b+sel bare": "a"},
+        safety_select={"b+sel bare": False},
+        episodes=2,
+    )
+    oracle = res["style"]["oracle"]
+    assert set(oracle) == {"b", "b+sel", "b+sel bare"}  # the baselines a and a+sel get none
+    assert oracle["b+sel"]["baseline"] == "a+sel" and oracle["b+sel"]["delta_speed"] == pytest.approx(28 - 21)
+    assert oracle["b"]["baseline"] == "a" and oracle["b"]["delta_speed"] == pytest.approx(5.0)
+    assert res["style"]["baseline"] == "per planner (each row's baseline)"
+    assert ("planner", "b+sel bare", False) in calls and ("planner", "b+sel", None) in calls
+    with pytest.raises(ValueError, match=r"baseline names planners \['z'\]"):
+        cle.compare_closed_loop({"a": a, "b": b}, baseline={"b": "z"}, episodes=1)
+    with pytest.raises(ValueError, match=r"safety_select names planners \['z'\]"):
+        cle.compare_closed_loop({"a": a}, safety_select={"z": True}, episodes=1)

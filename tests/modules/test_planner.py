@@ -174,3 +174,36 @@ def test_weights_of_another_size_and_a_reward_model_are_refused(scenes, tmp_path
     (tmp_path / "big" / "config.json").write_text(json.dumps({**cfg, "trajhf_rl_model": "RewardModel"}))
     with pytest.raises(CheckpointError, match="this is a reward-model checkpoint, not a planner checkpoint"):
         load_planner(tmp_path / "big")
+
+
+def test_copy_planner_sets_the_inference_and_bad_fields_are_named(tmp_path, highway_scenes):
+    import json
+
+    from tests.conftest import tiny_planner
+
+    from trajhf_rl.data.dataset import stack_scenes
+    from trajhf_rl.data.schema import SceneSchema
+    from trajhf_rl.modules.checkpoint import CheckpointError
+    from trajhf_rl.modules.planner import copy_planner, load_planner, saved_safety_select
+    from trajhf_rl.modules.safety_select import SafetySelectedPlanner
+
+    scenes = stack_scenes(highway_scenes[0], SceneSchema())
+    tiny_planner(scenes).save_pretrained(tmp_path / "pre")
+    assert saved_safety_select(tmp_path / "pre") is None
+    copy_planner(tmp_path / "pre", tmp_path / "base", safety_select=["collision", "ttc"])
+    assert saved_safety_select(tmp_path / "base") == ("collision", "ttc")
+    loaded = load_planner(tmp_path / "base")
+    assert isinstance(loaded, SafetySelectedPlanner) and loaded.term_names == ("collision", "ttc")
+    bare = load_planner(tmp_path / "pre")
+    for k, v in bare.state_dict().items():  # the same weights
+        assert torch.equal(loaded.planner.state_dict()[k], v)
+    f = tmp_path / "base" / "config.json"
+    cfg = json.loads(f.read_text())
+    cfg["inference"] = {"safety_select": "collision"}
+    f.write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match=r"config.json: field 'inference.safety_select' must be a list"):
+        load_planner(tmp_path / "base")
+    cfg["inference"] = {"safety_select": ["brakes"]}
+    f.write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match=r"inference.safety_select: safety selection terms \['brakes'\]"):
+        load_planner(tmp_path / "base")

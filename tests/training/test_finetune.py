@@ -286,3 +286,46 @@ def test_a_list_of_extra_datasets_joins_their_splits(setup):
     bad = load_config(recipe.DEFAULT_CONFIG, [f"online.extra_data=[{setup / 'ds'},{setup / 'missing'}]"])
     with pytest.raises(Exception, match="missing"):
         make_rl_source(bad, train, SceneSchema())
+
+
+def test_anchored_sl_logs_the_anchor_and_needs_normal_data(setup, tmp_path):
+    out = tmp_path / "sl_anchor"
+    base = [*args(setup, out, iters=0), "objective=sl", "offline.steps=3", "offline.batch_size=4"]
+    with pytest.raises(ValueError, match="offline.anchor_scenes > 0 needs offline.anchor_data="):
+        finetune([*base, "offline.anchor_scenes=2"])
+    finetune([*base, "offline.anchor_scenes=2", "offline.anchor_weight=3.0", f"offline.anchor_data={setup / 'ds'}"])
+    logs = out / "logs" / "scalars" / "train"
+    kl = [float(r.split(",")[1]) for r in (logs / "anchor_kl.csv").read_text().split()]
+    loss = [float(r.split(",")[1]) for r in (logs / "loss_anchor.csv").read_text().split()]
+    assert len(kl) == 3 and kl[0] == pytest.approx(0.0, abs=1e-9)  # the first step is at the reference
+    assert loss == pytest.approx([3.0 * v for v in kl], rel=1e-5)
+
+
+def test_the_export_records_its_inference_and_loads_with_it(setup, tmp_path):
+    from trajhf_rl.modules.safety_select import SELECT_TERMS, SafetySelectedPlanner
+
+    out = tmp_path / "sel"
+    finetune([*args(setup, out, iters=1), "refresh.steps=0", "inference.safety_select=true"])
+    cfg = json.loads((out / "model" / "config.json").read_text())
+    assert cfg["inference"] == {"safety_select": list(SELECT_TERMS)}
+    loaded = load_planner(out / "model")
+    assert isinstance(loaded, SafetySelectedPlanner) and loaded.term_names == SELECT_TERMS
+    assert not isinstance(load_planner(out / "model", safety_select=False), SafetySelectedPlanner)
+    plain = tmp_path / "plain"
+    finetune([*args(setup, plain, iters=1), "refresh.steps=0"])
+    assert not isinstance(load_planner(plain / "model"), SafetySelectedPlanner)
+    assert isinstance(load_planner(plain / "model", safety_select=True), SafetySelectedPlanner)
+
+
+def test_selection_test_figures_are_recorded_never_selected_by(setup, tmp_path):
+    """select.test_figures adds the test split's style figure (and, with the normal counterfactual
+    future, the normal-future minADE) to every check; the checks and the selection are unchanged."""
+    base = [*args(setup, tmp_path / "a", iters=4), "refresh.steps=0", "select.every=2"]
+    base.append(f"select.normal_data={setup / 'ds'}")
+    plain = finetune(base)["selection"]
+    withtest = finetune([*base[:2], f"out={tmp_path / 'b'}", *base[3:], "select.test_figures=true"])["selection"]
+    assert withtest["selected_iteration"] == plain["selected_iteration"]
+    for a, b in zip(plain["checks"], withtest["checks"], strict=True):
+        assert a["style"] == pytest.approx(b["style"]) and a["normal"] == pytest.approx(b["normal"])
+        assert "test_style" not in a and b["test_style"] > 0
+    assert len({c["test_style"] for c in withtest["checks"]}) > 1  # the weights moved between checks

@@ -71,15 +71,53 @@ def cmd_eval_planner(args: argparse.Namespace) -> int:
     return 0
 
 
-def _safety_select(names: list[str] | None, named: dict) -> list[str]:
-    """``--safety-select`` names: planners of ``--checkpoint`` (``all``: every one)."""
+def _planner_names(flag: str, names: list[str] | None, named: dict) -> list[str]:
+    """``--safety-select`` / ``--bare`` names: planners of ``--checkpoint`` (``all``: every one)."""
     names = list(names or [])
     if "all" in names:
         return list(named)
     unknown = sorted(set(names) - set(named))
     if unknown:
-        raise ValueError(f"--safety-select {', '.join(unknown)}: not a planner of --checkpoint ({sorted(named)})")
+        raise ValueError(f"{flag} {', '.join(unknown)}: not a planner of --checkpoint ({sorted(named)})")
     return names
+
+
+def _safety_select(args: argparse.Namespace, named: dict) -> dict[str, bool]:
+    """Per planner: True (``--safety-select``), False (``--bare``); the others drive as they load."""
+    on = _planner_names("--safety-select", args.safety_select, named)
+    off = _planner_names("--bare", args.bare, named)
+    both = sorted(set(on) & set(off))
+    if both:
+        raise ValueError(f"--safety-select and --bare both name {both}")
+    return {**dict.fromkeys(on, True), **dict.fromkeys(off, False)}
+
+
+def _baselines(items: list[str] | None, named: dict) -> str | dict[str, str] | None:
+    """``--baseline NAME`` (every planner's) or ``--baseline PLANNER=NAME`` (repeat)."""
+    items = list(items or [])
+    if not items:
+        return None
+    if len(items) == 1 and "=" not in items[0]:
+        return items[0]
+    out = {}
+    for item in items:
+        planner, eq, base = item.partition("=")
+        if not eq or planner not in named or base not in named:
+            raise ValueError(
+                f"--baseline {item}: with several --baseline flags each is PLANNER=BASELINE, both among {sorted(named)}"
+            )
+        out[planner] = base
+    return out
+
+
+def _seeds(text: str) -> str | int:
+    """``--seed``: an int or a named seed set (tuning, test)."""
+    try:
+        return int(text)
+    except ValueError:
+        if text in ("tuning", "test"):
+            return text
+        raise argparse.ArgumentTypeError(f"expected an int or one of tuning, test, got {text!r}") from None
 
 
 def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
@@ -88,6 +126,7 @@ def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
     from trajhf_rl.evaluation.closed_loop_eval import (
         closed_loop_table,
         compare_closed_loop,
+        episode_seed,
         save_closed_loop_plot,
         style_table,
     )
@@ -115,16 +154,16 @@ def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
     out, runs, profiles = compare_closed_loop(
         named,
         style=style,
-        baseline=args.baseline,
+        baseline=_baselines(args.baseline, named),
         episodes=args.episodes,
         suite=args.suite,
         replan_hz=args.replan_hz,
         duration_s=args.duration,
-        seed=args.seed,
+        seed=episode_seed(args.seed),
         k=args.k,
         workers=args.workers,
         progress=not args.quiet,
-        safety_select=_safety_select(args.safety_select, named),
+        safety_select=_safety_select(args, named),
         cache_dir=args.cache,
     )
     table = closed_loop_table({n: r["summary"] for n, r in out["planners"].items()})
@@ -178,7 +217,13 @@ def add_eval_commands(sub) -> None:
     cl.add_argument("--suite", default="highway", help="scenario suite in envs/suites")
     cl.add_argument("--replan-hz", type=POS_FLOAT, default=2.0, help="replanning frequency (1-2 Hz)")
     cl.add_argument("--duration", type=POS_FLOAT, default=20.0, help="planner-driven seconds per episode")
-    cl.add_argument("--seed", type=int, default=0, help="first episode seed (episodes use seed .. seed+N-1)")
+    cl.add_argument(
+        "--seed",
+        type=_seeds,
+        default="tuning",
+        help="first episode seed (episodes use seed .. seed+N-1), or a named set: tuning (0 ..; default) or "
+        "test (500000 ..: the seeds published figures come from, never chosen on; docs/closed_loop.md)",
+    )
     cl.add_argument("--k", type=POS_INT, default=8, help="samples per plan (EM-aggregated)")
     cl.add_argument("--workers", type=POS_INT, default=1, help="episode worker processes")
     cl.add_argument("--threads", type=POS_INT, default=1)
@@ -192,8 +237,10 @@ def add_eval_commands(sub) -> None:
     )
     cl.add_argument(
         "--baseline",
+        action="append",
         default=None,
-        help="with --style: the planner NAME the oracle measures the move from (default: the normal profile)",
+        help="with --style: the planner NAME the oracle measures the move from (default: the normal profile), or "
+        "PLANNER=NAME (repeat): each planner's own baseline, e.g. w/o FT driven the same way",
     )
     cl.add_argument(
         "--safety-select",
@@ -202,7 +249,15 @@ def add_eval_commands(sub) -> None:
         metavar="PLANNER",
         help="this planner (a --checkpoint NAME; 'all': every one) drives with safety selection: its K samples "
         "pass the collision, drivable-area and TTC checks before the EM aggregation (docs/safety.md); repeat; "
-        "the same folder under two names compares with and without",
+        "the same folder under two names compares with and without. A planner not named drives as its "
+        "checkpoint loads (with the selection when its config.json's inference.safety_select says so)",
+    )
+    cl.add_argument(
+        "--bare",
+        action="append",
+        default=[],
+        metavar="PLANNER",
+        help="this planner ('all': every one) drives without safety selection, whatever its checkpoint says",
     )
     cl.add_argument("--out", default=None, help="folder for closed_loop.json/.md and the distributions plot")
     cl.add_argument(

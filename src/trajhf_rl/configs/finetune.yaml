@@ -48,6 +48,11 @@ online:                             # objectives trained from collected denoisin
 offline:                            # objectives trained from a dataset (sl: eps-MSE on D_p; dpo: pairs)
   steps: 200
   batch_size: 32
+  anchor_data: null                 # the anchor's normal-driving scenes (null: grpo.regularizer_data): the hold on
+  anchor_scenes: 0                  # normal driving DPGRPO's KL has (docs/objectives.md, "Anchored offline
+  anchor_weight: 1.0                # objectives"). Per step, anchor_scenes of its train split (observations only)
+                                    # add anchor_weight x the analytic per-step KL to the frozen reference on one
+                                    # current-planner chain each (0 scenes: off)
 grpo:                               # DPGRPO
   gamma: 0.99                       # denoising discount
   alpha: 0.4                        # regulariser weight (both styles' measured value; docs/dpgrpo.md)
@@ -93,8 +98,13 @@ select:                             # checkpoint selection on validation splits 
   clip: 0.5                         # normal figure: mean minADE with every scene clipped at this many metres (null:
                                     # unclipped, the normal test splits' figure)
   max_scenes: 128                   # scenes per set and check (a check: 2 x 128 scenes x K plans, ~4 s on one thread)
+  test_figures: false               # also record per check, never to select by, the test split's style figure and
+                                    # normal-future minADE (the trade-off frontier's points; 2 more sets per check)
 checkpoint:
   every: 10
+inference:                          # how the exported planner plans when loaded (trajhf_rl.load_planner)
+  safety_select: false              # true: it selects its K samples by the safety checks before the EM aggregation
+                                    # (load_planner(path, safety_select=False) gives the bare planner; docs/safety.md)
 device: cpu                         # cpu | cuda | cuda:N | auto: planner, env, reward model and losses
 amp: none                           # none | bf16: autocast of the denoiser forwards; log-probs, advantages and losses stay float32
 logger: csv                       # csv | tensorboard | wandb | mlflow | trackio (TorchRL loggers)

@@ -73,6 +73,9 @@ finetune:                           # the pipeline's finetune recipe: any key of
     every: 5                        # (the policy swings with a ~10-iteration period), the best style-val EM ADE among
     clip: null                      # the checks whose normal-driving minADE (the normal dataset's val scenes) is
     max_ratio: 1.5                  # within 1.5x of the pretrained planner's: the normal test splits' goal
+  inference:                        # the exported planner selects its K samples by the safety checks before the EM
+    safety_select: true             # aggregation when loaded (docs/safety.md); the report's closed-loop baseline is
+                                    # the pretrained planner with the same selection (OUT/baseline/model)
 safety_rounds:                      # closed-loop hardening after the finetune (docs/safety.md, "safety rounds"): each
   rounds: 2                         # round drives the last round's planner (first: the finetune) in closed loop, keeps
   episodes: 100                     # its hard states (the scenes where not all K samples pass the collision, drivable
@@ -84,10 +87,11 @@ safety_rounds:                      # closed-loop hardening after the finetune (
 evaluate:
   k: 8
   max_scenes: 200                   # test scenes per split
-closed_loop:                        # the report's closed-loop table (docs/closed_loop.md): w/o FT and the finetuned
-  episodes: 10                      # planner drive the same seeded highway-env episodes; PDMS and its parts, and the
-  duration_s: 20.0                  # closed-loop style oracle against w/o FT (the target style's IDM/MOBIL profile
-  suite: highway                    # on the same episodes). A short run by default (about a minute on 2 workers);
-  workers: 2                        # the full run: closed_loop.episodes=50; 0 skips it
-  safety_select: true               # the finetuned planner drives twice: as is, and with safety selection of its K
-                                    # samples before the EM aggregation (docs/safety.md)
+closed_loop:                        # the report's closed-loop table (docs/closed_loop.md): the planners drive the same
+  episodes: 10                      # seeded highway-env episodes as they load; PDMS and its parts, and the closed-loop
+  duration_s: 20.0                  # style oracle of the finetuned planner against w/o FT driven the same way (the
+  suite: highway                    # target style's IDM/MOBIL profile on the same episodes). A short run by default
+  workers: 2                        # (about a minute on 2 workers); the full run: closed_loop.episodes=100; 0 skips it
+  seeds: test                       # test: the episode seeds no setting was chosen on (500000 ..) | tuning (0 ..)
+  bare_rows: true                   # when the finetuned planner plans with safety selection, also drive it and w/o FT
+                                    # without it (the selection's own share of the figures)

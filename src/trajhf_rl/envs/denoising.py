@@ -191,7 +191,7 @@ def _build_env(
     from trajhf_rl.envs.rewards import NegativeADEReward, StyleRuleReward
     from trajhf_rl.modules.planner import load_planner
 
-    planner = load_planner(checkpoint)
+    planner = load_planner(checkpoint, safety_select=False)
     scenes = SceneDataset(data).split(split)
     fn = NegativeADEReward() if reward == "ade" else StyleRuleReward(style or "aggressive")
     return DenoisingEnv(planner, scenes, fn, **env_kwargs)

@@ -31,20 +31,38 @@ from trajhf_rl.evaluation.pdms import _ci, summarize
 
 _WORKER: dict = {}
 
+#: The first episode seed of each set (docs/closed_loop.md): settings chosen by a closed-loop figure are
+#: chosen on the tuning seeds (0 ..; the safety rounds collect their hard states from 100000 ..); the
+#: published figures come from the test seeds (500000 ..), which no choice looks at.
+EPISODE_SEEDS = {"tuning": 0, "test": 500_000}
+
+
+def episode_seed(seeds: str | int) -> int:
+    """The first seed of a named set of :data:`EPISODE_SEEDS` (``"tuning"``, ``"test"``) or an int as is.
+
+    Examples:
+        >>> episode_seed("test"), episode_seed(7)
+        (500000, 7)
+    """
+    if isinstance(seeds, bool) or not isinstance(seeds, (str, int)):
+        raise ValueError(f"episode seeds: expected one of {sorted(EPISODE_SEEDS)} or an int, got {seeds!r}")
+    if isinstance(seeds, int):
+        return seeds
+    if seeds not in EPISODE_SEEDS:
+        raise ValueError(f"episode seeds {seeds!r}: expected one of {sorted(EPISODE_SEEDS)} or an int")
+    return EPISODE_SEEDS[seeds]
+
 
 def _init(
-    checkpoint: str, suite: str, replan_hz: float, duration_s: float, threads: int, safety_select: bool = False
+    checkpoint: str, suite: str, replan_hz: float, duration_s: float, threads: int, safety_select: bool | None = None
 ) -> None:
     import torch
 
     from trajhf_rl.envs.closed_loop import ClosedLoopEpisode
     from trajhf_rl.modules.planner import load_planner
-    from trajhf_rl.modules.safety_select import SafetySelectedPlanner
 
     torch.set_num_threads(threads)
-    planner = load_planner(checkpoint)
-    if safety_select:
-        planner = SafetySelectedPlanner(planner)
+    planner = load_planner(checkpoint, safety_select=safety_select)  # None: as the checkpoint says
     _WORKER["planner"] = planner
     _WORKER["env"] = ClosedLoopEpisode(planner.schema, suite, replan_hz=replan_hz, duration_s=duration_s)
 
@@ -110,7 +128,9 @@ def closed_loop_states(
 
     These are the states the planner's own plans lead to, which a dataset recorded with an IDM/MOBIL
     ego never shows it (closer leaders, other speeds, lateral offsets): the RL scenes beyond D_p that
-    the safety terms score (docs/safety.md). The default seeds start at 100000, far from the
+    the safety terms score (docs/safety.md). The planner drives bare (without the safety selection a
+    checkpoint may plan with when loaded): the states are those its own EM plans lead to. The default
+    seeds start at 100000, far from the
     evaluation's (0 ..), so the states are never the evaluated episodes'. Every scene keeps its
     episode's seed as ``recording_id``; ``scene_id`` numbers them. The future is padding (there is
     none in closed loop): only rewards that do not read it (the safety terms) apply. Returns
@@ -126,7 +146,7 @@ def closed_loop_states(
 
     from trajhf_rl.keys import SCENE
 
-    init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1)
+    init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1, False)  # the planner's own plans
     tasks = [(seed + i, k) for i in range(episodes)]
     desc = f"closed-loop states {Path(checkpoint).parent.name}"
     results = _run_episodes(init, _episode_states, tasks, desc, workers, progress)
@@ -152,16 +172,20 @@ def evaluate_closed_loop(
     workers: int = 1,
     progress: bool = True,
     name: str | None = None,
-    safety_select: bool = False,
+    safety_select: bool | None = None,
 ) -> dict:
     """Drive ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``) with a planner checkpoint.
 
     Returns ``{"summary": summarize(logs), "logs": [EpisodeLog], ...settings}``. Episodes run in
     ``workers`` processes (each loads the checkpoint); results do not depend on the worker count.
-    ``safety_select``: the planner's samples pass the safety checks before the EM aggregation
-    (:class:`trajhf_rl.modules.safety_select.SafetySelectedPlanner`).
+    The planner drives as it loads (:func:`~trajhf_rl.modules.planner.load_planner`): with the safety
+    selection of its samples before the EM aggregation when its checkpoint says so
+    (:class:`trajhf_rl.modules.safety_select.SafetySelectedPlanner`). ``safety_select``: None (as
+    saved), True (with the selection), False (bare). The result's ``safety_select`` names the checks
+    it drove with (None: none).
     """
-    init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1, bool(safety_select))
+    terms = effective_selection(checkpoint, safety_select)
+    init = (str(checkpoint), suite, float(replan_hz), float(duration_s), 1, safety_select)
     tasks = [(seed + i, k) for i in range(episodes)]
     desc = f"closed loop {name or Path(checkpoint).parent.name}"
     logs = _run_episodes(init, _episode, tasks, desc, workers, progress)
@@ -172,10 +196,20 @@ def evaluate_closed_loop(
         "duration_s": duration_s,
         "seed": seed,
         "k": k,
-        "safety_select": bool(safety_select),
+        "safety_select": list(terms) if terms else None,
         "summary": summarize(logs),
         "logs": logs,
     }
+
+
+def effective_selection(checkpoint: str | os.PathLike, safety_select: bool | None) -> tuple[str, ...] | None:
+    """The safety checks a checkpoint drives with: as saved (``None``), the default ones (True) or none."""
+    from trajhf_rl.modules.planner import saved_safety_select
+    from trajhf_rl.modules.safety_select import SELECT_TERMS
+
+    if safety_select is None:
+        return saved_safety_select(checkpoint)
+    return tuple(SELECT_TERMS) if safety_select else None
 
 
 def _profile_task(args: tuple) -> dict:
@@ -429,18 +463,19 @@ def style_table(results: dict) -> str:
         return ""
     lines = [
         f"Closed-loop style oracle, against {st['baseline']} on the same episodes (profile: the target style's "
-        "IDM/MOBIL driver after the same warm-up):",
+        "IDM/MOBIL driver after the same warm-up; ± a 95 % t-interval):",
         "",
-        "| planner | target | episodes | mean speed - baseline (m/s) | profile's | median headway - baseline (s) "
-        "| profile's | lane changes / episode (baseline, profile) | toward the target: speed | headway | both "
-        "| lane changes (episodes) | all |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| planner | baseline | target | episodes | mean speed - baseline (m/s) | profile's | median headway - "
+        "baseline (s) | profile's | lane changes / episode (baseline, profile) | toward the target: speed | headway "
+        "| both | lane changes (episodes) | all |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     f2 = lambda v: "-" if v is None or not np.isfinite(v) else f"{v:.2f}"  # noqa: E731
     for name, o in st["oracle"].items():
         lc = f"{f2(o.get('lane_changes'))} ({f2(o.get('baseline_lane_changes'))}, {f2(o.get('style_lane_changes'))})"
         lines.append(
-            f"| {name} | {o['target']} | {o['episodes']} | {o['delta_speed']:+.2f} ± {o['delta_speed_ci95']:.2f} | "
+            f"| {name} | {o.get('baseline', st['baseline'])} | {o['target']} | {o['episodes']} | "
+            f"{o['delta_speed']:+.2f} ± {o['delta_speed_ci95']:.2f} | "
             f"{o['style_delta_speed']:+.2f} | {o['delta_headway']:+.2f} ± {o['delta_headway_ci95']:.2f} | "
             f"{o['style_delta_headway']:+.2f} | {lc} | {o['toward_speed']:.2f} | {o['toward_headway']:.2f} | "
             f"{o['toward_both']:.2f} | {f2(o.get('toward_lane_changes'))} ({o.get('lane_change_episodes', 0)}) | "
@@ -460,7 +495,7 @@ def compare_closed_loop(
     checkpoints: dict[str, str | os.PathLike],
     *,
     style: str | dict[str, str] | None = None,
-    baseline: str | None = None,
+    baseline: str | dict[str, str] | None = None,
     episodes: int = 50,
     suite: str = "highway",
     replan_hz: float = 2.0,
@@ -469,45 +504,52 @@ def compare_closed_loop(
     k: int = 8,
     workers: int = 1,
     progress: bool = True,
-    safety_select: Iterable[str] = (),
+    safety_select: Iterable[str] | dict[str, bool | None] = (),
     cache_dir: str | os.PathLike | None = None,
     cache_key: str | None = None,
 ) -> tuple[dict, dict[str, list], dict[str, list[dict]]]:
     """Every planner on the same seeded episodes, and with ``style`` the closed-loop style oracle.
+
+    Each planner drives as its checkpoint loads (:func:`~trajhf_rl.modules.planner.load_planner`:
+    with safety selection of its samples when its ``config.json`` says so). ``safety_select``
+    overrides that: the planners named (keys of ``checkpoints``) drive with the selection, or
+    ``{planner: True | False | None}`` (None: as saved); a checkpoint may appear twice under two
+    names, with and without it. Each planner's result names the checks it drove with.
 
     ``cache_dir``: each planner's episodes and each profile's are kept there (one pickle per planner
     and per profile) and reused by a later call with the same checkpoint files, settings and
     ``cache_key`` (default: :func:`code_fingerprint`, so editing the package or the suites and styles
     drives again): adding a planner to a comparison drives only that planner.
 
-    ``safety_select``: the planners (keys of ``checkpoints``) that drive with safety selection of their
-    samples (:class:`trajhf_rl.modules.safety_select.SafetySelectedPlanner`); a checkpoint may appear
-    twice under two names, with and without it.
-
     ``style``: one target style for every planner, or ``{planner: style}`` (planners left out get
     no oracle). ``baseline``: the planner (a key of ``checkpoints``) the oracle measures the move
-    from; None: the ``normal`` profile, the warm-up's driver, continuing in the planner's place.
+    from, or ``{planner: its baseline}`` (each finetuned planner against the pretrained planner
+    driven the same way, e.g. both with the selection); None: the ``normal`` profile, the warm-up's
+    driver, continuing in the planner's place. A baseline gets no oracle of its own.
     Returns ``(results, runs, profiles)``: the JSON-ready results (``planners``: each planner's
     settings and :func:`~trajhf_rl.evaluation.pdms.summarize` summary; ``style``: the oracle per
-    planner and the profiles' summaries), the episode logs per planner and the profiles' runs (for
-    :func:`save_closed_loop_plot`).
+    planner, each with its ``baseline``, and the profiles' summaries), the episode logs per planner
+    and the profiles' runs (for :func:`save_closed_loop_plot`).
 
     Examples:
         >>> res, runs, prof = compare_closed_loop(  # doctest: +SKIP
-        ...     {"w/o FT": "runs/pipeline-aggressive/pretrain/model",
+        ...     {"w/o FT": "runs/pipeline-aggressive/baseline/model",
         ...      "aggressive": "runs/pipeline-aggressive/finetune/model"},
         ...     style={"aggressive": "aggressive"}, baseline="w/o FT", episodes=10)
         >>> table = style_table(res)  # a Markdown table  # doctest: +SKIP
     """
-    if baseline is not None and baseline not in checkpoints:
-        raise ValueError(f"baseline {baseline!r} is not one of the planners {sorted(checkpoints)}")
-    selected = set(safety_select)
-    if selected - set(checkpoints):
+    names = set(checkpoints)
+    bases = {n: baseline for n in checkpoints} if isinstance(baseline, str) else dict(baseline or {})
+    bad = sorted({b for b in bases.values() if b is not None} - names) + sorted(set(bases) - names)
+    if bad:
+        raise ValueError(f"baseline names planners {bad} not among {sorted(checkpoints)}")
+    overrides = dict(safety_select) if isinstance(safety_select, dict) else dict.fromkeys(safety_select, True)
+    if set(overrides) - names:
         raise ValueError(
-            f"safety_select names planners {sorted(selected - set(checkpoints))} not among {sorted(checkpoints)}"
+            f"safety_select names planners {sorted(set(overrides) - names)} not among {sorted(checkpoints)}"
         )
     targets = {n: style for n in checkpoints} if isinstance(style, str) else dict(style or {})
-    unknown = sorted(set(targets) - set(checkpoints))
+    unknown = sorted(set(targets) - names)
     if unknown:
         raise ValueError(f"style names planners {unknown} that are not among {sorted(checkpoints)}")
     results: dict = {"suite": suite, "episodes": episodes, "replan_hz": replan_hz, "duration_s": duration_s}
@@ -516,12 +558,14 @@ def compare_closed_loop(
     settings = {"episodes": episodes, "suite": suite, "replan_hz": replan_hz, "duration_s": duration_s, "seed": seed}
     planners, runs = {}, {}
     for name, path in checkpoints.items():
-        key = {"checkpoint": checkpoint_digest(path), "k": k, "safety_select": name in selected, **settings}
+        select = overrides.get(name)
+        terms = effective_selection(path, select)
+        key = {"checkpoint": checkpoint_digest(path), "k": k, "safety_select": list(terms or []), **settings}
         r = _cached(
             cache_dir,
             "planner",
             {**key, "code": cache_key},
-            lambda path=path, name=name: evaluate_closed_loop(
+            lambda path=path, name=name, select=select: evaluate_closed_loop(
                 path,
                 episodes=episodes,
                 suite=suite,
@@ -532,7 +576,7 @@ def compare_closed_loop(
                 workers=workers,
                 progress=progress,
                 name=name,
-                safety_select=name in selected,
+                safety_select=select,
             ),
         )
         r = {**r, "checkpoint": str(path)}
@@ -540,7 +584,8 @@ def compare_closed_loop(
         planners[name] = r
     results["planners"] = planners
     profiles: dict[str, list[dict]] = {}
-    targets.pop(baseline, None)
+    for b in set(bases.values()):
+        targets.pop(b, None)
     if targets:
         kw = {"episodes": episodes, "suite": suite, "duration_s": duration_s, "seed": seed, "workers": workers}
         for name in ["normal", *dict.fromkeys(targets.values())]:
@@ -551,13 +596,16 @@ def compare_closed_loop(
                     {"profile": name, **{k: v for k, v in kw.items() if k != "workers"}, "code": cache_key},
                     lambda name=name: profile_episodes(name, **kw),
                 )
-        base = runs[baseline] if baseline is not None else profiles["normal"]
+        oracle = {}
+        for n, t in targets.items():
+            b = bases.get(n)
+            base = runs[b] if b is not None else profiles["normal"]
+            o = style_oracle(runs[n], profiles[t], base, statistics=style_rules(t).oracle)
+            oracle[n] = {"target": t, "baseline": b or "the normal profile", **o}
+        shown = {o["baseline"] for o in oracle.values()}
         results["style"] = {
-            "baseline": baseline or "the normal profile",
-            "oracle": {
-                n: {"target": t, **style_oracle(runs[n], profiles[t], base, statistics=style_rules(t).oracle)}
-                for n, t in targets.items()
-            },
+            "baseline": shown.pop() if len(shown) == 1 else "per planner (each row's baseline)",
+            "oracle": oracle,
             "profiles": {n: profile_summary(p) for n, p in profiles.items()},
         }
     return results, runs, profiles
@@ -668,7 +716,8 @@ COLUMNS = (
     ("EP", "ep"),
     ("TTC", "ttc"),
     ("C", "c"),
-    ("collision rate", "collision_rate"),
+    ("collision rate [95 % Wilson]", "collision_rate"),
+    ("off-road rate [95 % Wilson]", "offroad_rate"),
     ("mean speed (m/s)", "mean_speed"),
     ("headway median [IQR] (s)", None),
     ("headway < 1 s", "headway_share_under_1s"),
@@ -676,7 +725,8 @@ COLUMNS = (
 
 
 def closed_loop_table(results: dict[str, dict]) -> str:
-    """A Markdown table of ``{name: summary}``, PDMS with its 95 % interval."""
+    """A Markdown table of ``{name: summary}``: PDMS with its 95 % t-interval, the collision and
+    off-road rates with their 95 % Wilson intervals."""
     head = "| planner | episodes | " + " | ".join(c for c, _ in COLUMNS) + " |"
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
     for name, s in results.items():
@@ -688,6 +738,9 @@ def closed_loop_table(results: dict[str, dict]) -> str:
                 cells.append(f"{s['pdms']:.3f} ± {s['pdms_ci95']:.3f}")
             elif key == "mean_speed":
                 cells.append(f"{s[key]:.2f}")
+            elif key in ("collision_rate", "offroad_rate") and f"{key}_ci95" in s:
+                lo, hi = s[f"{key}_ci95"]
+                cells.append(f"{s[key]:.3f} [{lo:.3f}, {hi:.3f}]")
             else:
                 cells.append(f"{s[key]:.3f}")
         lines.append(f"| {name} | {s['episodes']} | " + " | ".join(cells) + " |")

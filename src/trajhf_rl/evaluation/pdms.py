@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from trajhf_rl import geometry
+from trajhf_rl.evaluation.stats import binomial_ci, ci95
 from trajhf_rl.geometry import COMFORT_BOUNDS
 
 WINDOW_S = 4.0
@@ -112,10 +113,12 @@ def score_episode(log, window_s: float = WINDOW_S) -> StepScores:
 def summarize(logs: list, window_s: float = WINDOW_S) -> dict:
     """Closed-loop figures of a planner over its episodes.
 
-    PDMS and sub-scores: mean over episodes of the per-episode mean over planning steps.
-    ``collision_rate``: share of episodes with an at-fault collision (``collision_rate_any``: any
-    collision); ``mean_speed``: m/s over the planner-driven frames; ``headway``: time headway to
-    the leader in the lane (s), over planner-driven frames that have one within 100 m.
+    PDMS and sub-scores: mean over episodes of the per-episode mean over planning steps. ``collision_rate``:
+    share of episodes with an at-fault collision (``collision_rate_any``: any collision), ``offroad_rate``
+    likewise, each with its count and 95 % Wilson interval (``collision_rate_ci95`` = [low, high]); sub-score
+    intervals (``pdms_ci95``) are Student-t half-widths; ``mean_speed``: m/s over the planner-driven frames;
+    ``headway``: time headway to the leader in the lane (s), over planner-driven frames that have one within 100
+    m.
     """
     per = {k: [] for k in ("pdms", "nc", "dac", "ep", "ttc", "c")}
     speeds, headways, coll, coll_any, offroad = [], [], [], [], []
@@ -143,9 +146,13 @@ def summarize(logs: list, window_s: float = WINDOW_S) -> dict:
     out.update(
         {
             "episodes": len(per["pdms"]),
+            "collisions": int(np.sum(coll)),
             "collision_rate": float(np.mean(coll)),
+            "collision_rate_ci95": list(binomial_ci(int(np.sum(coll)), len(coll))),
             "collision_rate_any": float(np.mean(coll_any)),
+            "offroads": int(np.sum(offroad)),
             "offroad_rate": float(np.mean(offroad)),
+            "offroad_rate_ci95": list(binomial_ci(int(np.sum(offroad)), len(offroad))),
             "mean_speed": float(sp.mean()),
             "headway_median": float(q[1]),
             "headway_q25": float(q[0]),
@@ -157,6 +164,5 @@ def summarize(logs: list, window_s: float = WINDOW_S) -> dict:
 
 
 def _ci(values: list[float]) -> float:
-    """Half-width of a normal 95 % interval of the mean."""
-    v = np.asarray(values, float)
-    return float(1.96 * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+    """Half-width of the Student-t 95 % interval of the mean (NaN for fewer than two values)."""
+    return ci95(values)[1]

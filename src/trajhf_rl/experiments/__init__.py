@@ -20,7 +20,7 @@ Examples:
     [0.004, 0.047]
 """
 
+from trajhf_rl.evaluation.stats import binomial_ci, ci95, sign_test
 from trajhf_rl.experiments.provenance import code_key, code_version, config_hash, inputs_fingerprint
-from trajhf_rl.experiments.stats import binomial_ci, ci95, sign_test
 
 __all__ = ["binomial_ci", "ci95", "code_key", "code_version", "config_hash", "inputs_fingerprint", "sign_test"]

@@ -14,9 +14,9 @@ import json
 from pathlib import Path
 
 from trajhf_rl import jsonio
+from trajhf_rl.evaluation.stats import ci95
 from trajhf_rl.experiments import provenance
 from trajhf_rl.experiments.jobs import WO_FT, job_dir, last_of, row_spec, style_entry
-from trajhf_rl.experiments.stats import ci95
 from trajhf_rl.experiments.tables import fmt
 
 SELECT = "+select"  # the closed-loop group suffix of a row driven with safety selection of its samples
@@ -68,11 +68,13 @@ def closed_loop_row_name(cfg: dict, tag: str) -> str:
 
 def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
     """:func:`~trajhf_rl.evaluation.closed_loop_eval.compare_closed_loop` of :func:`closed_loop_planners`
-    on ``suite``, the oracle toward the target style against w/o FT; cached under OUT/closed_loop, keyed
+    on ``suite`` and the ``closed_loop.episode_seeds`` (default: the test seeds), the oracle toward the
+    target style against w/o FT driven the same way (with the selection: w/o FT + safety selection, when
+    the section drives it); cached under OUT/closed_loop, keyed
     by the code, the settings and each checkpoint's weights (a planner retrained drives again); each
     planner's and profile's episodes are kept under OUT/closed_loop/cache, so a config that adds a row
     drives only that row's planners."""
-    from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop
+    from trajhf_rl.evaluation.closed_loop_eval import compare_closed_loop, episode_seed
 
     clc = cfg["closed_loop"]
     base, target = style_entry(cfg, style)
@@ -80,7 +82,8 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
     weights = {
         n: hashlib.sha256((Path(p) / "model.safetensors").read_bytes()).hexdigest()[:16] for n, p in ckpts.items()
     }
-    settings = {k: clc.get(k) for k in ("episodes", "duration_s")} | {"safety_select": selected}
+    seed = episode_seed(clc.get("episode_seeds", "test"))
+    settings = {k: clc.get(k) for k in ("episodes", "duration_s")} | {"safety_select": selected, "seed": seed}
     record = {
         "code": provenance.code_key(),
         "inputs": provenance.inputs_fingerprint(str(base)),
@@ -92,16 +95,21 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
         old = json.loads(f.read_text())
         if old.get("record") == record:
             return old
+    # every planner against w/o FT driven the same way: with the selection, w/o FT + safety selection
+    sel_base = f"{WO_FT} + safety selection"
+    bases = {n: (sel_base if n in selected and sel_base in ckpts else WO_FT) for n in ckpts}
+    bases = {n: b for n, b in bases.items() if b != n and n != WO_FT}
     res, _, _ = compare_closed_loop(
         ckpts,
-        style={n: target for n in ckpts if n != WO_FT},
-        baseline=WO_FT,
+        style={n: target for n in bases},
+        baseline=bases,
         episodes=int(clc["episodes"]),
         suite=suite,
         duration_s=float(clc.get("duration_s", 20.0)),
+        seed=seed,
         workers=int(cfg["workers"]),
         progress=False,
-        safety_select=selected,
+        safety_select={n: n in selected for n in ckpts},  # explicit: a row is bare unless it names the selection
         cache_dir=Path(cfg["out"]) / "closed_loop" / "cache",  # per planner: a row added drives only that row
         cache_key=provenance.code_key(),
     )
@@ -109,6 +117,11 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
     f.parent.mkdir(parents=True, exist_ok=True)
     f.write_text(json.dumps(res, indent=1))
     return res
+
+
+def _n(v: float | None, digits: int = 3) -> str:
+    """A figure of a JSON round trip (NaN came back as None: e.g. no leader in any episode) or "-"."""
+    return "-" if v is None or v != v else f"{v:.{digits}f}"
 
 
 def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]:
@@ -121,11 +134,11 @@ def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]
         f"### Closed loop ({suite}, {res['episodes']} episodes of {res['duration_s']:g} s per planner)",
         "",
         f"Every planner drives the same seeded episodes (docs/closed_loop.md); the style oracle moves from w/o FT "
-        f"toward the `{target}` profile on the same episodes. w/o FT: PDMS {wo['pdms']:.3f}, at-fault collisions "
-        f"{wo['collision_rate']:.3f}, off-road {wo['offroad_rate']:.3f}, {wo['mean_speed']:.2f} m/s, headway median "
-        f"{wo['headway_median']:.2f} s. Profiles: "
+        f"toward the `{target}` profile on the same episodes. w/o FT: PDMS {_n(wo['pdms'])}, at-fault collisions "
+        f"{_n(wo['collision_rate'])}, off-road {_n(wo['offroad_rate'])}, {_n(wo['mean_speed'], 2)} m/s, headway "
+        f"median {_n(wo['headway_median'], 2)} s. Profiles: "
         + ", ".join(
-            f"{n} {p['mean_speed']:.2f} m/s, headway {p['headway_median']:.2f} s"
+            f"{n} {_n(p['mean_speed'], 2)} m/s, headway {_n(p['headway_median'], 2)} s"
             for n, p in res["style"]["profiles"].items()
         )
         + ". Each row is the mean over the seeds it drives (`seeds`: every seed of the row, or the first N "

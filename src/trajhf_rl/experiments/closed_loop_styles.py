@@ -29,7 +29,7 @@ from trajhf_rl.evaluation.closed_loop_eval import (
     style_table,
 )
 from trajhf_rl.evaluation.pdms import summarize
-from trajhf_rl.experiments.stats import ci95
+from trajhf_rl.evaluation.stats import ci95
 from trajhf_rl.experiments.targets import check_targets
 
 WO_FT = "w/o FT"
@@ -94,8 +94,12 @@ def rescore_until_end_in_view(res: dict, runs: dict, profiles: dict, end: float,
         style["oracle"] = {
             n: {
                 "target": o["target"],
+                "baseline": o.get("baseline", baseline),
                 **style_oracle(
-                    runs[n], profiles[o["target"]], runs[baseline], statistics=style_rules(o["target"]).oracle
+                    runs[n],
+                    profiles[o["target"]],
+                    runs[o.get("baseline", baseline)],
+                    statistics=style_rules(o["target"]).oracle,
                 ),
             }
             for n, o in style["oracle"].items()
@@ -125,6 +129,9 @@ def first_offroad(logs: list) -> list[tuple[float, float]]:
             f = log.start_frame + int(off[0])
             out.append((float(log.ego[f, 0]), float(log.ego[f, 1])))
     return out
+
+
+SELECTED_BASE = f"{WO_FT} + safety selection"
 
 
 def collect_planners(
@@ -191,12 +198,19 @@ def styles_closed_loop(
     until_end_in_view_m: float | None = None,
 ) -> dict:
     """Drive every planner, optionally rescore until the road's end is in view, and add per group the
-    figures over its seeds and the targets checked (``res["by_style"]``)."""
+    figures over its seeds and the targets checked (``res["by_style"]``). A planner driven with safety
+    selection is measured against w/o FT driven the same way (``w/o FT + safety selection``, added when
+    any planner is selected), the others against w/o FT."""
+    checkpoints = dict(checkpoints)
+    if selected:
+        checkpoints[SELECTED_BASE] = checkpoints[WO_FT]
+        selected = {*selected, SELECTED_BASE}
+    bases = {n: SELECTED_BASE if n in selected else WO_FT for n in targets}
     res, runs, profiles = compare_closed_loop(
         checkpoints,
-        safety_select=sorted(selected),
+        safety_select={n: n in selected for n in checkpoints},  # explicit: bare unless selected
         style=targets,
-        baseline=WO_FT,
+        baseline=bases,
         episodes=episodes,
         suite=suite,
         duration_s=duration_s,

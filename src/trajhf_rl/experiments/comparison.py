@@ -28,6 +28,7 @@ from pathlib import Path
 from trajhf_rl import jsonio
 from trajhf_rl.experiments import provenance
 from trajhf_rl.experiments.closed_loop_rows import closed_loop_lines, run_closed_loop
+from trajhf_rl.experiments.frontier import frontier_section, groups
 from trajhf_rl.experiments.jobs import (
     WO_FT,
     ablation_styles,
@@ -262,6 +263,31 @@ def style_section(cfg: dict, style: str, group: _Groups, store: dict, figs: Path
     return md
 
 
+def pooled_section(cfg: dict, group: _Groups, shown: list[str], results: dict) -> list[str]:
+    """Per data source and style with several pipeline instances (``styles`` entries of one target and
+    ``source``): every row's runs of all instances together, so the intervals hold the variance of the
+    whole pipeline (fresh data, pretraining and reward model per instance) besides the seeds'."""
+    md: list[str] = []
+    for (source, target), entries in groups(cfg).items():
+        entries = [e for e in entries if e in shown]
+        if len(entries) < 2:
+            continue
+        tags = ["wo_ft", *[t for t in cfg["rows"] if all(e in row_spec(cfg, t)["styles"] for e in entries)]]
+        names = {t: WO_FT if t == "wo_ft" else row_spec(cfg, t)["name"] for t in tags}
+        runs = {t: [r for e in entries for r in group(e, t)] for t in tags}
+        st = {split: {names[t]: aggregate(runs[t], split) for t in tags} for split, _ in STYLE_SPLITS}
+        results.setdefault("pooled", {})[f"{target}@{source}"] = st
+        md += [
+            f"## {target}, {source}: {len(entries)} pipeline instances pooled ({', '.join(entries)})",
+            "",
+            "Every row's runs of every instance (seeds x instances); mean ± 95 % t-interval over all of them.",
+            "",
+        ]
+        for split, label in STYLE_SPLITS:
+            md += [f"### {label.format(target=target)} test split", "", *table(st[split], "model"), ""]
+    return md
+
+
 def _split_rows(rows: dict) -> list[str]:
     cells = ("min_ade", "missed", "mean_ade")
     return [
@@ -361,6 +387,8 @@ def run_comparison(cfg: dict) -> dict:
         for style in [s for s in ablation_styles(cfg, ab) if s in shown_styles]:
             md += ablation_section(cfg, ab_name, ab, style, group, store[style], figs, results)
     md += beta_section(cfg, evals, shown_styles, results)
+    md += pooled_section(cfg, group, shown_styles, results)
+    md += frontier_section(cfg, figs, results, lambda p: _rel(p, cfg))
     wall = time.perf_counter() - t0
     results["seconds"] = wall
     results["finetune_seconds"] = {f"{r['style']}/{r['tag']}/seed{r['seed']}": r["seconds"] for r in timings}

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import torch
 
+from trajhf_rl.evaluation.stats import ci95
 from trajhf_rl.experiments import provenance
 from trajhf_rl.experiments.jobs import job_dir, last_of, style_entry
-from trajhf_rl.experiments.stats import ci95
 
 SPLITS = (
     "style",
@@ -58,11 +58,11 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
             return cached
     name = tag if tag != "wo_ft" else "w/o FT"
     if tag == "wo_ft":
-        model = load_planner(base / "pretrain" / "model")
+        model = load_planner(base / "pretrain" / "model", safety_select=False)
     else:
         if not (jd / weights).is_dir():
             raise FileNotFoundError(f"rows.{tag}: {jd / weights} is missing (last_of needs the selection on)")
-        model = load_planner(jd / weights)
+        model = load_planner(jd / weights, safety_select=False)
     judge = load_reward_model(base / "judge_model" / "model")
     ec = cfg["evaluate"]
     res: dict = {"style": style, "tag": tag, "seed": seed, "splits": {}, "key": key}

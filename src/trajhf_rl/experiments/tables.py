@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from trajhf_rl.evaluation.stats import ci95
 from trajhf_rl.experiments.jobs import flatten, row_spec
-from trajhf_rl.experiments.stats import ci95
 
 
 def fmt(cell: dict | None, digits: int = 3) -> str:

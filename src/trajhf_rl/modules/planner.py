@@ -20,6 +20,7 @@ from torch import nn
 from trajhf_rl.data.schema import SceneSchema, validate
 from trajhf_rl.diffusion.actions import ActionNormalizer, actions_to_trajectory, trajectory_to_actions, with_heading
 from trajhf_rl.diffusion.schedule import DDPMSchedule, gaussian_log_prob
+from trajhf_rl.jsonio import read_json
 from trajhf_rl.keys import SCENE
 from trajhf_rl.modules.checkpoint import CheckpointError, load_weights, read_checkpoint, save_checkpoint
 from trajhf_rl.modules.denoiser import DenoiserConfig, MultiConditionalDenoiser
@@ -286,9 +287,83 @@ def make_planner(config: PlannerConfig, schema: SceneSchema, normalizer: ActionN
     raise ValueError(f"unknown planner head {config.head!r} (expected 'diffusion' or 'regression')")
 
 
-def load_planner(path: str | Path, map_location: str = "cpu") -> _PlannerBase:
-    """Load a planner written by ``save_pretrained`` (no training config needed)."""
-    path = Path(path)
+def inference_settings(safety_select: bool | tuple[str, ...] | list[str]) -> dict:
+    """The ``inference`` field of a planner's ``config.json``: how the planner plans when it is loaded.
+
+    ``safety_select``: True (the default checks, :data:`trajhf_rl.modules.safety_select.SELECT_TERMS`),
+    a list of check names, or False (the bare planner).
+
+    Examples:
+        >>> inference_settings(True)
+        {'safety_select': ['collision', 'drivable_area', 'safe_distance', 'ttc']}
+        >>> inference_settings(False)
+        {'safety_select': None}
+    """
+    from trajhf_rl.modules.safety_select import SELECT_TERMS
+
+    if safety_select is True:
+        terms: list[str] | None = list(SELECT_TERMS)
+    elif not safety_select:
+        terms = None
+    else:
+        terms = [str(t) for t in safety_select]
+    return {"safety_select": terms}
+
+
+def saved_safety_select(path: str | Path, cfg: dict | None = None) -> tuple[str, ...] | None:
+    """The safety checks a planner checkpoint plans with when loaded (None: none), from its ``config.json``
+    (``cfg``: that file's content, when already read)."""
+    cfg_file = Path(path) / "config.json"
+    cfg = read_json(cfg_file, CheckpointError) if cfg is None else cfg
+    inference = cfg.get("inference") if isinstance(cfg, dict) else None
+    if inference is None:
+        return None
+    terms = inference.get("safety_select") if isinstance(inference, dict) else "?"
+    if terms is not None and (not isinstance(terms, list) or not all(isinstance(t, str) for t in terms)):
+        raise CheckpointError(f"{cfg_file}: field 'inference.safety_select' must be a list of check names or null")
+    return tuple(terms) if terms else None
+
+
+def copy_planner(src: str | Path, dst: str | Path, *, safety_select: bool | list[str]) -> Path:
+    """Copy the planner checkpoint ``src`` to ``dst`` with another ``inference`` setting (e.g. the
+    pretrained planner as the baseline of a finetune that plans with safety selection)."""
+    cfg, state = read_checkpoint(src, "planner")
+    cfg = {k: v for k, v in cfg.items() if k != "schema_version"}
+    cfg["inference"] = inference_settings(safety_select)
+    cfg["copied_from"] = str(src)
+    return save_checkpoint(dst, state, cfg)
+
+
+def load_planner(
+    path: str | Path, map_location: str = "cpu", *, safety_select: bool | None = None
+) -> _PlannerBase | nn.Module:
+    """Load a planner written by ``save_pretrained`` (no training config needed), as it was measured.
+
+    A checkpoint whose ``config.json`` has ``inference.safety_select`` (a finetune with
+    ``inference.safety_select=true``, or a :func:`copy_planner` baseline) loads wrapped in
+    :class:`~trajhf_rl.modules.safety_select.SafetySelectedPlanner` with those checks: its samples
+    pass the safety checks before the EM aggregation. ``safety_select``: None (as saved), False (the
+    bare planner, e.g. to train it), True (the default checks whatever was saved).
+
+    Examples:
+        >>> planner = load_planner("runs/pipeline-aggressive/finetune/model")  # doctest: +SKIP
+        >>> bare = load_planner("runs/pipeline-aggressive/finetune/model", safety_select=False)  # doctest: +SKIP
+    """
+    model, cfg = _load_bare(Path(path), map_location)
+    if safety_select is False:
+        return model
+    from trajhf_rl.modules.safety_select import SELECT_TERMS, SafetySelectedPlanner
+
+    terms = SELECT_TERMS if safety_select is True else saved_safety_select(path, cfg)
+    if not terms:
+        return model
+    try:
+        return SafetySelectedPlanner(model, terms=tuple(terms))
+    except ValueError as e:
+        raise CheckpointError(f"{Path(path) / 'config.json'}: inference.safety_select: {e}") from e
+
+
+def _load_bare(path: Path, map_location: str) -> tuple[_PlannerBase, dict]:
     cfg, state = read_checkpoint(path, "planner")
     cfg_file, weights = path / "config.json", path / "model.safetensors"
     try:
@@ -310,4 +385,4 @@ def load_planner(path: str | Path, map_location: str = "cpu") -> _PlannerBase:
         if key in state and not torch.allclose(state[key], getattr(model.normalizer, key.split(".")[1]), atol=1e-6):
             raise CheckpointError(f"{path}: the normaliser in config.json does not match the one in model.safetensors")
     load_weights(model, state, weights)
-    return model
+    return model, cfg

@@ -155,13 +155,38 @@ def _ppo(ctx: ObjectiveContext) -> Objective:
     )
 
 
+def _anchored(ctx: ObjectiveContext, loss: LossModule, g: torch.Generator) -> LossModule:
+    """``loss`` with the reference anchor of ``offline.anchor_*``, or as is when off (docs/objectives.md,
+    "Anchored offline objectives")."""
+    oc = ctx.cfg["offline"]
+    n = int(oc.get("anchor_scenes") or 0)
+    if n <= 0:
+        return loss
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.data.source import SceneSource
+    from trajhf_rl.objectives.anchor import AnchoredLoss, ReferenceAnchor
+
+    path = oc.get("anchor_data") or ctx.cfg["grpo"].get("regularizer_data")
+    if not path:
+        raise ValueError(
+            "offline.anchor_scenes > 0 needs offline.anchor_data= (or grpo.regularizer_data=): a normal-driving dataset"
+        )
+    ds = SceneDataset(path)
+    if ds.schema != ctx.planner.schema:
+        raise ValueError(f"offline.anchor_data={path}: scene schema differs from the planner's")
+    src = SceneSource(ds.split("train"), torch.Generator().manual_seed(ctx.seed + 17 + ctx.rank))
+    anchor = ReferenceAnchor(
+        ctx.planner, src, scenes=n, std_floor=float(ctx.cfg["online"]["std_floor"]) or 1e-3, generator=g
+    )
+    return AnchoredLoss(loss, anchor, weight=float(oc["anchor_weight"]))
+
+
 def _sl(ctx: ObjectiveContext) -> Objective:
     from trajhf_rl.objectives.ddpm import DDPMLoss
 
     g = _generator(ctx, 13)
-    return Objective(
-        "sl", DDPMLoss(ctx.planner, generator=g), False, _trainable(ctx.planner), data=ctx.train, generator=g
-    )
+    loss = _anchored(ctx, DDPMLoss(ctx.planner, generator=g), g)
+    return Objective("sl", loss, False, _trainable(ctx.planner), data=ctx.train, generator=g)
 
 
 def _dpo(ctx: ObjectiveContext) -> Objective:
@@ -174,7 +199,7 @@ def _dpo(ctx: ObjectiveContext) -> Objective:
     else:  # pairs from D_p: the style trajectory beats a pretrained-planner sample
         data = build_pairs(ctx.train, planner_samples(ctx.planner, ctx.train, int(dc["q"]), seed=ctx.seed), None)
     g = _generator(ctx, 13)
-    loss = DiffusionDPOLoss(ctx.planner, beta=float(dc["beta"]), generator=g)
+    loss = _anchored(ctx, DiffusionDPOLoss(ctx.planner, beta=float(dc["beta"]), generator=g), g)
     return Objective("dpo", loss, False, _trainable(ctx.planner), data=data, generator=g)
 
 
@@ -183,8 +208,10 @@ OBJECTIVES: dict[str, ObjectiveSpec] = {
         _grpo, True, "DPGRPO: group-relative advantage over denoising chains, KL/BC to the reference"
     ),
     "ppo": ObjectiveSpec(_ppo, True, "PPO: ClipPPOLoss, a critic and GAE over the steps, KL to the reference"),
-    "sl": ObjectiveSpec(_sl, False, "supervised eps-MSE on the preference scenes D_p"),
-    "dpo": ObjectiveSpec(_dpo, False, "Diffusion-DPO on preference pairs against a frozen reference"),
+    "sl": ObjectiveSpec(_sl, False, "supervised eps-MSE on the preference scenes D_p (offline.anchor_*: anchored)"),
+    "dpo": ObjectiveSpec(
+        _dpo, False, "Diffusion-DPO on preference pairs against a frozen reference (offline.anchor_*: anchored)"
+    ),
 }
 
 

@@ -27,7 +27,7 @@ import torch
 from tqdm.auto import tqdm
 
 from trajhf_rl import jsonio
-from trajhf_rl.data.dataset import SceneDataset
+from trajhf_rl.data.dataset import SceneDataset, counterfactual_scenes
 from trajhf_rl.device import autocast, check_amp, resolve_device
 from trajhf_rl.envs.rewards import (
     AnchoredReward,
@@ -39,8 +39,8 @@ from trajhf_rl.envs.rewards import (
 from trajhf_rl.evaluation.metrics import displacement_metrics
 from trajhf_rl.evaluation.planner_eval import evaluate_planner
 from trajhf_rl.evaluation.rewards_eval import mean_reward_of_samples
-from trajhf_rl.keys import SCENE
-from trajhf_rl.modules.planner import DiffusionPlanner, load_planner
+from trajhf_rl.keys import PREF, SCENE
+from trajhf_rl.modules.planner import DiffusionPlanner, inference_settings, load_planner
 from trajhf_rl.modules.reward_model import load_reward_model
 from trajhf_rl.objectives.factory import ObjectiveContext, check_losses, make_objective, objective_spec
 from trajhf_rl.safety import SafetyReward
@@ -163,7 +163,7 @@ def evaluate(planner, scenes, reward, cfg, prefix: str = "eval", max_scenes: int
     return {f"{prefix}/{k}": v for k, v in res.items() if k != "scenes"}
 
 
-def make_selection(cfg: dict, planner, style_val):
+def make_selection(cfg: dict, planner, style_val, style_test=None):
     """The checkpoint selector and its check, or (None, None) with ``select.every`` 0.
 
     The check samples K plans per scene with a fixed seed (the same noise at every check) and returns
@@ -171,6 +171,11 @@ def make_selection(cfg: dict, planner, style_val):
     minADE clipped at ``select.clip`` metres (a scene whose normal mode is lost counts ``clip``, however
     far its samples went, so a few scenes the pretrained planner already misses do not hide it; null:
     the plain mean minADE, the figure the normal test splits report).
+
+    With ``select.test_figures`` each check also records, never to select by, the test split's figures
+    (``style_test``, first ``select.max_scenes`` scenes): ``test_style`` (the same metric) and, where the
+    scenes carry the normal counterfactual future, ``test_normal_future`` (plain mean minADE against
+    it): one point per check of the trade-off frontier.
     """
     sc = cfg["select"]
     every = int(sc["every"])
@@ -204,11 +209,19 @@ def make_selection(cfg: dict, planner, style_val):
             rows.append(m)
         return torch.cat(rows)
 
+    tests: dict = {}
+    if sc["test_figures"] and style_test is not None:
+        tests["test_style"] = (style_test[:n], metric)
+        if PREF.counterfactual in style_test.keys(include_nested=True):
+            tests["test_normal_future"] = (counterfactual_scenes(style_test[:n], "select test split"), "min_ade")
+
     def figures() -> dict:
-        return {
+        out = {
             "style": per_scene(style).get(metric).mean().item(),
             "normal": per_scene(normal).get("min_ade").clamp(max=clip).mean().item(),
         }
+        out["extra"] = {key: per_scene(sc_).get(m).mean().item() for key, (sc_, m) in tests.items()}
+        return out
 
     return CheckpointSelector(float(sc["max_ratio"])), figures
 
@@ -267,7 +280,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
     # models and data
     device = resolve_device(cfg["device"], info.local_rank)
     amp = check_amp(cfg["amp"])
-    planner = load_planner(cfg["pretrained"]).to(device)
+    planner = load_planner(cfg["pretrained"], safety_select=False).to(device)
     if not isinstance(planner, DiffusionPlanner):
         raise ValueError(f"{cfg['pretrained']}: finetuning needs a diffusion planner, got {type(planner).__name__}")
     ds = SceneDataset(cfg["data"])
@@ -301,7 +314,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
     obj = make_objective(cfg["objective"], ctx)
     opt = make_optimizer(obj.params, lr=float(tc["lr"]), betas=tuple(tc.get("betas") or (0.9, 0.999)))
     logger = make_logger(cfg["logger"], out, "logs") if info.is_main else _NullLogger()
-    selector, select_figures = make_selection(cfg, planner, style_val)
+    selector, select_figures = make_selection(cfg, planner, style_val, test)
 
     def select_check(iteration: int) -> dict:
         """Score the current weights on the selection splits and let the selector keep them (on every rank:
@@ -309,8 +322,9 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
         if selector is None:
             return {}
         f = select_figures()
-        kept = selector.consider(iteration, style=f["style"], normal=f["normal"], module=planner)
-        return {"select/style": f["style"], "select/normal_min_ade": f["normal"], "select/kept": float(kept)}
+        kept = selector.consider(iteration, style=f["style"], normal=f["normal"], module=planner, extra=f["extra"])
+        m = {"select/style": f["style"], "select/normal_min_ade": f["normal"], "select/kept": float(kept)}
+        return m | {f"select/{k}": v for k, v in f["extra"].items()}
 
     if info.is_main:
         record_config(out, cfg, force=bool(cfg["force_resume"]))
@@ -439,7 +453,12 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
             if info.is_main:  # the last iterate beside them (last_model/): what the run gives without the selection
                 planner.save_pretrained(
                     out / "last_model",
-                    extra={"finetuned_from": str(cfg["pretrained"]), "objective": obj.name, "weights": "last iterate"},
+                    extra={
+                        "finetuned_from": str(cfg["pretrained"]),
+                        "objective": obj.name,
+                        "weights": "last iterate",
+                        "inference": inference_settings(bool(cfg["inference"]["safety_select"])),
+                    },
                 )
             selector.restore(planner)
         stage = "refresh"
@@ -477,6 +496,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
             "objective": obj.name,
             "reward": cfg["reward"],
             "data": str(cfg["data"]),
+            "inference": inference_settings(bool(cfg["inference"]["safety_select"])),
         },
     )
     summary = {

@@ -234,7 +234,7 @@ def train_reward_model(cfg: Mapping | Sequence[str] | None = None) -> dict:
 
     device = resolve_device(cfg["device"], info.local_rank)
     amp = check_amp(cfg["amp"])
-    planner = load_planner(cfg["planner"]).to(device)
+    planner = load_planner(cfg["planner"], safety_select=False).to(device)
     dp = SceneDataset(cfg["dp"])
     splits = {s: dp.split(s)[:] for s in ("train", "val", "test")}
     for s, td in splits.items():

@@ -267,6 +267,16 @@ class Offline:
 
     steps: int = GE0()
     batch_size: int = GE1()
+    anchor_data: str | None
+    anchor_scenes: int = GE0()
+    anchor_weight: float = GE0()
+
+
+@dataclass
+class Inference:
+    """``inference``: how the exported planner plans when it is loaded (``load_planner``)."""
+
+    safety_select: bool
 
 
 @dataclass
@@ -329,6 +339,7 @@ class Select:
     normal_splits: list[str]
     clip: float | None = GT0()
     max_scenes: int = GE1()
+    test_figures: bool
 
 
 @dataclass
@@ -368,6 +379,7 @@ class FinetuneConfig(_Typed):
     eval: FinetuneEval
     select: Select
     checkpoint: CheckpointEvery
+    inference: Inference
     device: str = DEVICE()
     amp: Amp
     logger: Logger
@@ -419,7 +431,8 @@ class PipelineClosedLoop:
     duration_s: float = GT0()
     suite: str
     workers: int = GE1()
-    safety_select: bool
+    seeds: Literal["test", "tuning"] | int
+    bare_rows: bool
 
 
 @dataclass

@@ -57,8 +57,11 @@ class CheckpointSelector:
         """The largest normal figure a candidate may have (None before the first check)."""
         return None if self.reference_normal is None else self.max_ratio * self.reference_normal
 
-    def consider(self, iteration: int, *, style: float, normal: float, module: nn.Module) -> bool:
-        """Record one check; keep ``module``'s weights if they are the new best. Returns whether they were."""
+    def consider(
+        self, iteration: int, *, style: float, normal: float, module: nn.Module, extra: dict | None = None
+    ) -> bool:
+        """Record one check; keep ``module``'s weights if they are the new best. Returns whether they were.
+        ``extra``: figures recorded with the check but never used to select (e.g. the test split's)."""
         if not (math.isfinite(style) and math.isfinite(normal)):
             raise ValueError(f"iteration {iteration}: non-finite validation figures style={style}, normal={normal}")
         if self.reference_normal is None:
@@ -69,7 +72,7 @@ class CheckpointSelector:
             self.best_iteration, self.best_style = int(iteration), float(style)
             self.best_state = {k: v.detach().to("cpu", copy=True) for k, v in module.state_dict().items()}
         check = {"iteration": int(iteration), "style": float(style), "normal": float(normal)}
-        self.history.append({**check, "eligible": ok, "kept": better})
+        self.history.append({**check, "eligible": ok, "kept": better, **(extra or {})})
         return better
 
     def restore(self, module: nn.Module) -> None:

@@ -22,16 +22,16 @@ records: null                       # e.g. docs/results/records/anchored
 rl:                                 # every run: the pipeline's finetune recipe, then these
   select.max_ratio: 1.2             # the exported weights: the best style-val check within 1.2x normal-val minADE
   select.test_figures: true         # every check also records the test figures (the frontier's points)
-rows:
-  rl_a02: {name: DPGRPO alpha 0.2, objective: grpo, set: {grpo.alpha: 0.2}}
+rows:                               # in the order they run (the main comparison first)
   rl_a04: {name: DPGRPO alpha 0.4, objective: grpo, set: {grpo.alpha: 0.4}}
-  rl_a10: {name: DPGRPO alpha 1.0, objective: grpo, set: {grpo.alpha: 1.0}}
-  sl_1e4_w04: {name: anchored SL lr 1e-4 w 0.4, objective: sl, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.4}}
   sl_1e4_w4: {name: anchored SL lr 1e-4 w 4, objective: sl, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 4.0}}
-  sl_3e4_w04: {name: anchored SL lr 3e-4 w 0.4, objective: sl, set: {offline.steps: 80, train.lr: 3.0e-4, offline.anchor_scenes: 16, offline.anchor_weight: 0.4}}
+  sl_1e4_w04: {name: anchored SL lr 1e-4 w 0.4, objective: sl, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.4}}
   sl_3e4_w4: {name: anchored SL lr 3e-4 w 4, objective: sl, set: {offline.steps: 80, train.lr: 3.0e-4, offline.anchor_scenes: 16, offline.anchor_weight: 4.0}}
+  sl_3e4_w04: {name: anchored SL lr 3e-4 w 0.4, objective: sl, set: {offline.steps: 80, train.lr: 3.0e-4, offline.anchor_scenes: 16, offline.anchor_weight: 0.4}}
   ppo: {name: PPO, objective: ppo}
   dpo_w04: {name: anchored DPO w 0.4, objective: dpo, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.4}}
+  rl_a10: {name: DPGRPO alpha 1.0, objective: grpo, set: {grpo.alpha: 1.0}}
+  rl_a02: {name: DPGRPO alpha 0.2, objective: grpo, set: {grpo.alpha: 0.2}}
 ablations: {}
 frontier:
   bounds: [1.2, 1.5]                # normal-future retention bounds of the table (validation chooses; test reports)

@@ -583,9 +583,9 @@ def check_config(schema, cfg: Mapping, *, prefix: str = "") -> dict:
     values of the declared types; returns the values coerced (``1`` for a float field is ``1.0``).
 
     Examples:
-        >>> check_config(Offline, {"steps": 10.0, "batch_size": 4})
-        {'steps': 10, 'batch_size': 4}
-        >>> check_config(Offline, {"steps": "ten", "batch_size": 4})
+        >>> check_config(Refresh, {"steps": 10.0, "batch_size": 4, "lr": 1})
+        {'steps': 10, 'batch_size': 4, 'lr': 1.0}
+        >>> check_config(Refresh, {"steps": "ten", "batch_size": 4, "lr": 1e-4})
         Traceback (most recent call last):
         ...
         trajhf_rl.training.config.ConfigError: steps='ten': expected an integer

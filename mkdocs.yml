@@ -37,6 +37,7 @@ nav:
       - Overview: results/index.md
       - The main job: results/main_job.md
       - Behaviour kept through the redesign: results/redesign_check.md
+      - "Does RL earn its place? (aggressive)": results/anchored.md
       - Experiment tables: results/experiment.md
       - "Notes: closed loop": results/closed_loop.md
       - "Notes: DPGRPO": results/dpgrpo.md

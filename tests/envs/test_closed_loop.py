@@ -350,3 +350,29 @@ def test_safety_selection_in_the_loop_and_on_the_command_line(tiny_planner_dir):
     assert pair.returncode != 0 and "--baseline sel=nope: with several --baseline flags" in pair.stderr
     seeds = subprocess.run([*base, "--seed", "later"], capture_output=True, text=True, timeout=60)
     assert seeds.returncode != 0 and "expected an int or one of tuning, test" in seeds.stderr
+
+
+def test_merge_episodes_and_profile_runs_end_when_the_road_end_is_in_view(tiny_planner_dir, tmp_path):
+    """The merge suite ends an episode where the road's end (x = 460 m) comes within 90 m of the ego's
+    front, and a profile's run on the same episode by the same rule (its arrays are that long)."""
+    from trajhf_rl.data.profiles import ProfileError, ScenarioSuite, StyleProfile
+    from trajhf_rl.envs.closed_loop import end_in_view, profile_rollout
+    from trajhf_rl.modules.planner import load_planner
+
+    merge = ScenarioSuite.load("merge")
+    assert merge.end_in_view_m == 90.0 and ScenarioSuite.load("highway").end_in_view_m is None
+    p = load_planner(tiny_planner_dir)
+    env = ClosedLoopEpisode(p.schema, "merge", duration_s=60.0)
+    log = drive_episode(p, env, seed=1, k=2)
+    time_up = log.num_frames - 1 - log.start_frame >= env.duration_frames
+    if not log.collision_any.any() and not time_up:  # then the end came into view, and only at the last frame
+        assert end_in_view(log.ego[-1, 0] + 2.5, 460.0, merge) and not end_in_view(log.ego[-2, 0] + 2.5, 460.0, merge)
+    r = profile_rollout(merge, 1, StyleProfile.load("aggressive"), 600, record=("x", "speed"), stop_at_end=True)
+    assert len(r["x"]) < 600 and end_in_view(r["x"][-1] + 2.5, 460.0, merge)
+    assert not end_in_view(r["x"][-2] + 2.5, 460.0, merge)
+    full = profile_rollout(merge, 1, StyleProfile.load("aggressive"), 600, record=("x",))
+    assert len(full["x"]) == 600 and np.allclose(full["x"][: len(r["x"])], r["x"])  # the same run, not cut
+    bad = tmp_path / "merge_bad.yaml"
+    bad.write_text("env_id: merge-v0\nend_in_view_m: -1.0\n")
+    with pytest.raises(ProfileError, match=r"merge_bad.yaml: field 'end_in_view_m' = -1.0, expected metres"):
+        ScenarioSuite.load(str(bad))

@@ -298,6 +298,7 @@ class ScenarioSuite:
     scene_stride_s: float = 4.0
     scenes_per_episode: int = 3
     prune: dict | None = None
+    end_in_view_m: float | None = None
 
     @classmethod
     def load(cls, name: str) -> ScenarioSuite:
@@ -317,6 +318,10 @@ class ScenarioSuite:
             raise ProfileError(f"{path}: field 'scenes_per_episode' must be >= 1")
         if int(suite.simulation_frequency) % 2:
             raise ProfileError(f"{path}: field 'simulation_frequency' must be even (scenes are at 2 Hz)")
+        if suite.end_in_view_m is not None and not (
+            isinstance(suite.end_in_view_m, (int, float)) and 0 <= suite.end_in_view_m < 1e4
+        ):
+            raise ProfileError(f"{path}: field 'end_in_view_m' = {suite.end_in_view_m!r}, expected metres in [0, 1e4)")
         return suite
 
     def to_dict(self) -> dict:

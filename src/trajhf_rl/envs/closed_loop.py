@@ -20,6 +20,7 @@ Episodes are seeded: the same seed gives the same traffic, and with a determinis
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -204,6 +205,18 @@ def road_end_x(road) -> float:
     """The largest x of any lane's end on the road: where a road that ends (merge-v0's main road ends at
     x = 460 m) stops being drivable; highway-v0's lanes run 10 km."""
     return float(max(lane.position(lane.length, 0.0)[0] for lane in road.network.lanes_list()))
+
+
+def end_in_view(front_x: float, road_end: float, suite: ScenarioSuite) -> bool:
+    """Whether an episode ends here: the road's end (:func:`road_end_x`) is within the suite's
+    ``end_in_view_m`` ahead of the ego's front (no setting: the front has reached it).
+
+    Examples:
+        >>> merge = ScenarioSuite(name="m", env_id="merge-v0", end_in_view_m=90.0)
+        >>> end_in_view(369.0, 460.0, merge), end_in_view(371.0, 460.0, merge)
+        (False, True)
+    """
+    return front_x + float(suite.end_in_view_m or 0.0) >= road_end
 
 
 def _leader_headway(road, ego, max_gap: float = 100.0) -> float:
@@ -412,8 +425,8 @@ class ClosedLoopEpisode:
     def step(self, plan) -> TensorDict | None:
         """Track ``plan`` ([L, >=2] ego-frame poses at 0.5 s, metres) until the next replan.
 
-        Returns the next scene [1], or None when the episode ended (time up, a collision, or the ego's
-        front reached the end of a road that ends, :func:`road_end_x`).
+        Returns the next scene [1], or None when the episode ended (time up, a collision, or the end of a
+        road that ends came into view: :func:`end_in_view`).
         """
         if self.done:
             raise RuntimeError("step() on a finished episode; call reset(seed)")
@@ -427,7 +440,7 @@ class ClosedLoopEpisode:
         for i in range(self.replan_every):
             e.action = self.tracker.command(e.position, float(e.heading), float(e.speed), i * self.dt, self.dt)
             self._advance()
-            at_end = e.position[0] + 0.5 * e.LENGTH >= self.road_end  # the road ends (merge): the episode too
+            at_end = end_in_view(e.position[0] + 0.5 * e.LENGTH, self.road_end, self.suite)  # merge: the road ends
             if e.crashed or at_end or self.frame - self.start_frame >= self.duration_frames:
                 self.done = True
                 break
@@ -475,6 +488,7 @@ def profile_rollout(
     warmup: StyleProfile | None = None,
     switch_frame: int = 0,
     record: tuple[str, ...] = ("x", "speed", "headway", "lane", "offroad"),
+    stop_at_end: bool = False,
 ) -> dict[str, np.ndarray]:
     """An IDM/MOBIL profile driving the seeded episode: per frame ``x``, ``speed``, ``headway``,
     ``lane`` [frames] (the lane index on the road segment, as :class:`EpisodeLog`'s) and ``offroad``
@@ -485,7 +499,9 @@ def profile_rollout(
     With ``warmup``, that profile drives the first ``switch_frame`` frames and ``profile`` takes
     over from there (the closed-loop episode's warm-up, then the style's driver in the planner's
     place): the closed-loop style oracle compares a planner with it on the same traffic. After a
-    crash the ego is held (position, speed 0, headway NaN).
+    crash the ego is held (position, speed 0, headway NaN). ``stop_at_end``: the run ends, as a
+    planner's episode does, at the first frame where the road's end is in view (:func:`end_in_view`);
+    the arrays are that long.
 
     Examples:
         >>> suite = ScenarioSuite.load("highway")  # doctest: +SKIP
@@ -508,6 +524,7 @@ def profile_rollout(
     if "offroad" in record:
         out["offroad"] = np.zeros(frames, bool)
     fork = warmup is not None and switch_frame > 0
+    end = road_end_x(road) if stop_at_end else math.inf
     for f in range(frames):
         if f > 0 and not ego.crashed:
             road.act()
@@ -526,6 +543,9 @@ def profile_rollout(
         if fork and f == switch_frame:  # from this frame's action on (the planner's first): the profile drives,
             ego.__class__ = profile.vehicle_class()  # the same fork as the switch episodes' styled futures
             ego.target_speed = profile.target_speed
+        if f > switch_frame and end_in_view(ego.position[0] + 0.5 * ego.LENGTH, end, suite):
+            out = {k: v[: f + 1] for k, v in out.items()}  # the planner's episode would end here too
+            break
     env.close()
     return out
 

@@ -222,7 +222,13 @@ def _profile_task(args: tuple) -> dict:
     start = int(round(suite.warmup_s * freq))
     frames = start + int(round(duration_s * freq)) + 1
     r = profile_rollout(
-        suite, seed, StyleProfile.load(profile), frames, warmup=StyleProfile.load(warmup), switch_frame=start
+        suite,
+        seed,
+        StyleProfile.load(profile),
+        frames,
+        warmup=StyleProfile.load(warmup),
+        switch_frame=start,
+        stop_at_end=True,  # where a planner's episode on a road that ends would end too
     )
     return {
         "seed": seed,

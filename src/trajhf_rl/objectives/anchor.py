@@ -82,15 +82,18 @@ class ReferenceAnchor(nn.Module):
         p = self.planner
         dev = next(p.parameters()).device
         scenes = scenes.to(dev)
+        cond = p.encode(scenes)  # the current conditions, for the chain (detached) and the KL
         with torch.no_grad():
-            chain = p.sample(scenes, 1, generator=self.generator, std_floor=self.std_floor, return_chain=True)
+            chain = p.sample(
+                scenes, 1, generator=self.generator, std_floor=self.std_floor, return_chain=True, cond=cond.detach()
+            )
             chain = chain.get("chain")[:, :, :-1]  # [B, 1, T, L, 2]: the states x_T .. x_1
         b, _, T, L, _ = chain.shape  # noqa: N806
         x_t = chain.reshape(b, T, L, 2)  # the T states of a scene as its K axis
         t = torch.arange(T, 0, -1, device=dev).expand(b, T)
-        with torch.no_grad(), self.ref_params.to_module(p):
+        with torch.no_grad(), self.ref_params.to_module(p):  # the reference's own conditions (its encoder)
             ref_mean, _ = p.step_distribution(x_t, t, p.encode(scenes), std_floor=self.std_floor)
-        mean, std = p.step_distribution(x_t, t, p.encode(scenes), std_floor=self.std_floor)
+        mean, std = p.step_distribution(x_t, t, cond, std_floor=self.std_floor)
         kl = ((mean - ref_mean) ** 2 / (2 * std.detach() ** 2)).sum((-1, -2))  # [B, T]
         return kl.mean(-1)
 

@@ -92,7 +92,7 @@ def family_figures(cfg: dict, entries: list[str]) -> dict:
     fc = cfg["frontier"]
     bounds = [float(b) for b in fc["bounds"]]
     out: dict = {"families": {}, "points": {}, "wo_ft": {}}
-    wo_style, wo_nf = [], []
+    wo: dict[str, dict] = {}  # per entry (pipeline instance): its pretrained planner's check-0 test figures
     for family, rows in fc["families"].items():
         fam: dict = {"bounds": {}}
         pts = []
@@ -108,9 +108,7 @@ def family_figures(cfg: dict, entries: list[str]) -> dict:
                         continue
                     runs.setdefault(tag, []).append((entry, sd, checks))
                     pts += [{"row": tag, "entry": entry, "seed": sd, **c} for c in checks]
-                    wo_style.append(checks[0]["test_style"])
-                    if "test_normal_future" in checks[0]:
-                        wo_nf.append(checks[0]["test_normal_future"])
+                    wo.setdefault(entry, checks[0])
         out["points"][family] = pts
         for b in bounds:
             per_row = {}
@@ -138,7 +136,10 @@ def family_figures(cfg: dict, entries: list[str]) -> dict:
             best = min(per_row, key=lambda t: per_row[t]["val_style"]["mean"]) if per_row else None
             fam["bounds"][str(b)] = {"rows": per_row, "chosen": best}
         out["families"][family] = fam
-    out["wo_ft"] = {"test_style": _mean_ci(wo_style), "test_normal_future": _mean_ci(wo_nf)}
+    out["wo_ft"] = {
+        "test_style": _mean_ci([c["test_style"] for c in wo.values()]),
+        "test_normal_future": _mean_ci([c.get("test_normal_future", math.nan) for c in wo.values()]),
+    }
     return out
 
 
@@ -257,7 +258,8 @@ def frontier_lines(cfg: dict, key: tuple[str, str], figs: dict, judged: dict | N
         f"### Trade-off frontier: {target}, {source}",
         "",
         f"w/o FT: style test EM ADE {fmt(wo['test_style'])}, normal-future minADE {fmt(wo['test_normal_future'])} "
-        "(each run's check 0; the mean over the runs). Per run the exported check at a bound is the best style-val "
+        "(check 0 of the runs, one value per pipeline instance; the mean over the instances). Per run the "
+        "exported check at a bound is the best style-val "
         "EM ADE among the checks whose normal-val minADE is within the bound of the run's pretrained planner's; "
         "per family the row with the best mean style-val figure is chosen. Test figures: mean ± 95 % t-interval "
         "over every run (seeds x pipeline instances).",

@@ -20,8 +20,9 @@ style: aggressive                   # the target style: picks the pipeline folde
 safety:                             # weights of the plan-level safety terms: r = r_style + sum_i w_i (s_i - 1), 0 leaves
   collision: 0.0                    # a term out (docs/safety.md): at-fault overlap with the agents at constant velocity,
   drivable_area: 0.0                # a corner of the ego off every lane, time to collision under 0.3/0.6/0.9 s,
-  ttc: 0.0                          # NAVSIM comfort bounds on the plan
-  comfort: 0.0
+  ttc: 0.0                          # NAVSIM comfort bounds on the plan, and the safe following distance (the look
+  comfort: 0.0                      # past the plan's horizon: at every waypoint the distance to react and brake down
+  safe_distance: 0.0                # to the leader's speed is free; the selection's safe_distance check)
 train:                              # the optimiser of every objective
   lr: 1.0e-4
   betas: [0.9, 0.999]               # Adam's (momentum, second moment); a lower momentum damps the oscillation of the

@@ -232,6 +232,7 @@ class SafetyWeights:
     drivable_area: float = GE0()
     ttc: float = GE0()
     comfort: float = GE0()
+    safe_distance: float = GE0()
 
 
 @dataclass

@@ -1,12 +1,14 @@
 """Closed-loop style figures over finetune seeds: does a style-finetuned planner drive, and in its style?
 
 Every planner (the pretrained one and, per style, the finetuned runs of several seeds) drives the
-same seeded highway-env episodes (docs/closed_loop.md). Per seed: PDMS and its parts, the at-fault
+same seeded highway-env episodes (docs/closed_loop.md), the test seeds by default, each as its
+checkpoint loads (``--safety-select`` / ``--bare`` force the selection on or off), against w/o FT
+driven the same way. Per seed: PDMS and its parts, the at-fault
 collision and off-road rates, and the closed-loop style oracle against the pretrained planner
 (mean speed and median headway differences, the share of episodes that move toward the style's
-IDM/MOBIL profile). Then the mean over seeds with a 95 % Student-t interval, and each target of the
-closed-loop issue checked against it (aggressive: +1.0 m/s, headway -0.3 s, collisions and
-off-road <= 2 %, PDMS >= 0.95; defensive: slower, longer headways, no collision, PDMS >= 0.90).
+IDM/MOBIL profile). Then the mean over seeds with a 95 % Student-t interval, the rates pooled over
+every episode with 95 % Wilson intervals, and each target of ``trajhf_rl.experiments.targets``
+checked against them.
 
 Several experiment rows (``--tags rl_alone sl ppo dpo``: the closed-loop table per objective) and
 planners from anywhere (``--planner NAME=STYLE=PATH``, e.g. a pilot finetune; ``NAME`` groups the
@@ -52,7 +54,20 @@ def main(argv: list[str] | None = None) -> dict:
         nargs="+",
         default=[],
         metavar="NAME",
-        help="planners (names, group names, or 'all') that drive with safety selection of their samples",
+        help="planners (names, group names, or 'all') that drive with safety selection of their samples, "
+        "whatever their checkpoints say (the others drive as they load)",
+    )
+    ap.add_argument(
+        "--bare",
+        nargs="+",
+        default=[],
+        metavar="NAME",
+        help="planners (names, group names, or 'all') that drive without safety selection",
+    )
+    ap.add_argument(
+        "--seeds-set",
+        default="test",
+        help="the episode seeds: test (500000 ..: the published figures'), tuning (0 ..) or a first seed",
     )
     ap.add_argument("--styles", nargs="+", default=["aggressive", "defensive"])
     ap.add_argument("--seeds", type=int, default=3)
@@ -82,6 +97,7 @@ def main(argv: list[str] | None = None) -> dict:
             args.pretrained, args.runs, args.tags, args.styles, args.seeds, args.planner
         )
         selected = select_planners(args.safety_select, ckpts, groups)
+        bare = select_planners(args.bare, ckpts, groups)
     except ValueError as e:
         raise SystemExit(str(e)) from None
     res = styles_closed_loop(
@@ -97,6 +113,8 @@ def main(argv: list[str] | None = None) -> dict:
         workers=args.workers,
         cache=args.cache,
         until_end_in_view_m=args.until_end_in_view,
+        bare=bare,
+        seeds=int(args.seeds_set) if args.seeds_set.isdigit() else args.seeds_set,
     )
     res["tags"], res["seeds"] = args.tags, args.seeds
     others = [p.split("=", 1)[0] for p in args.planner]

@@ -18,9 +18,8 @@ import json
 import sys
 from pathlib import Path
 
-from trajhf_rl.evaluation.closed_loop_eval import seed_figures
 from trajhf_rl.experiments import ci95
-from trajhf_rl.experiments.targets import TARGETS, check_targets
+from trajhf_rl.experiments.targets import TARGETS, check_targets, group_figures
 
 WO_FT = "w/o FT"
 
@@ -37,17 +36,17 @@ def targets_table(res: dict, style: str, ci95) -> list[str]:
     targets = TARGETS.get(style)
     if not targets:
         raise SystemExit(f"no closed-loop targets for style {style!r} (known: {sorted(TARGETS)})")
-    head = "| row | seeds | " + " | ".join(t[3] for t in targets) + " | all met |"
+    head = "| row | seeds | " + " | ".join(t[4] for t in targets) + " | all met |"
     lines = [head, "|" + "---|" * (len(targets) + 3)]
     for tag, names in res["groups"].items():
-        checks = check_targets(seed_figures(res, names, ci95), style)
+        checks = check_targets(group_figures(res, names, ci95), style)
         cells = []
         for c in checks:
             if not c["measured"]:  # no oracle for this planner, or no value
                 cells.append("- not measured")
                 continue
-            m, h = c["mean"], c["ci95"]
-            shown = f"{m:.3f}" if h != h else f"{m:.3f} ± {h:.3f}"  # one seed: no interval
+            m, h = c["value"], c["ci95"]
+            shown = f"{m:.3f}" if h != h or c["kind"] not in ("mean", "seeds", "interval") else f"{m:.3f} ± {h:.3f}"
             cells.append(f"{shown} {'met' if c['met'] else 'not met'}")
         ok = all(c["met"] for c in checks)
         lines.append(

@@ -24,13 +24,12 @@ from trajhf_rl.evaluation.closed_loop_eval import (
     closed_loop_table,
     compare_closed_loop,
     profile_summary,
-    seed_figures,
     style_oracle,
     style_table,
 )
 from trajhf_rl.evaluation.pdms import summarize
 from trajhf_rl.evaluation.stats import ci95
-from trajhf_rl.experiments.targets import check_targets
+from trajhf_rl.experiments.targets import check_targets, group_figures
 
 WO_FT = "w/o FT"
 
@@ -196,32 +195,45 @@ def styles_closed_loop(
     workers: int,
     cache: str | None = None,
     until_end_in_view_m: float | None = None,
+    bare: set[str] = frozenset(),
+    seeds: str | int = "test",
 ) -> dict:
-    """Drive every planner, optionally rescore until the road's end is in view, and add per group the
-    figures over its seeds and the targets checked (``res["by_style"]``). A planner driven with safety
-    selection is measured against w/o FT driven the same way (``w/o FT + safety selection``, added when
-    any planner is selected), the others against w/o FT."""
+    """Drive every planner on the ``seeds`` episode set, optionally rescore until the road's end is in
+    view, and add per group the figures over its seeds and the targets checked (``res["by_style"]``).
+
+    Each planner drives as its checkpoint loads, with the safety selection forced on for ``selected``
+    and off for ``bare``. A planner that drives with the selection is measured against w/o FT driven
+    the same way (``w/o FT + safety selection``, added when any planner drives with it), the others
+    against w/o FT."""
+    from trajhf_rl.evaluation.closed_loop_eval import effective_selection, episode_seed
+
+    overrides = {**dict.fromkeys(selected, True), **dict.fromkeys(bare, False)}
     checkpoints = dict(checkpoints)
-    if selected:
+    driving = {n for n, p in checkpoints.items() if n != WO_FT and effective_selection(p, overrides.get(n))}
+    if driving:
         checkpoints[SELECTED_BASE] = checkpoints[WO_FT]
-        selected = {*selected, SELECTED_BASE}
-    bases = {n: SELECTED_BASE if n in selected else WO_FT for n in targets}
+        overrides[SELECTED_BASE] = True
+    overrides.setdefault(WO_FT, False)
+    bases = {n: SELECTED_BASE if n in driving else WO_FT for n in targets}
     res, runs, profiles = compare_closed_loop(
         checkpoints,
-        safety_select={n: n in selected for n in checkpoints},  # explicit: bare unless selected
+        safety_select=overrides,
         style=targets,
         baseline=bases,
         episodes=episodes,
         suite=suite,
         duration_s=duration_s,
+        seed=episode_seed(seeds),
         workers=workers,
         cache_dir=cache,
     )
+    res["seeds"] = seeds
+    selected = driving | ({SELECTED_BASE} if driving else set())
     if until_end_in_view_m is not None:
         rescore_until_end_in_view(res, runs, profiles, road_end(suite), until_end_in_view_m, WO_FT)
     by_style: dict = {}
     for (style, tag), names in groups.items():
-        figs = seed_figures(res, names, ci95)
+        figs = group_figures(res, names, ci95)
         if (style, tag) in planner_groups:
             key = tag  # a --planner group: its own name
         else:

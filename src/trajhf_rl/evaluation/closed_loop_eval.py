@@ -688,6 +688,10 @@ SEED_SUMMARY_KEYS = (
 SEED_ORACLE_KEYS = (
     "delta_speed",
     "delta_headway",
+    "style_delta_speed",
+    "style_delta_headway",
+    "baseline_lane_changes",
+    "style_lane_changes",
     "toward_speed",
     "toward_headway",
     "toward_both",

@@ -125,8 +125,9 @@ def _n(v: float | None, digits: int = 3) -> str:
 
 
 def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]:
-    """The closed-loop table of the rows (mean over seeds, 95 % interval) beside w/o FT."""
-    from trajhf_rl.evaluation.closed_loop_eval import seed_figures
+    """The closed-loop table of the rows (mean over seeds, 95 % interval; rates pooled with Wilson
+    intervals), each against its baseline and beside the profile's move."""
+    from trajhf_rl.experiments.targets import group_figures
 
     _, target = style_entry(cfg, style)
     wo = res["planners"][WO_FT]["summary"]
@@ -142,22 +143,34 @@ def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]
             for n, p in res["style"]["profiles"].items()
         )
         + ". Each row is the mean over the seeds it drives (`seeds`: every seed of the row, or the first N "
-        "of a row in `closed_loop.seeds`) with a 95 % interval.",
+        "of a row in `closed_loop.seeds`) with a 95 % t-interval; the at-fault collision and off-road rates "
+        "are pooled over every episode of the row's seeds, with their counts and 95 % Wilson intervals. "
+        "Each row's style figures are against its baseline (w/o FT driven the same way), the profile's move "
+        "from that baseline beside them.",
         "",
-        "| model | seeds | PDMS | DAC | at-fault collision rate | off-road rate | mean speed - w/o FT (m/s) "
-        "| median headway - w/o FT (s) | lane changes / episode | toward the style (speed and headway) "
-        "| toward (all) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| model | baseline | seeds | PDMS | NC | DAC | EP | TTC | C | at-fault collisions [95 % Wilson] | "
+        "off-road [95 % Wilson] | mean speed - baseline (m/s) (profile's) | median headway - baseline (s) "
+        "(profile's) | lane changes / episode (baseline, profile) | toward the style (speed and headway) | "
+        "toward (all) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    oracle = (res.get("style") or {}).get("oracle") or {}
     for tag, names in res["groups"].items():
-        f = seed_figures(res, names, ci95)
+        f = group_figures(res, names, ci95)
 
         def c(key, d=3, f=f):
             return fmt(f.get(key), d)
 
+        def rate(key, f=f):
+            p = f[key]["pooled"]
+            return f"{p['count']}/{p['episodes']} = {p['rate']:.3f} [{p['low']:.3f}, {p['high']:.3f}]"
+
+        base = oracle.get(names[0], {}).get("baseline", "-")
         lines.append(
-            f"| {closed_loop_row_name(cfg, tag)} | {len(names)} | {c('pdms')} | {c('dac')} | {c('collision_rate')} | "
-            f"{c('offroad_rate')} | {c('delta_speed', 2)} | {c('delta_headway', 2)} | {c('lane_changes', 2)} | "
-            f"{c('toward_both', 2)} | {c('toward_all', 2)} |"
+            f"| {closed_loop_row_name(cfg, tag)} | {base} | {len(names)} | {c('pdms')} | {c('nc')} | {c('dac')} | "
+            f"{c('ep')} | {c('ttc')} | {c('c')} | {rate('collision_rate')} | {rate('offroad_rate')} | "
+            f"{c('delta_speed', 2)} ({c('style_delta_speed', 2)}) | {c('delta_headway', 2)} "
+            f"({c('style_delta_headway', 2)}) | {c('lane_changes', 2)} ({c('baseline_lane_changes', 2)}, "
+            f"{c('style_lane_changes', 2)}) | {c('toward_both', 2)} | {c('toward_all', 2)} |"
         )
     return lines

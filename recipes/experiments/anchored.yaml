@@ -46,6 +46,8 @@ closed_loop:
   rows: []                          # the closed-loop tables are the closed-loop experiment's (results.yaml)
   safety_select: []
   seeds: {}
+  suite_rows: null
+  episode_seeds: test
   episodes: 0
   duration_s: 20.0
   suites: []

@@ -22,16 +22,24 @@ from trajhf_rl.experiments.tables import fmt
 SELECT = "+select"  # the closed-loop group suffix of a row driven with safety selection of its samples
 
 
-def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[str, list[str]], list[str]]:
+def closed_loop_planners(
+    cfg: dict, style: str, suite: str | None = None
+) -> tuple[dict[str, str], dict[str, list[str]], list[str]]:
     """The planners the closed-loop section drives for ``style``: w/o FT and every seed of each row in
-    ``closed_loop.rows`` (the first N of them for a row in ``closed_loop.seeds``, {row: N}; a ``last_of``
+    ``closed_loop.rows`` (on ``suite``: those of ``closed_loop.suite_rows[suite]`` when it names the
+    suite; the first N seeds for a row in ``closed_loop.seeds``, {row: N}; a ``last_of``
     row: its source runs' ``last_model/``), and again with safety
     selection of their samples each row of ``closed_loop.safety_select`` (``wo_ft``: the pretrained
     planner), as ``({name: checkpoint}, {row tag (+select): [names]}, [names with selection])``."""
     base, _ = style_entry(cfg, style)
     ckpts, groups = {WO_FT: str(base / "pretrain" / "model")}, {}
-    seeds = cfg["closed_loop"].get("seeds") or {}
-    for tag in cfg["closed_loop"]["rows"]:
+    clc = cfg["closed_loop"]
+    seeds = clc.get("seeds") or {}
+    rows = list(clc["rows"])
+    only = (clc.get("suite_rows") or {}).get(suite)
+    if only is not None:
+        rows = [t for t in rows if t in only]
+    for tag in rows:
         if tag not in cfg["rows"]:  # a row this experiment does not run (rows overridden)
             continue
         r = row_spec(cfg, tag)
@@ -44,7 +52,7 @@ def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[st
             ckpts[name] = str(run / ("last_model" if src else "model"))
             groups.setdefault(tag, []).append(name)
     selected = []
-    for tag in cfg["closed_loop"].get("safety_select") or []:
+    for tag in clc.get("safety_select") or []:
         if tag == "wo_ft":
             name = f"{WO_FT} + safety selection"
             ckpts[name] = ckpts[WO_FT]
@@ -78,7 +86,7 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
 
     clc = cfg["closed_loop"]
     base, target = style_entry(cfg, style)
-    ckpts, groups, selected = closed_loop_planners(cfg, style)
+    ckpts, groups, selected = closed_loop_planners(cfg, style, suite)
     weights = {
         n: hashlib.sha256((Path(p) / "model.safetensors").read_bytes()).hexdigest()[:16] for n, p in ckpts.items()
     }

@@ -99,8 +99,16 @@ def row_spec(cfg: dict, tag: str) -> dict:
     }
 
 
-# docs/safety.md: rounds, closed-loop episodes a round, passing states kept, batch share, episode seconds
-ROUNDS_DEFAULTS = {"rounds": 2, "episodes": 100, "keep_passing": 0.15, "share": 0.5, "duration_s": 20.0}
+# docs/safety.md: rounds, closed-loop episodes a round, passing states kept, batch share, episode seconds,
+# the safety terms' weights (None: the safety-rounds command's, collision 2, TTC 1, drivable area 1)
+ROUNDS_DEFAULTS = {
+    "rounds": 2,
+    "episodes": 100,
+    "keep_passing": 0.15,
+    "share": 0.5,
+    "duration_s": 20.0,
+    "weights": None,
+}
 
 
 def rounds_of(cfg: dict, tag: str) -> str | None:
@@ -345,7 +353,10 @@ def run_rounds(cfg: dict, job: dict) -> dict:
     cmd = [sys.executable, "-m", "trajhf_rl.cli", "safety-rounds", "--base", str(base_dir / "model")]
     cmd += ["--out", str(out / "rounds"), "--rounds", str(rc["rounds"]), "--episodes", str(rc["episodes"])]
     cmd += ["--keep-passing", str(rc["keep_passing"]), "--share", str(rc["share"]), "--duration", str(rc["duration_s"])]
-    cmd += ["--workers", "1", "--quiet", *fa]
+    cmd += ["--workers", "1", "--quiet"]
+    for term, w in (rc.get("weights") or {}).items():  # the rounds' safety weights (default: the CLI's)
+        cmd += ["--weight", f"{term}={w}"]
+    cmd += fa
     t0 = time.perf_counter()
     with open(out / "stdout.log", "w") as log:
         r = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT)

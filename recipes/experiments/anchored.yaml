@@ -22,13 +22,17 @@ records: null                       # e.g. docs/results/records/anchored
 rl:                                 # every run: the pipeline's finetune recipe, then these
   select.max_ratio: 1.2             # the exported weights: the best style-val check within 1.2x normal-val minADE
   select.test_figures: true         # every check also records the test figures (the frontier's points)
-rows:                               # in the order they run (the main comparison first)
+rows:                               # in the order they run (the main comparison first); the SL and DPO anchors span
+                                    # 0.01-0.4: at 0.4 and 4 SL barely left the pretrained planner on validation
   rl_a04: {name: DPGRPO alpha 0.4, objective: grpo, set: {grpo.alpha: 0.4}}
-  sl_1e4_w4: {name: anchored SL lr 1e-4 w 4, objective: sl, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 4.0}}
+  sl_1e4_w004: {name: anchored SL lr 1e-4 w 0.04, objective: sl, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.04}}
+  sl_1e4_w001: {name: anchored SL lr 1e-4 w 0.01, objective: sl, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.01}}
   sl_1e4_w04: {name: anchored SL lr 1e-4 w 0.4, objective: sl, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.4}}
-  sl_3e4_w4: {name: anchored SL lr 3e-4 w 4, objective: sl, set: {offline.steps: 80, train.lr: 3.0e-4, offline.anchor_scenes: 16, offline.anchor_weight: 4.0}}
+  sl_3e4_w004: {name: anchored SL lr 3e-4 w 0.04, objective: sl, set: {offline.steps: 80, train.lr: 3.0e-4, offline.anchor_scenes: 16, offline.anchor_weight: 0.04}}
+  sl_3e4_w001: {name: anchored SL lr 3e-4 w 0.01, objective: sl, set: {offline.steps: 80, train.lr: 3.0e-4, offline.anchor_scenes: 16, offline.anchor_weight: 0.01}}
   sl_3e4_w04: {name: anchored SL lr 3e-4 w 0.4, objective: sl, set: {offline.steps: 80, train.lr: 3.0e-4, offline.anchor_scenes: 16, offline.anchor_weight: 0.4}}
   ppo: {name: PPO, objective: ppo}
+  dpo_w004: {name: anchored DPO w 0.04, objective: dpo, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.04}}
   dpo_w04: {name: anchored DPO w 0.4, objective: dpo, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.4}}
   rl_a10: {name: DPGRPO alpha 1.0, objective: grpo, set: {grpo.alpha: 1.0}}
   rl_a02: {name: DPGRPO alpha 0.2, objective: grpo, set: {grpo.alpha: 0.2}}
@@ -37,11 +41,12 @@ frontier:
   bounds: [1.2, 1.5]                # normal-future retention bounds of the table (validation chooses; test reports)
   families:
     DPGRPO: [rl_a02, rl_a04, rl_a10]
-    anchored SL: [sl_1e4_w04, sl_1e4_w4, sl_3e4_w04, sl_3e4_w4]
+    anchored SL: [sl_1e4_w001, sl_1e4_w004, sl_1e4_w04, sl_3e4_w001, sl_3e4_w004, sl_3e4_w04]
     PPO: [ppo]
-    anchored DPO: [dpo_w04]
+    anchored DPO: [dpo_w004, dpo_w04]
   versus: [DPGRPO, anchored SL]     # the verdict: does the first beat the second by more than both half-widths
-  direct: [rl_a04, sl_1e4_w4]       # the direct judgment: these rows' exported planners on the same scenes
+  direct: [rl_a04, sl_1e4_w004]     # the direct judgment: these rows' exported planners on the same scenes (fixed
+                                    # before the runs: the pipeline's alpha, the middle of the SL grid)
 closed_loop:
   rows: []                          # the closed-loop tables are the closed-loop experiment's (results.yaml)
   safety_select: []

@@ -144,6 +144,33 @@ def test_pipeline_source_errors(tmp_path):
         )
 
 
+def test_commonroad_dir_takes_a_list_of_folders(tmp_path, ngsim_dir):
+    """``commonroad_dir`` as a list: the recordings of every folder are parsed (the default names both
+    NGSIM folders); a missing folder in the list is refused by name."""
+    import json
+
+    import pytest
+
+    folders = []
+    for name in ("USA_US101-4_1_T-1.xml", "USA_Peach-3_1_T-1.xml"):
+        f = tmp_path / name.split("_")[1]
+        f.mkdir()
+        (f / name).symlink_to(ngsim_dir / name)
+        folders.append(f)
+    common = ["style=aggressive", "source=commonroad", "until=data", *TINY]
+    with pytest.raises(FileNotFoundError, match=r"commonroad_dir: .*missing is not a folder"):
+        _recipe().run_pipeline(
+            [f"out={tmp_path / 'bad'}", f"commonroad_dir=[{folders[0]}, {tmp_path / 'missing'}]", *common]
+        )
+    one = tmp_path / "one"
+    _recipe().run_pipeline([f"out={one}", f"commonroad_dir={folders[0]}", *common])
+    both = tmp_path / "both"
+    _recipe().run_pipeline([f"out={both}", f"commonroad_dir=[{folders[0]}, {folders[1]}]", *common])
+    n_one = json.loads((one / "data" / "recorded" / "card.json").read_text())["num_scenes"]
+    n_both = json.loads((both / "data" / "recorded" / "card.json").read_text())["num_scenes"]
+    assert 0 < n_one < n_both
+
+
 def test_commonroad_pipeline_pretrains_on_normal_driving(tmp_path, ngsim_dir):
     """The data stage of source=commonroad: the recordings, their normal driving as the pretraining
     set and normal split; a bad data.commonroad_pretrain is refused by name."""

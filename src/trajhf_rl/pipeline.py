@@ -346,6 +346,23 @@ def run_pipeline(cfg: Mapping | Sequence[str] | None = None) -> dict:
             b.stop()
 
 
+def commonroad_folders(cfg: dict) -> list[Path]:
+    """The folders of CommonRoad XML files that ``source=commonroad`` reads: ``commonroad_dir``, one
+    folder or a list of them (e.g. both NGSIM folders); a missing one is refused by name.
+
+    >>> commonroad_folders({"commonroad_dir": [".", "."]}) == [Path("."), Path(".")]
+    True
+    """
+    given = cfg["commonroad_dir"]
+    folders = [Path(str(f)) for f in ([given] if isinstance(given, (str, Path)) else given)]
+    if not folders:
+        raise ValueError("commonroad_dir: an empty list; give one folder of CommonRoad XML files or a list of them")
+    for folder in folders:
+        if not folder.is_dir():
+            raise FileNotFoundError(f"commonroad_dir: {folder} is not a folder of CommonRoad XML files")
+    return folders
+
+
 def _data_stage(cfg: dict, d: Path, beside: list[_Beside], log: dict) -> None:
     """The data stage: recorded driving (source=commonroad) or the highway-env splits (mixture, style,
     normal), the style and normal splits beside pretraining when ``parallel``."""
@@ -357,10 +374,7 @@ def _data_stage(cfg: dict, d: Path, beside: list[_Beside], log: dict) -> None:
         # mine the style from all recorded driving; pretrain (data.commonroad_pretrain) on its normal driving,
         # the scenes no style's rules select (the counterpart of the highway normal profile), or on all of it
         if not (d / "recorded" / "card.json").exists():
-            folder = Path(cfg["commonroad_dir"])
-            if not folder.is_dir():
-                raise FileNotFoundError(f"commonroad_dir: {folder} is not a folder of CommonRoad XML files")
-            stages.commonroad_dataset([folder], d / "recorded", stride_s=0.5, progress=progress)
+            stages.commonroad_dataset(commonroad_folders(cfg), d / "recorded", stride_s=0.5, progress=progress)
         pre_set = str(dc.get("commonroad_pretrain", "normal"))
         if pre_set not in ("normal", "all"):
             raise ValueError(f"data.commonroad_pretrain must be 'normal' or 'all', got {pre_set!r}")

@@ -18,7 +18,7 @@ amp: none                           # every training stage: none | bf16
 logger: csv                         # every training stage: csv | tensorboard | wandb | mlflow | trackio
 progress: true                      # the stages' progress bars (false: one line per stage)
 source: highway                     # highway (generated) | commonroad (recorded driving, e.g. NGSIM)
-commonroad_dir: ../shared/data/ngsim-commonroad   # for source=commonroad: a folder of CommonRoad XML files
+commonroad_dir: [../shared/data/ngsim-commonroad, ../shared/data/ngsim-commonroad-more]  # source=commonroad: folders of CommonRoad XML
 data:
   setting: switch                   # switch: the paper's setting (docs/pipeline.md): the pretraining set mixes
                                     # normal driving (70 %) with scenes whose ego drives normal through the history

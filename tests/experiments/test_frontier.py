@@ -24,6 +24,18 @@ def test_the_exported_check_reads_validation_only():
     assert [c["test_ratio"] for c in r] == pytest.approx([1.0, 1.1, 1.5])
 
 
+def test_recorded_driving_retention_is_the_normal_test_split():
+    """Without a counterfactual future (recorded driving) the test ratio is the normal-driving test
+    split's minADE to check 0's; with both, the normal-future figure is the one used."""
+    recorded = [{k: v for k, v in c.items() if k != "test_normal_future"} for c in CHECKS]
+    for c, n in zip(recorded, (0.5, 0.6, 1.0), strict=True):
+        c["test_normal"] = n
+    assert [c["test_ratio"] for c in with_ratios(recorded)] == pytest.approx([1.0, 1.2, 2.0])
+    both = [{**c, "test_normal": n} for c, n in zip(CHECKS, (0.5, 0.6, 1.0), strict=True)]
+    assert [c["test_ratio"] for c in with_ratios(both)] == pytest.approx([1.0, 1.1, 1.5])
+    assert "test_ratio" not in with_ratios([{"iteration": 0, "style": 5.0, "normal": 1.0, "test_style": 5.2}])[0]
+
+
 def _fam(name, mean, ci):
     return {"bounds": {"1.2": {"chosen": "x", "rows": {"x": {"name": name, "test_style": {"mean": mean, "ci95": ci}}}}}}
 

@@ -328,4 +328,6 @@ def test_selection_test_figures_are_recorded_never_selected_by(setup, tmp_path):
     for a, b in zip(plain["checks"], withtest["checks"], strict=True):
         assert a["style"] == pytest.approx(b["style"]) and a["normal"] == pytest.approx(b["normal"])
         assert "test_style" not in a and b["test_style"] > 0
+        # the tiny data's style scenes carry no counterfactual: the normal dataset's test split stands in
+        assert "test_normal_future" not in b and b["test_normal"] > 0
     assert len({c["test_style"] for c in withtest["checks"]}) > 1  # the weights moved between checks

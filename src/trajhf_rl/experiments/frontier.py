@@ -45,15 +45,31 @@ def chosen_check(checks: list[dict], bound: float) -> dict:
     return min(ok, key=lambda c: (c["style"], c["iteration"]))
 
 
+# the test figure of normal retention, in order of preference: the style scenes' normal counterfactual
+# future (generated data), else the normal-driving test split (recorded driving has no counterfactual)
+RETENTION_KEYS = {"test_normal_future": "normal-future minADE", "test_normal": "normal-driving test minADE"}
+
+
+def retention_key(checks: list[dict]) -> str | None:
+    """The key of ``RETENTION_KEYS`` the run's check 0 carries (None: neither).
+
+    >>> retention_key([{"test_normal": 0.5}]), retention_key([{"test_normal_future": 1.0, "test_normal": 0.5}])
+    ('test_normal', 'test_normal_future')
+    """
+    return next((k for k in RETENTION_KEYS if checks and checks[0].get(k)), None)
+
+
 def with_ratios(checks: list[dict]) -> list[dict]:
-    """The checks with ``normal_ratio`` (val) and ``test_ratio`` (normal-future minADE) to check 0's."""
+    """The checks with ``normal_ratio`` (val) and ``test_ratio`` (the test retention figure,
+    ``RETENTION_KEYS``) to check 0's."""
     c0 = checks[0]
+    key = retention_key(checks)
     out = []
     for c in checks:
         r = dict(c)
         r["normal_ratio"] = c["normal"] / c0["normal"] if c0["normal"] > 0 else math.nan
-        if c.get("test_normal_future") is not None and c0.get("test_normal_future"):
-            r["test_ratio"] = c["test_normal_future"] / c0["test_normal_future"]
+        if key and c.get(key) is not None:
+            r["test_ratio"] = c[key] / c0[key]
         out.append(r)
     return out
 
@@ -136,9 +152,11 @@ def family_figures(cfg: dict, entries: list[str]) -> dict:
             best = min(per_row, key=lambda t: per_row[t]["val_style"]["mean"]) if per_row else None
             fam["bounds"][str(b)] = {"rows": per_row, "chosen": best}
         out["families"][family] = fam
+    key = next((k for k in RETENTION_KEYS if any(c.get(k) for c in wo.values())), "test_normal_future")
+    out["retention"] = RETENTION_KEYS[key]
     out["wo_ft"] = {
         "test_style": _mean_ci([c["test_style"] for c in wo.values()]),
-        "test_normal_future": _mean_ci([c.get("test_normal_future", math.nan) for c in wo.values()]),
+        "test_normal": _mean_ci([c.get(key, math.nan) for c in wo.values()]),
     }
     return out
 
@@ -240,7 +258,7 @@ def frontier_plot(figs: dict, title: str, path: Path, bounds: list[float]) -> Pa
     ax.axhline(wo, color="grey", linewidth=1, label="w/o FT")
     for b in bounds:
         ax.axvline(b, color="grey", linestyle="--", linewidth=1)
-    ax.set_xlabel("normal-future minADE / the run's pretrained planner's (test split)")
+    ax.set_xlabel(f"{figs.get('retention', 'normal-future minADE')} / the run's pretrained planner's (test split)")
     ax.set_ylabel("style EM ADE, test split (m)")
     ax.set_title(title + " (large markers: the row chosen on validation; o: first bound, s: second)", fontsize=9)
     ax.legend(fontsize=7)
@@ -257,7 +275,7 @@ def frontier_lines(cfg: dict, key: tuple[str, str], figs: dict, judged: dict | N
     lines = [
         f"### Trade-off frontier: {target}, {source}",
         "",
-        f"w/o FT: style test EM ADE {fmt(wo['test_style'])}, normal-future minADE {fmt(wo['test_normal_future'])} "
+        f"w/o FT: style test EM ADE {fmt(wo['test_style'])}, {figs['retention']} {fmt(wo['test_normal'])} "
         "(check 0 of the runs, one value per pipeline instance; the mean over the instances). Per run the "
         "exported check at a bound is the best style-val "
         "EM ADE among the checks whose normal-val minADE is within the bound of the run's pretrained planner's; "
@@ -269,7 +287,7 @@ def frontier_lines(cfg: dict, key: tuple[str, str], figs: dict, judged: dict | N
         lines += [f"![frontier {target} {source}]({plot})", ""]
     lines += [
         "| family | bound | row (chosen on validation) | runs | style test EM ADE | change vs w/o FT | "
-        "normal-future ratio | rows tried (val EM ADE) |",
+        f"{figs['retention']} ratio | rows tried (val EM ADE) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for family, fam in figs["families"].items():

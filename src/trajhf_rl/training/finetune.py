@@ -175,7 +175,8 @@ def make_selection(cfg: dict, planner, style_val, style_test=None):
     With ``select.test_figures`` each check also records, never to select by, the test split's figures
     (``style_test``, first ``select.max_scenes`` scenes): ``test_style`` (the same metric) and, where the
     scenes carry the normal counterfactual future, ``test_normal_future`` (plain mean minADE against
-    it): one point per check of the trade-off frontier.
+    it), else ``test_normal`` (the normal dataset's test split, plain mean minADE; recorded driving):
+    one point per check of the trade-off frontier.
     """
     sc = cfg["select"]
     every = int(sc["every"])
@@ -214,6 +215,8 @@ def make_selection(cfg: dict, planner, style_val, style_test=None):
         tests["test_style"] = (style_test[:n], metric)
         if PREF.counterfactual in style_test.keys(include_nested=True):
             tests["test_normal_future"] = (counterfactual_scenes(style_test[:n], "select test split"), "min_ade")
+        else:  # recorded driving has no counterfactual: the normal-driving dataset's test split instead
+            tests["test_normal"] = (nds.split("test")[:n], "min_ade")
 
     def figures() -> dict:
         out = {

@@ -190,6 +190,53 @@ def cmd_eval_closed_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_anatomy(args: argparse.Namespace) -> int:
+    import torch
+
+    from trajhf_rl.evaluation.anatomy import anatomy_records, anatomy_summary, collision_anatomy
+    from trajhf_rl.evaluation.closed_loop_eval import episode_seed
+    from trajhf_rl.modules.planner import load_planner
+
+    torch.set_num_threads(args.threads)
+    planner = load_planner(args.checkpoint, safety_select=False if args.bare else None)
+    first = episode_seed(args.seed)
+    eps = collision_anatomy(
+        planner,
+        args.suite,
+        range(first, first + args.episodes),
+        k=args.k,
+        duration_s=args.duration,
+        window_s=args.window,
+        progress=not args.quiet,
+    )
+    summary = anatomy_summary(eps)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(jsonio.dumps({"summary": summary, "episodes": anatomy_records(eps)}, indent=1))
+    if args.json:
+        print(jsonio.dumps(summary))
+        return 0
+    lo, hi = summary["collision_rate_ci95"]
+    print(
+        f"{args.checkpoint} on {args.suite}, {summary['episodes']} episodes from seed {first}: "
+        f"{summary['collisions']} at-fault collisions (95 % Wilson {lo:.1%} - {hi:.1%})"
+    )
+    print(f"  where the car hit was: {summary['kinds']}")
+    print(f"  cause (last {args.window:g} s of replans): {summary['causes']}")
+    print(
+        f"  replans where no sample passed the collision check: {summary['replans_no_passing_sample']} "
+        f"of {summary['replans']}"
+    )
+    for e in eps:
+        if e.collided:
+            r = e.replans[-1]
+            print(
+                f"  seed {e.seed}: t {e.t_collision:.1f} s, {e.kind}, {e.cause}; last replan: speed {r.speed:.1f} m/s, "
+                f"gap {r.gap:.1f} m, leader {r.lead_speed:.1f} m/s, passed {r.passed} of {r.k}"
+            )
+    return 0
+
+
 def add_eval_commands(sub) -> None:
     ev = sub.add_parser("eval", help="evaluate models").add_subparsers(dest="eval_cmd", required=True)
     ep = ev.add_parser("planner", help="open-loop metrics of a planner beside the baselines")
@@ -270,3 +317,20 @@ def add_eval_commands(sub) -> None:
     cl.add_argument("--json", action="store_true")
     cl.add_argument("--quiet", action="store_true")
     cl.set_defaults(func=cmd_eval_closed_loop)
+    an = ev.add_parser(
+        "anatomy",
+        help="why a planner collides in closed loop: what its safety checks saw before each collision (docs/safety.md)",
+    )
+    an.add_argument("--checkpoint", required=True, help="planner checkpoint folder (driven as it loads)")
+    an.add_argument("--bare", action="store_true", help="drive without the checkpoint's safety selection")
+    an.add_argument("--episodes", type=POS_INT, default=50)
+    an.add_argument("--suite", default="highway", help="scenario suite in envs/suites")
+    an.add_argument("--duration", type=POS_FLOAT, default=20.0, help="planner-driven seconds per episode")
+    an.add_argument("--seed", type=_seeds, default="tuning", help="first episode seed, or tuning / test")
+    an.add_argument("--k", type=POS_INT, default=8, help="samples per plan")
+    an.add_argument("--window", type=POS_FLOAT, default=2.0, help="seconds of replans before a collision to classify")
+    an.add_argument("--threads", type=POS_INT, default=1)
+    an.add_argument("--out", default=None, help="a JSON file: the summary and every episode's replans")
+    an.add_argument("--json", action="store_true")
+    an.add_argument("--quiet", action="store_true")
+    an.set_defaults(func=cmd_eval_anatomy)

@@ -743,13 +743,15 @@ def closed_loop_planners(
     the selection, the bare finetuned one against bare w/o FT. Returns ``(planners, baselines,
     safety_select overrides)`` for :func:`closed_loop`.
     """
-    from trajhf_rl.modules.planner import copy_planner, saved_safety_select
+    from trajhf_rl.modules.planner import copy_planner, saved_fallback, saved_safety_select
 
     terms = saved_safety_select(final)
     if not terms:
         return {"w/o FT": pretrained, name: final}, {name: "w/o FT"}, {}
-    copy_planner(pretrained, baseline_dir / "model", safety_select=list(terms))
-    sel, base = f"{name} + safety selection", "w/o FT + safety selection"
+    fallback = saved_fallback(final)
+    copy_planner(pretrained, baseline_dir / "model", safety_select=list(terms), fallback=fallback)
+    how = "safety selection" + (f" ({fallback} fallback)" if fallback else "")
+    sel, base = f"{name} + {how}", f"w/o FT + {how}"
     planners = {base: baseline_dir / "model", sel: final}
     bases, overrides = {sel: base}, {}
     if bool(cc.get("bare_rows", True)):

@@ -207,3 +207,17 @@ def test_copy_planner_sets_the_inference_and_bad_fields_are_named(tmp_path, high
     f.write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match=r"inference.safety_select: safety selection terms \['brakes'\]"):
         load_planner(tmp_path / "base")
+    copy_planner(tmp_path / "pre", tmp_path / "fb", safety_select=True, fallback="brake")
+    assert (
+        load_planner(tmp_path / "fb").fallback == "brake"
+        and load_planner(tmp_path / "fb", safety_select=True).fallback == "brake"
+    )
+    assert not isinstance(load_planner(tmp_path / "fb", safety_select=False), SafetySelectedPlanner)
+    f = tmp_path / "fb" / "config.json"
+    cfg = json.loads(f.read_text())
+    cfg["inference"]["fallback"] = "swerve"
+    f.write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match=r"config.json: field 'inference.fallback' must be one of \['brake'\]"):
+        load_planner(tmp_path / "fb")
+    with pytest.raises(ValueError, match="inference.fallback needs inference.safety_select"):
+        copy_planner(tmp_path / "pre", tmp_path / "bad", safety_select=False, fallback="brake")

@@ -84,3 +84,39 @@ def test_without_a_fully_safe_sample_the_more_important_checks_decide() -> None:
 def test_safety_select_rejects_unknown_checks() -> None:
     with pytest.raises(ValueError, match="safety selection terms"):
         SafetySelectedPlanner(Fixed([straight(1.0)]), terms=("speeding",))
+
+
+def test_braked_paths_keep_the_path_and_brake_at_the_given_rate() -> None:
+    from trajhf_rl.modules.safety_select import braked_paths
+
+    curve = torch.stack([20.0 * T, 0.3 * T**2, torch.zeros_like(T)], -1)
+    b = braked_paths(curve[None, None], torch.tensor([20.0]), decels=(4.0,))[0, 0]
+    # distance along the path by time t: 20 t - 2 t^2 (closed form; at most the sample's own distance)
+    poly = torch.cat([torch.zeros(1, 2), curve[:, :2]])
+    seg = (poly[1:] - poly[:-1]).norm(dim=-1)
+    stopped = torch.minimum(T, torch.tensor(5.0))
+    s_want = 20.0 * stopped - 2.0 * stopped**2
+    s_got = torch.cat([torch.zeros(1), (b[1:] - b[:-1]).norm(dim=-1)]).cumsum(0) + b[0].norm()
+    assert torch.allclose(s_got, s_want, atol=0.05)
+    # on the sample's path: each point's lateral offset is the path's at that x
+    assert torch.allclose(b[:, 1], 0.3 * (b[:, 0] / 20.0) ** 2, atol=0.02)
+    assert float(seg.sum()) > float(s_want[-1])  # the braked plan stops short of the sample's end
+
+
+def test_brake_fallback_stops_short_when_no_sample_is_safe() -> None:
+    """All samples run into a stopped car 40 m ahead: without the fallback the plan hits it; with it the
+    plan is a braked retiming of the samples' path that passes the collision check, and where any sample
+    passes every check the fallback changes nothing."""
+    plans = [straight(20.0), straight(20.0, y=0.2), straight(19.0)]
+    td = road(2)
+    stopped_car(td, 0, 40.0)
+    plain = SafetySelectedPlanner(Fixed(plans)).plan(td, 3)
+    fb = SafetySelectedPlanner(Fixed(plans), fallback="brake").plan(td, 3)
+    assert fb["fallback_used"].tolist() == [True, False] and not plain["fallback_used"].any()
+    assert float(plain["plan"][0, -1, 0]) > 70.0  # the unsafe plan drives through the car
+    assert float(fb["plan"][0, -1, 0]) < 40.0 - 5.0  # stops behind it (car centre 40 m, both 5 m long)
+    ok = SafetySelectedPlanner(Fixed([fb["plan"][0]]), terms=("collision",)).passed(td[:1], fb["plan"][None, :1])
+    assert bool(ok.all())
+    assert torch.allclose(fb["plan"][1], plain["plan"][1])  # a scene with safe samples: unchanged
+    with pytest.raises(ValueError, match="fallback 'swerve'"):
+        SafetySelectedPlanner(Fixed(plans), fallback="swerve")

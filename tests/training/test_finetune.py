@@ -315,6 +315,13 @@ def test_the_export_records_its_inference_and_loads_with_it(setup, tmp_path):
     finetune([*args(setup, plain, iters=1), "refresh.steps=0"])
     assert not isinstance(load_planner(plain / "model"), SafetySelectedPlanner)
     assert isinstance(load_planner(plain / "model", safety_select=True), SafetySelectedPlanner)
+    fb = tmp_path / "fb"
+    finetune([*args(setup, fb, iters=1), "refresh.steps=0", "inference.safety_select=true", "inference.fallback=brake"])
+    assert json.loads((fb / "model" / "config.json").read_text())["inference"]["fallback"] == "brake"
+    assert load_planner(fb / "model").fallback == "brake"
+    with pytest.raises(ValueError, match="inference.fallback needs inference.safety_select"):  # before any training
+        finetune([*args(setup, tmp_path / "bad", iters=1), "inference.fallback=brake"])
+    assert not (tmp_path / "bad" / "model").exists()
 
 
 def test_selection_test_figures_are_recorded_never_selected_by(setup, tmp_path):

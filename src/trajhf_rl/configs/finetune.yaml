@@ -106,6 +106,8 @@ checkpoint:
 inference:                          # how the exported planner plans when loaded (trajhf_rl.load_planner)
   safety_select: false              # true: it selects its K samples by the safety checks before the EM aggregation
                                     # (load_planner(path, safety_select=False) gives the bare planner; docs/safety.md)
+  fallback: null                    # brake: where no sample passes every check, the samples' paths retimed with braking
+                                    # (2, 4, 6 m/s^2) compete in the selection (needs safety_select; docs/safety.md)
 device: cpu                         # cpu | cuda | cuda:N | auto: planner, env, reward model and losses
 amp: none                           # none | bf16: autocast of the denoiser forwards; log-probs, advantages and losses stay float32
 logger: csv                       # csv | tensorboard | wandb | mlflow | trackio (TorchRL loggers)

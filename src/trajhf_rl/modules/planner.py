@@ -287,19 +287,22 @@ def make_planner(config: PlannerConfig, schema: SceneSchema, normalizer: ActionN
     raise ValueError(f"unknown planner head {config.head!r} (expected 'diffusion' or 'regression')")
 
 
-def inference_settings(safety_select: bool | tuple[str, ...] | list[str]) -> dict:
+def inference_settings(safety_select: bool | tuple[str, ...] | list[str], fallback: str | None = None) -> dict:
     """The ``inference`` field of a planner's ``config.json``: how the planner plans when it is loaded.
 
     ``safety_select``: True (the default checks, :data:`trajhf_rl.modules.safety_select.SELECT_TERMS`),
-    a list of check names, or False (the bare planner).
+    a list of check names, or False (the bare planner). ``fallback``: what the selection adds where no
+    sample passes every check (``"brake"``: the samples' paths retimed with braking), or None.
 
     Examples:
         >>> inference_settings(True)
         {'safety_select': ['collision', 'drivable_area', 'safe_distance', 'ttc']}
+        >>> inference_settings(["collision"], fallback="brake")
+        {'safety_select': ['collision'], 'fallback': 'brake'}
         >>> inference_settings(False)
         {'safety_select': None}
     """
-    from trajhf_rl.modules.safety_select import SELECT_TERMS
+    from trajhf_rl.modules.safety_select import FALLBACKS, SELECT_TERMS
 
     if safety_select is True:
         terms: list[str] | None = list(SELECT_TERMS)
@@ -307,7 +310,14 @@ def inference_settings(safety_select: bool | tuple[str, ...] | list[str]) -> dic
         terms = None
     else:
         terms = [str(t) for t in safety_select]
-    return {"safety_select": terms}
+    out: dict = {"safety_select": terms}
+    if fallback is not None:
+        if fallback not in FALLBACKS:
+            raise ValueError(f"inference.fallback {fallback!r}: expected one of {list(FALLBACKS)} or null")
+        if terms is None:
+            raise ValueError("inference.fallback needs inference.safety_select: the fallback is part of the selection")
+        out["fallback"] = fallback
+    return out
 
 
 def saved_safety_select(path: str | Path, cfg: dict | None = None) -> tuple[str, ...] | None:
@@ -324,12 +334,30 @@ def saved_safety_select(path: str | Path, cfg: dict | None = None) -> tuple[str,
     return tuple(terms) if terms else None
 
 
-def copy_planner(src: str | Path, dst: str | Path, *, safety_select: bool | list[str]) -> Path:
+def saved_fallback(path: str | Path, cfg: dict | None = None) -> str | None:
+    """The selection's fallback a planner checkpoint plans with (``inference.fallback``; None: none)."""
+    cfg_file = Path(path) / "config.json"
+    cfg = read_json(cfg_file, CheckpointError) if cfg is None else cfg
+    inference = cfg.get("inference") if isinstance(cfg, dict) else None
+    fb = inference.get("fallback") if isinstance(inference, dict) else None
+    from trajhf_rl.modules.safety_select import FALLBACKS
+
+    if fb is not None and fb not in FALLBACKS:
+        raise CheckpointError(
+            f"{cfg_file}: field 'inference.fallback' must be one of {list(FALLBACKS)} or null, got {fb!r}"
+        )
+    return fb
+
+
+def copy_planner(
+    src: str | Path, dst: str | Path, *, safety_select: bool | list[str], fallback: str | None = None
+) -> Path:
     """Copy the planner checkpoint ``src`` to ``dst`` with another ``inference`` setting (e.g. the
-    pretrained planner as the baseline of a finetune that plans with safety selection)."""
+    pretrained planner as the baseline of a finetune that plans with safety selection, or a planner
+    with the selection's braking fallback)."""
     cfg, state = read_checkpoint(src, "planner")
     cfg = {k: v for k, v in cfg.items() if k != "schema_version"}
-    cfg["inference"] = inference_settings(safety_select)
+    cfg["inference"] = inference_settings(safety_select, fallback)
     cfg["copied_from"] = str(src)
     return save_checkpoint(dst, state, cfg)
 
@@ -342,7 +370,8 @@ def load_planner(
     A checkpoint whose ``config.json`` has ``inference.safety_select`` (a finetune with
     ``inference.safety_select=true``, or a :func:`copy_planner` baseline) loads wrapped in
     :class:`~trajhf_rl.modules.safety_select.SafetySelectedPlanner` with those checks: its samples
-    pass the safety checks before the EM aggregation. ``safety_select``: None (as saved), False (the
+    pass the safety checks before the EM aggregation (and, with ``inference.fallback``, where none
+    passes, braked retimings of their paths compete). ``safety_select``: None (as saved), False (the
     bare planner, e.g. to train it), True (the default checks whatever was saved).
 
     Examples:
@@ -357,8 +386,9 @@ def load_planner(
     terms = SELECT_TERMS if safety_select is True else saved_safety_select(path, cfg)
     if not terms:
         return model
+    fallback = saved_fallback(path, cfg)
     try:
-        return SafetySelectedPlanner(model, terms=tuple(terms))
+        return SafetySelectedPlanner(model, terms=tuple(terms), fallback=fallback)
     except ValueError as e:
         raise CheckpointError(f"{Path(path) / 'config.json'}: inference.safety_select: {e}") from e
 

@@ -272,6 +272,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
     as a mapping of dotted keys or sections, or a ``key=value`` list; a killed run resumes."""
     cfg = resolve_inputs(resolve_config(DEFAULT_CONFIG, cfg, schema=FinetuneConfig))
     spec = objective_spec(cfg["objective"])
+    export_inference = inference_settings(bool(cfg["inference"]["safety_select"]), cfg["inference"].get("fallback"))
     tuner = apply_threads(cfg["threads"], every=20, probe=2)  # "auto": ThreadTuner, ticked once per iteration
     info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 600)))
     out = Path(cfg["out"])
@@ -460,7 +461,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
                         "finetuned_from": str(cfg["pretrained"]),
                         "objective": obj.name,
                         "weights": "last iterate",
-                        "inference": inference_settings(bool(cfg["inference"]["safety_select"])),
+                        "inference": export_inference,
                     },
                 )
             selector.restore(planner)
@@ -499,7 +500,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
             "objective": obj.name,
             "reward": cfg["reward"],
             "data": str(cfg["data"]),
-            "inference": inference_settings(bool(cfg["inference"]["safety_select"])),
+            "inference": export_inference,
         },
     )
     summary = {

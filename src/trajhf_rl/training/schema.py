@@ -278,6 +278,7 @@ class Inference:
     """``inference``: how the exported planner plans when it is loaded (``load_planner``)."""
 
     safety_select: bool
+    fallback: str | None
 
 
 @dataclass

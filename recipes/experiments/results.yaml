@@ -121,6 +121,8 @@ closed_loop:                        # the rows' planners driven in closed loop, 
                                     # drives its last iterate)
   safety_select: [wo_ft, rl_rounds]   # these rows drive again with safety selection of their samples
                                     # (wo_ft: the pretrained planner; docs/safety.md)
+  fallback: []                      # these rows drive again with safety selection and its braking fallback, against
+                                    # w/o FT with the same (added; docs/safety.md)
   seeds: {sl: 1, ppo: 1, dpo: 1}    # a row driven on its first N seeds only (the 2-core CPU's budget); others: all
   suite_rows: null                  # e.g. {merge: [rl_rounds]}: a suite that drives only these rows (and w/o FT)
   episode_seeds: test               # test: the seeds no setting was chosen on (500000 ..) | tuning (0 ..)

@@ -52,13 +52,22 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         "evaluate.max_scenes=4",
         "closed_loop.rows=[rl_alone, sl, rl_last, rl_rounds, ppo]",  # ppo: not a row here, left out
         "closed_loop.safety_select=[wo_ft, rl_alone]",
+        "closed_loop.fallback=[rl_last]",  # and w/o FT with the braking fallback, added as its baseline
         "closed_loop.seeds={sl: 1}",  # SL drives its first seed only
         "closed_loop.episodes=2",
         "closed_loop.duration_s=1.0",
     ]
     res = results_main(args)
     cl = res["closed_loop"]["aggressive"]["highway"]
-    assert set(cl["groups"]) == {"rl_alone", "sl", "rl_last", "rl_rounds", "wo_ft+select", "rl_alone+select"}
+    assert set(cl["groups"]) == {
+        *("rl_alone", "sl", "rl_last", "rl_rounds", "wo_ft+select", "rl_alone+select"),
+        *("wo_ft+brake", "rl_last+brake"),
+    }
+    fb, fb_base = "RL last + safety selection (brake fallback) seed0", "w/o FT + safety selection (brake fallback)"
+    assert cl["groups"]["rl_last+brake"] == [fb, fb.replace("seed0", "seed1")]
+    assert cl["style"]["oracle"][fb]["baseline"] == fb_base  # the baseline driven the same way
+    fb_cfg = json.loads((Path(cl["planners"][fb]["checkpoint"]) / "config.json").read_text())
+    assert fb_cfg["inference"]["fallback"] == "brake" and fb_cfg["inference"]["safety_select"]
     assert len(cl["groups"]["rl_alone"]) == len(cl["groups"]["rl_alone+select"]) == 2
     assert cl["groups"]["sl"] == ["SL seed0"]
     assert set(cl["planners"]) == {"w/o FT", *[n for g in cl["groups"].values() for n in g]}
@@ -110,9 +119,11 @@ def test_experiment_script_tables_intervals_and_resume(tiny_run, tmp_path, monke
         and "oracle wins / losses / ties" in text
     )
     assert "### Ablation: floor (aggressive)" in text and "beta = 5.0" in text
-    assert "### Closed loop (highway, 2 episodes of 1 s per planner)" in text and "| RL last | 2 |" in text
+    assert "### Closed loop (highway, 2 episodes of 1 s per planner)" in text and "| RL last | w/o FT | 2 |" in text
     assert "Each row is the mean over the seeds it drives" in text
-    assert "| RL alone + safety selection | 2 |" in text and "| w/o FT + safety selection | 1 |" in text
+    assert "| RL alone + safety selection | w/o FT + safety selection | 2 |" in text
+    assert "| w/o FT + safety selection | - | 1 |" in text
+    assert f"| RL last + safety selection (brake fallback) | {fb_base} | 2 |" in text
     assert "1 safety rounds on the `RL alone` runs" in text
     assert (out / "figures" / "velocity_aggressive.png").is_file()
     again = results_main(args)  # finished runs and evaluations are reused

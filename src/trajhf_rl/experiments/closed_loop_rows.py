@@ -5,6 +5,8 @@ checkpoint's weights.
 Examples:
     >>> closed_loop_row_name({"rows": {}}, "wo_ft" + SELECT)
     'w/o FT + safety selection'
+    >>> closed_loop_row_name({"rows": {}}, "wo_ft" + BRAKE)
+    'w/o FT + safety selection (brake fallback)'
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from trajhf_rl.experiments.jobs import WO_FT, job_dir, last_of, row_spec, style_
 from trajhf_rl.experiments.tables import fmt
 
 SELECT = "+select"  # the closed-loop group suffix of a row driven with safety selection of its samples
+BRAKE = "+brake"  # ... with safety selection and its braking fallback (docs/safety.md)
+BRAKE_NAME = "safety selection (brake fallback)"
 
 
 def closed_loop_planners(
@@ -64,14 +68,40 @@ def closed_loop_planners(
             ckpts[sel] = ckpts[name]
             groups.setdefault(tag + SELECT, []).append(sel)
             selected.append(sel)
+    # the braking fallback: a copy of the checkpoint whose config.json says so (the same weights), driven as
+    # it loads, the way a finetune exported with inference.fallback=brake loads
+    fb_tags = list(clc.get("fallback") or [])
+    if fb_tags and "wo_ft" not in fb_tags:  # the baseline driven the same way
+        fb_tags.insert(0, "wo_ft")
+    for tag in fb_tags:
+        plain = [WO_FT] if tag == "wo_ft" else groups.get(tag, [])
+        for name in plain:
+            fb = f"{WO_FT} + {BRAKE_NAME}" if tag == "wo_ft" else name.replace(" seed", f" + {BRAKE_NAME} seed")
+            ckpts[fb] = str(fallback_copy(cfg, ckpts[name]))
+            groups.setdefault(tag + BRAKE, []).append(fb)
+            selected.append(fb)
     return ckpts, groups, selected
+
+
+def fallback_copy(cfg: dict, checkpoint: str) -> Path:
+    """``checkpoint`` with safety selection and the braking fallback in its ``config.json``, under
+    OUT/closed_loop/fallback (written once per checkpoint's weights)."""
+    from trajhf_rl.modules.planner import copy_planner
+
+    src = Path(checkpoint)
+    digest = hashlib.sha256((src / "model.safetensors").read_bytes()).hexdigest()[:16]
+    dst = Path(cfg["out"]) / "closed_loop" / "fallback" / digest
+    if not (dst / "config.json").is_file():
+        copy_planner(src, dst, safety_select=True, fallback="brake")
+    return dst
 
 
 def closed_loop_row_name(cfg: dict, tag: str) -> str:
     """The closed-loop table's name of a group of :func:`closed_loop_planners`."""
-    plain = tag[: -len(SELECT)] if tag.endswith(SELECT) else tag
+    suffix = next((x for x in (SELECT, BRAKE) if tag.endswith(x)), "")
+    plain = tag[: -len(suffix)] if suffix else tag
     name = WO_FT if plain == "wo_ft" else row_spec(cfg, plain)["name"]
-    return name + (" + safety selection" if tag.endswith(SELECT) else "")
+    return name + {SELECT: " + safety selection", BRAKE: f" + {BRAKE_NAME}", "": ""}[suffix]
 
 
 def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
@@ -103,9 +133,16 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
         old = json.loads(f.read_text())
         if old.get("record") == record:
             return old
-    # every planner against w/o FT driven the same way: with the selection, w/o FT + safety selection
-    sel_base = f"{WO_FT} + safety selection"
-    bases = {n: (sel_base if n in selected and sel_base in ckpts else WO_FT) for n in ckpts}
+    # every planner against w/o FT driven the same way: with the selection, w/o FT + safety selection (and
+    # with the braking fallback, w/o FT with it)
+    sel_base, fb_base = f"{WO_FT} + safety selection", f"{WO_FT} + {BRAKE_NAME}"
+
+    def base_of(n: str) -> str:
+        if BRAKE_NAME in n and fb_base in ckpts:
+            return fb_base
+        return sel_base if n in selected and BRAKE_NAME not in n and sel_base in ckpts else WO_FT
+
+    bases = {n: base_of(n) for n in ckpts}
     bases = {n: b for n, b in bases.items() if b != n and n != WO_FT}
     res, _, _ = compare_closed_loop(
         ckpts,

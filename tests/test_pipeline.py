@@ -200,6 +200,18 @@ def test_commonroad_pipeline_pretrains_on_normal_driving(tmp_path, ngsim_dir):
     rl = json.loads((out / "dp_rl" / "card.json").read_text())
     assert half["num_scenes"] + rl["num_scenes"] == dp["num_scenes"]
     assert rm["pairs"]["test"] == 5 * half["splits"]["test"]  # reward_model.q.commonroad = 5 samples per scene
+    # D_p's test split is the style test split here: none of its scenes (nor a validation scene) is trained on
+    from trajhf_rl.data.dataset import SceneDataset
+    from trajhf_rl.keys import SCENE
+
+    def ids(folder, split):
+        t = SceneDataset(folder).split(split)[:]
+        return set(zip(t.get(SCENE.recording_id).tolist(), t.get(SCENE.time).tolist(), strict=True))
+
+    held = ids(out / "data" / "aggressive", "test") | ids(out / "data" / "aggressive", "val")
+    assert held and (out / "data" / "aggressive").resolve() == (out / "dp").resolve()
+    for folder in ("dp_rm", "dp_rl", "dp_judge"):
+        assert not ids(out / folder, "train") & held, folder
 
 
 def test_finetune_section_is_forwarded_whole():

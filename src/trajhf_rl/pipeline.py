@@ -150,11 +150,38 @@ def with_style_settings(cfg: dict, given: set[str] | Sequence[str]) -> dict:
     return cfg
 
 
-def split_dp(dp: Path, dp_rm: Path, dp_rl: Path, seed: int) -> None:
-    """Partition D_p by recording into two halves: the reward model's (``dp_rm``) and RL's (``dp_rl``),
-    each with its own train/val/test split."""
+def _dp_scenes(dp: Path):
+    """D_p's scenes (train, val, test in order) and each one's split index (0, 1, 2)."""
     src = SceneDataset(dp)
-    scenes = torch.cat([src.split(s)[:] for s in ("train", "val", "test")])
+    parts = [src.split(s)[:] for s in ("train", "val", "test")]
+    which = torch.cat([torch.full((p.batch_size[0],), i) for i, p in enumerate(parts)])
+    return src, torch.cat(parts), which
+
+
+def _kept_splits(which: torch.Tensor, rec: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Each scene's split as ``which`` says (0 train, 1 val, 2 test); with ``rec`` (recording ids), a
+    split left empty takes one recording of the train split (a train scene may become a held-out one,
+    never the other way round).
+
+    Examples:
+        >>> s = _kept_splits(torch.tensor([0, 0, 0, 2]), rec=torch.tensor([7, 8, 9, 5]))
+        >>> {k: v.tolist() for k, v in s.items()}
+        {'train': [0, 1], 'val': [2], 'test': [3]}
+    """
+    which = which.clone()
+    if rec is not None:
+        for i in (1, 2):
+            train_recs = torch.unique(rec[which == 0])
+            if not (which == i).any() and len(train_recs) > 1:
+                which[(rec == train_recs[-1]) & (which == 0)] = i
+    return {name: torch.nonzero(which == i).flatten() for i, name in enumerate(("train", "val", "test"))}
+
+
+def split_dp(dp: Path, dp_rm: Path, dp_rl: Path, seed: int) -> None:
+    """Partition D_p by recording into two halves: the reward model's (``dp_rm``) and RL's (``dp_rl``).
+    Every scene keeps its D_p split, so a scene of D_p's validation or test split (the style split's,
+    for recorded driving) is in no half's train split."""
+    src, scenes, which = _dp_scenes(dp)
     rec = scenes.get(SCENE.recording_id)
     uniq = torch.unique(rec)
     perm = uniq[torch.randperm(len(uniq), generator=torch.Generator().manual_seed(seed + 200))]
@@ -166,8 +193,9 @@ def split_dp(dp: Path, dp_rm: Path, dp_rl: Path, seed: int) -> None:
                 path,
                 scenes[mask],
                 schema=src.schema,
-                meta={**src.card, "half_of": str(dp), "role": role},
+                meta={**src.card, "half_of": str(dp), "role": role, "splits_kept_from": str(dp)},
                 split_seed=seed + 201,
+                splits=_kept_splits(which[mask], rec[mask]),
             )
 
 
@@ -626,10 +654,13 @@ def _run(cfg: dict, beside: list[_Beside]) -> dict:
         ]
 
     def judge_data() -> None:
+        # generated data: another split of D_p than the reward model's (the style test scenes are not D_p's);
+        # recorded driving: D_p's own split, since its test split is the style test split the judge scores
         if not (dpj / "card.json").exists():
-            src = SceneDataset(dp)
-            scenes = torch.cat([src.split(s)[:] for s in ("train", "val", "test")])
-            write_dataset(dpj, scenes, schema=src.schema, meta={**src.card, "judge_of": str(dp)}, split_seed=seed + 100)
+            src, scenes, which = _dp_scenes(dp)
+            kept = _kept_splits(which) if spec.style_from_dp else None
+            meta = {**src.card, "judge_of": str(dp)} | ({"splits_kept_from": str(dp)} if kept else {})
+            write_dataset(dpj, scenes, schema=src.schema, meta=meta, split_seed=seed + 100, splits=kept)
 
     def judge() -> None:
         judge_data()

@@ -109,6 +109,24 @@ def test_card_counts_come_from_the_data_not_from_a_copied_meta(tmp_path, highway
     assert sum(ds.card["splits"].values()) == 8
 
 
+def test_given_splits_are_kept_and_bad_ones_named(tmp_path, highway_scenes):
+    """``splits=`` writes each scene into the split it is given (a subset keeping its source's splits);
+    a split missing, or a scene in two or none, is refused naming the folder."""
+    td = stack_scenes(highway_scenes[0], SceneSchema())[:6]
+    given = {"train": torch.tensor([0, 3]), "val": torch.tensor([5]), "test": torch.tensor([1, 2, 4])}
+    card = write_dataset(tmp_path / "kept", td, schema=SceneSchema(), meta={}, splits=given)
+    ds = SceneDataset(tmp_path / "kept")
+    assert card["splits"] == {"train": 2, "val": 1, "test": 3}
+    for name, idx in given.items():
+        assert torch.equal(ds.split(name)["scene_id"].clone(), td["scene_id"][idx])
+    with pytest.raises(ValueError, match=r"bad1: splits must name exactly \['train', 'val', 'test'\]"):
+        write_dataset(tmp_path / "bad1", td, schema=SceneSchema(), meta={}, splits={"train": torch.arange(6)})
+    twice = {**given, "val": torch.tensor([5, 0])}
+    with pytest.raises(ValueError, match="bad2: splits must hold every one of the 6 scenes exactly once"):
+        write_dataset(tmp_path / "bad2", td, schema=SceneSchema(), meta={}, splits=twice)
+    assert not (tmp_path / "bad1").exists() and not (tmp_path / "bad2").exists()
+
+
 @pytest.fixture()
 def small_ds(tmp_path, highway_scenes):
     td = stack_scenes(highway_scenes[0], SceneSchema())[:8]

@@ -136,12 +136,25 @@ def write_dataset(
     split_seed: int = 0,
     fractions=(0.8, 0.1, 0.1),
     overwrite: bool = False,
+    splits: dict[str, torch.Tensor] | None = None,
 ) -> dict:
-    """Validate, split and write ``scenes`` to ``out`` atomically; return the card."""
+    """Validate, split and write ``scenes`` to ``out`` atomically; return the card.
+
+    ``splits``: the scenes' indices of each of train/val/test as given (e.g. a subset that keeps its
+    source's splits), instead of drawing them by recording with ``split_seed`` and ``fractions``; every
+    scene in exactly one."""
     out = Path(out)
     check_output_dir(out, overwrite=overwrite)
     validate(scenes, schema, where=str(out))
-    splits = split_by_recording(scenes.get(SCENE.recording_id), fractions, seed=split_seed)
+    if splits is None:
+        splits = split_by_recording(scenes.get(SCENE.recording_id), fractions, seed=split_seed)
+    else:
+        if set(splits) != set(SPLITS):
+            raise ValueError(f"{out}: splits must name exactly {list(SPLITS)}, got {sorted(splits)}")
+        every = torch.cat([torch.as_tensor(splits[n], dtype=torch.long) for n in SPLITS])
+        if every.numel() != scenes.batch_size[0] or not torch.equal(every.sort().values, torch.arange(every.numel())):
+            raise ValueError(f"{out}: splits must hold every one of the {scenes.batch_size[0]} scenes exactly once")
+        splits = {n: torch.as_tensor(splits[n], dtype=torch.long) for n in SPLITS}
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)

@@ -4,14 +4,13 @@
 #   python recipes/experiments/results.py --config recipes/experiments/anchored.yaml [key=value ...]
 # Every run records every checkpoint-selection check with the test split's figures beside the
 # validation ones (select.test_figures); the frontier section plots them and chooses, on validation
-# only, each family's row and each run's check at the normal-retention bounds.
+# only, each family's row and each run's check at the normal-retention bounds. Recorded driving (NGSIM):
+# anchored_ngsim.yaml; DPGRPO's parts one at a time over 3 seeds: ablations.yaml.
 styles:                             # two pipeline instances per style: fresh data, pretraining and reward models
   aggressive@i0: {folder: runs/anchored/i0/pipeline-aggressive, style: aggressive}
   aggressive@i1: {folder: runs/anchored/i1/pipeline-aggressive, style: aggressive}
   defensive@i0: {folder: runs/anchored/i0/pipeline-defensive, style: defensive}
   defensive@i1: {folder: runs/anchored/i1/pipeline-defensive, style: defensive}
-  aggressive@ngsim: {folder: runs/anchored/ngsim/pipeline-aggressive, style: aggressive, source: ngsim}
-  defensive@ngsim: {folder: runs/anchored/ngsim/pipeline-defensive, style: defensive, source: ngsim}
 out: runs/anchored/experiment
 docs: null                          # e.g. docs/results/anchored.md
 figures: null                       # e.g. docs/figures/anchored

@@ -18,8 +18,10 @@ rows:
   rl_alone: {name: RL alone, objective: grpo}
   rl_rounds: {name: RL alone + safety rounds (2), after: rl_alone}   # the pipeline's default finetune
   ppo: {name: PPO, objective: ppo}
-  sl_anchored: {name: anchored SL, objective: sl, set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 4.0}}
-  # levers toward style with safety (each against the same w/o FT)
+  # anchored SL: per style the row anchored.yaml's frontier chose on validation at the pipeline's 1.5x bound
+  sl_anchored_aggressive: {name: anchored SL, objective: sl, styles: [aggressive],
+                           set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.04}}
+  # levers toward style with safety (each against the same w/o FT); the braking fallback is closed_loop.fallback
   rl_lookahead: {name: RL alone + safety terms with the safe distance (D_p), objective: grpo,
                  set: {safety.collision: 2.0, safety.ttc: 1.0, safety.drivable_area: 1.0, safety.safe_distance: 2.0}}
   rl_lookahead_rounds: {name: RL + safe distance + safety rounds (2), after: rl_lookahead,
@@ -28,8 +30,9 @@ rows:
   # minutes a seed with the rounds it is left out of the default budget
 ablations: {}
 closed_loop:
-  rows: [rl_alone, rl_rounds, ppo, sl_anchored, rl_lookahead, rl_lookahead_rounds]
+  rows: [rl_alone, rl_rounds, ppo, sl_anchored_aggressive, rl_lookahead, rl_lookahead_rounds]
   safety_select: [wo_ft, rl_rounds, rl_lookahead_rounds]   # these rows also drive with the selection
+  fallback: [rl_rounds]             # and with the selection's braking fallback (w/o FT with it added)
   seeds: {}
   suite_rows: {highway-dense: [rl_rounds], merge: [rl_rounds]}   # the other suites: the shipped recipe only
   episode_seeds: test

@@ -32,7 +32,7 @@ ablations: {}
 closed_loop:
   rows: [rl_alone, rl_rounds, ppo, sl_anchored_aggressive, rl_lookahead, rl_lookahead_rounds]
   safety_select: [wo_ft, rl_rounds, rl_lookahead_rounds]   # these rows also drive with the selection
-  fallback: [rl_rounds]             # and with the selection's braking fallback (w/o FT with it added)
+  fallback: [rl_alone, rl_rounds]   # and with the braking fallback (w/o FT with it added): does RL alone then need rounds?
   seeds: {}
   suite_rows: {highway-dense: [rl_rounds], merge: [rl_rounds]}   # the other suites: the shipped recipe only
   episode_seeds: test

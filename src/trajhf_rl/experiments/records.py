@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -85,12 +86,14 @@ def load_record(cfg: dict, style: str) -> dict | None:
 
 
 def _rel(path: Path, cfg: dict) -> str:
-    """Figure links relative to where the Markdown is copied (docs) or to OUT."""
+    """Figure links relative to where the Markdown is copied (docs) or to OUT (``..`` where needed).
+
+    Examples:
+        >>> _rel(Path("docs/figures/a/x.png"), {"docs": "docs/results/a.md", "out": "runs/x"})
+        '../figures/a/x.png'
+    """
     where = Path(cfg["docs"]).parent if cfg.get("docs") else Path(cfg["out"])
-    try:
-        return str(Path(path).resolve().relative_to(where.resolve()))
-    except ValueError:
-        return str(Path(path).resolve())
+    return os.path.relpath(Path(path).resolve(), where.resolve())
 
 
 def log_page(title: str, body: list[str] | str, *, driver: str, config: dict | None, code: str | None = None) -> str:

@@ -256,6 +256,14 @@ def frontier_plot(figs: dict, title: str, path: Path, bounds: list[float]) -> Pa
             )
     wo = figs["wo_ft"]["test_style"]["mean"]
     ax.axhline(wo, color="grey", linewidth=1, label="w/o FT")
+    # the bounds' neighbourhood: checks far past the widest bound (lost normal driving) are counted, not drawn
+    right = max(3.0, 2.0 * max(bounds))
+    beyond = sum(p.get("test_ratio", 0.0) > right for pts in figs["points"].values() for p in pts)
+    ax.set_xlim(0.9, right)
+    if beyond:
+        ax.text(
+            0.99, 0.02, f"{beyond} checks beyond {right:g}x not shown", transform=ax.transAxes, ha="right", fontsize=7
+        )
     for b in bounds:
         ax.axvline(b, color="grey", linestyle="--", linewidth=1)
     ax.set_xlabel(f"{figs.get('retention', 'normal-future minADE')} / the run's pretrained planner's (test split)")

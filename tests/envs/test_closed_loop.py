@@ -277,7 +277,8 @@ def test_closed_loop_hard_states_keep_the_scenes_whose_samples_fail(tiny_planner
 
 
 def test_an_episode_stops_where_the_road_ends():
-    """merge-v0's main road ends at x = 460 m; driving on past it would count as leaving the road."""
+    """merge-v0's main road ends at x = 460 m; the episode ends when that end comes into view (the
+    suite's end_in_view_m ahead of the ego's front), before the planner plans toward a road it is not shown."""
     from trajhf_rl.envs.closed_loop import road_end_x
 
     env = ClosedLoopEpisode(SceneSchema(), "merge", duration_s=40.0)
@@ -291,7 +292,10 @@ def test_an_episode_stops_where_the_road_ends():
         pytest.skip("traffic ended this seed's episode first")
     drive = log.ego[log.start_frame :]
     assert (log.num_frames - log.start_frame) < 40 * 10  # it ended before its 40 s
-    assert drive[-1, 0] + 2.5 >= 460.0 - 3.0  # at the road's end (within one 0.1 s step at 25 m/s)
+    view = env.suite.end_in_view_m
+    assert view == pytest.approx(90.0)
+    # where the end came into view (within one 0.1 s step at 25 m/s)
+    assert 460.0 - view - 3.0 <= drive[-1, 0] + 2.5 <= 460.0 - view + 0.5
     assert not log.offroad.any()  # and never off the lanes on the way
     highway = ClosedLoopEpisode(SceneSchema(), "highway", duration_s=1.0)
     highway.reset(seed=0)

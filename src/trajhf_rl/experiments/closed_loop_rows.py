@@ -5,6 +5,8 @@ checkpoint's weights.
 Examples:
     >>> closed_loop_row_name({"rows": {}}, "wo_ft" + SELECT)
     'w/o FT + safety selection'
+    >>> closed_loop_row_name({"rows": {}}, "wo_ft" + BRAKE)
+    'w/o FT + safety selection (brake fallback)'
 """
 
 from __future__ import annotations
@@ -20,18 +22,28 @@ from trajhf_rl.experiments.jobs import WO_FT, job_dir, last_of, row_spec, style_
 from trajhf_rl.experiments.tables import fmt
 
 SELECT = "+select"  # the closed-loop group suffix of a row driven with safety selection of its samples
+BRAKE = "+brake"  # ... with safety selection and its braking fallback (docs/safety.md)
+BRAKE_NAME = "safety selection (brake fallback)"
 
 
-def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[str, list[str]], list[str]]:
+def closed_loop_planners(
+    cfg: dict, style: str, suite: str | None = None
+) -> tuple[dict[str, str], dict[str, list[str]], list[str]]:
     """The planners the closed-loop section drives for ``style``: w/o FT and every seed of each row in
-    ``closed_loop.rows`` (the first N of them for a row in ``closed_loop.seeds``, {row: N}; a ``last_of``
+    ``closed_loop.rows`` (on ``suite``: those of ``closed_loop.suite_rows[suite]`` when it names the
+    suite; the first N seeds for a row in ``closed_loop.seeds``, {row: N}; a ``last_of``
     row: its source runs' ``last_model/``), and again with safety
     selection of their samples each row of ``closed_loop.safety_select`` (``wo_ft``: the pretrained
     planner), as ``({name: checkpoint}, {row tag (+select): [names]}, [names with selection])``."""
     base, _ = style_entry(cfg, style)
     ckpts, groups = {WO_FT: str(base / "pretrain" / "model")}, {}
-    seeds = cfg["closed_loop"].get("seeds") or {}
-    for tag in cfg["closed_loop"]["rows"]:
+    clc = cfg["closed_loop"]
+    seeds = clc.get("seeds") or {}
+    rows = list(clc["rows"])
+    only = (clc.get("suite_rows") or {}).get(suite)
+    if only is not None:
+        rows = [t for t in rows if t in only]
+    for tag in rows:
         if tag not in cfg["rows"]:  # a row this experiment does not run (rows overridden)
             continue
         r = row_spec(cfg, tag)
@@ -44,7 +56,7 @@ def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[st
             ckpts[name] = str(run / ("last_model" if src else "model"))
             groups.setdefault(tag, []).append(name)
     selected = []
-    for tag in cfg["closed_loop"].get("safety_select") or []:
+    for tag in clc.get("safety_select") or []:
         if tag == "wo_ft":
             name = f"{WO_FT} + safety selection"
             ckpts[name] = ckpts[WO_FT]
@@ -56,14 +68,40 @@ def closed_loop_planners(cfg: dict, style: str) -> tuple[dict[str, str], dict[st
             ckpts[sel] = ckpts[name]
             groups.setdefault(tag + SELECT, []).append(sel)
             selected.append(sel)
+    # the braking fallback: a copy of the checkpoint whose config.json says so (the same weights), driven as
+    # it loads, the way a finetune exported with inference.fallback=brake loads
+    fb_tags = list(clc.get("fallback") or [])
+    if fb_tags and "wo_ft" not in fb_tags:  # the baseline driven the same way
+        fb_tags.insert(0, "wo_ft")
+    for tag in fb_tags:
+        plain = [WO_FT] if tag == "wo_ft" else groups.get(tag, [])
+        for name in plain:
+            fb = f"{WO_FT} + {BRAKE_NAME}" if tag == "wo_ft" else name.replace(" seed", f" + {BRAKE_NAME} seed")
+            ckpts[fb] = str(fallback_copy(cfg, ckpts[name]))
+            groups.setdefault(tag + BRAKE, []).append(fb)
+            selected.append(fb)
     return ckpts, groups, selected
+
+
+def fallback_copy(cfg: dict, checkpoint: str) -> Path:
+    """``checkpoint`` with safety selection and the braking fallback in its ``config.json``, under
+    OUT/closed_loop/fallback (written once per checkpoint's weights)."""
+    from trajhf_rl.modules.planner import copy_planner
+
+    src = Path(checkpoint)
+    digest = hashlib.sha256((src / "model.safetensors").read_bytes()).hexdigest()[:16]
+    dst = Path(cfg["out"]) / "closed_loop" / "fallback" / digest
+    if not (dst / "config.json").is_file():
+        copy_planner(src, dst, safety_select=True, fallback="brake")
+    return dst
 
 
 def closed_loop_row_name(cfg: dict, tag: str) -> str:
     """The closed-loop table's name of a group of :func:`closed_loop_planners`."""
-    plain = tag[: -len(SELECT)] if tag.endswith(SELECT) else tag
+    suffix = next((x for x in (SELECT, BRAKE) if tag.endswith(x)), "")
+    plain = tag[: -len(suffix)] if suffix else tag
     name = WO_FT if plain == "wo_ft" else row_spec(cfg, plain)["name"]
-    return name + (" + safety selection" if tag.endswith(SELECT) else "")
+    return name + {SELECT: " + safety selection", BRAKE: f" + {BRAKE_NAME}", "": ""}[suffix]
 
 
 def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
@@ -78,7 +116,7 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
 
     clc = cfg["closed_loop"]
     base, target = style_entry(cfg, style)
-    ckpts, groups, selected = closed_loop_planners(cfg, style)
+    ckpts, groups, selected = closed_loop_planners(cfg, style, suite)
     weights = {
         n: hashlib.sha256((Path(p) / "model.safetensors").read_bytes()).hexdigest()[:16] for n, p in ckpts.items()
     }
@@ -95,9 +133,16 @@ def run_closed_loop(cfg: dict, style: str, suite: str) -> dict:
         old = json.loads(f.read_text())
         if old.get("record") == record:
             return old
-    # every planner against w/o FT driven the same way: with the selection, w/o FT + safety selection
-    sel_base = f"{WO_FT} + safety selection"
-    bases = {n: (sel_base if n in selected and sel_base in ckpts else WO_FT) for n in ckpts}
+    # every planner against w/o FT driven the same way: with the selection, w/o FT + safety selection (and
+    # with the braking fallback, w/o FT with it)
+    sel_base, fb_base = f"{WO_FT} + safety selection", f"{WO_FT} + {BRAKE_NAME}"
+
+    def base_of(n: str) -> str:
+        if BRAKE_NAME in n and fb_base in ckpts:
+            return fb_base
+        return sel_base if n in selected and BRAKE_NAME not in n and sel_base in ckpts else WO_FT
+
+    bases = {n: base_of(n) for n in ckpts}
     bases = {n: b for n, b in bases.items() if b != n and n != WO_FT}
     res, _, _ = compare_closed_loop(
         ckpts,
@@ -125,8 +170,9 @@ def _n(v: float | None, digits: int = 3) -> str:
 
 
 def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]:
-    """The closed-loop table of the rows (mean over seeds, 95 % interval) beside w/o FT."""
-    from trajhf_rl.evaluation.closed_loop_eval import seed_figures
+    """The closed-loop table of the rows (mean over seeds, 95 % interval; rates pooled with Wilson
+    intervals), each against its baseline and beside the profile's move."""
+    from trajhf_rl.experiments.targets import group_figures
 
     _, target = style_entry(cfg, style)
     wo = res["planners"][WO_FT]["summary"]
@@ -142,22 +188,34 @@ def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]
             for n, p in res["style"]["profiles"].items()
         )
         + ". Each row is the mean over the seeds it drives (`seeds`: every seed of the row, or the first N "
-        "of a row in `closed_loop.seeds`) with a 95 % interval.",
+        "of a row in `closed_loop.seeds`) with a 95 % t-interval; the at-fault collision and off-road rates "
+        "are pooled over every episode of the row's seeds, with their counts and 95 % Wilson intervals. "
+        "Each row's style figures are against its baseline (w/o FT driven the same way), the profile's move "
+        "from that baseline beside them.",
         "",
-        "| model | seeds | PDMS | DAC | at-fault collision rate | off-road rate | mean speed - w/o FT (m/s) "
-        "| median headway - w/o FT (s) | lane changes / episode | toward the style (speed and headway) "
-        "| toward (all) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| model | baseline | seeds | PDMS | NC | DAC | EP | TTC | C | at-fault collisions [95 % Wilson] | "
+        "off-road [95 % Wilson] | mean speed - baseline (m/s) (profile's) | median headway - baseline (s) "
+        "(profile's) | lane changes / episode (baseline, profile) | toward the style (speed and headway) | "
+        "toward (all) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    oracle = (res.get("style") or {}).get("oracle") or {}
     for tag, names in res["groups"].items():
-        f = seed_figures(res, names, ci95)
+        f = group_figures(res, names, ci95)
 
         def c(key, d=3, f=f):
             return fmt(f.get(key), d)
 
+        def rate(key, f=f):
+            p = f[key]["pooled"]
+            return f"{p['count']}/{p['episodes']} = {p['rate']:.3f} [{p['low']:.3f}, {p['high']:.3f}]"
+
+        base = oracle.get(names[0], {}).get("baseline", "-")
         lines.append(
-            f"| {closed_loop_row_name(cfg, tag)} | {len(names)} | {c('pdms')} | {c('dac')} | {c('collision_rate')} | "
-            f"{c('offroad_rate')} | {c('delta_speed', 2)} | {c('delta_headway', 2)} | {c('lane_changes', 2)} | "
-            f"{c('toward_both', 2)} | {c('toward_all', 2)} |"
+            f"| {closed_loop_row_name(cfg, tag)} | {base} | {len(names)} | {c('pdms')} | {c('nc')} | {c('dac')} | "
+            f"{c('ep')} | {c('ttc')} | {c('c')} | {rate('collision_rate')} | {rate('offroad_rate')} | "
+            f"{c('delta_speed', 2)} ({c('style_delta_speed', 2)}) | {c('delta_headway', 2)} "
+            f"({c('style_delta_headway', 2)}) | {c('lane_changes', 2)} ({c('baseline_lane_changes', 2)}, "
+            f"{c('style_lane_changes', 2)}) | {c('toward_both', 2)} | {c('toward_all', 2)} |"
         )
     return lines

@@ -175,7 +175,8 @@ def make_selection(cfg: dict, planner, style_val, style_test=None):
     With ``select.test_figures`` each check also records, never to select by, the test split's figures
     (``style_test``, first ``select.max_scenes`` scenes): ``test_style`` (the same metric) and, where the
     scenes carry the normal counterfactual future, ``test_normal_future`` (plain mean minADE against
-    it): one point per check of the trade-off frontier.
+    it), else ``test_normal`` (the normal dataset's test split, plain mean minADE; recorded driving):
+    one point per check of the trade-off frontier.
     """
     sc = cfg["select"]
     every = int(sc["every"])
@@ -214,6 +215,8 @@ def make_selection(cfg: dict, planner, style_val, style_test=None):
         tests["test_style"] = (style_test[:n], metric)
         if PREF.counterfactual in style_test.keys(include_nested=True):
             tests["test_normal_future"] = (counterfactual_scenes(style_test[:n], "select test split"), "min_ade")
+        else:  # recorded driving has no counterfactual: the normal-driving dataset's test split instead
+            tests["test_normal"] = (nds.split("test")[:n], "min_ade")
 
     def figures() -> dict:
         out = {
@@ -269,6 +272,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
     as a mapping of dotted keys or sections, or a ``key=value`` list; a killed run resumes."""
     cfg = resolve_inputs(resolve_config(DEFAULT_CONFIG, cfg, schema=FinetuneConfig))
     spec = objective_spec(cfg["objective"])
+    export_inference = inference_settings(bool(cfg["inference"]["safety_select"]), cfg["inference"].get("fallback"))
     tuner = apply_threads(cfg["threads"], every=20, probe=2)  # "auto": ThreadTuner, ticked once per iteration
     info = init_distributed(None, float((cfg.get("distributed") or {}).get("timeout_s", 600)))
     out = Path(cfg["out"])
@@ -457,7 +461,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
                         "finetuned_from": str(cfg["pretrained"]),
                         "objective": obj.name,
                         "weights": "last iterate",
-                        "inference": inference_settings(bool(cfg["inference"]["safety_select"])),
+                        "inference": export_inference,
                     },
                 )
             selector.restore(planner)
@@ -496,7 +500,7 @@ def finetune(cfg: Mapping | Sequence[str] | None = None) -> dict:
             "objective": obj.name,
             "reward": cfg["reward"],
             "data": str(cfg["data"]),
-            "inference": inference_settings(bool(cfg["inference"]["safety_select"])),
+            "inference": export_inference,
         },
     )
     summary = {

@@ -232,6 +232,7 @@ class SafetyWeights:
     drivable_area: float = GE0()
     ttc: float = GE0()
     comfort: float = GE0()
+    safe_distance: float = GE0()
 
 
 @dataclass
@@ -277,6 +278,7 @@ class Inference:
     """``inference``: how the exported planner plans when it is loaded (``load_planner``)."""
 
     safety_select: bool
+    fallback: str | None
 
 
 @dataclass

@@ -21,6 +21,8 @@ rows:
   # anchored SL: per style the row anchored.yaml's frontier chose on validation at the pipeline's 1.5x bound
   sl_anchored_aggressive: {name: anchored SL, objective: sl, styles: [aggressive],
                            set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.04}}
+  sl_anchored_defensive: {name: anchored SL, objective: sl, styles: [defensive],
+                          set: {offline.steps: 80, offline.anchor_scenes: 16, offline.anchor_weight: 0.04}}
   # levers toward style with safety (each against the same w/o FT); the braking fallback is closed_loop.fallback
   rl_lookahead: {name: RL alone + safety terms with the safe distance (D_p), objective: grpo,
                  set: {safety.collision: 2.0, safety.ttc: 1.0, safety.drivable_area: 1.0, safety.safe_distance: 2.0}}
@@ -30,7 +32,7 @@ rows:
   # minutes a seed with the rounds it is left out of the default budget
 ablations: {}
 closed_loop:
-  rows: [rl_alone, rl_rounds, ppo, sl_anchored_aggressive, rl_lookahead, rl_lookahead_rounds]
+  rows: [rl_alone, rl_rounds, ppo, sl_anchored_aggressive, sl_anchored_defensive, rl_lookahead, rl_lookahead_rounds]
   safety_select: [wo_ft, rl_rounds, rl_lookahead_rounds]   # these rows also drive with the selection
   fallback: [rl_alone, rl_rounds]   # and with the braking fallback (w/o FT with it added): does RL alone then need rounds?
   seeds: {}

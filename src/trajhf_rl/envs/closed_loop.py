@@ -219,19 +219,24 @@ def end_in_view(front_x: float, road_end: float, suite: ScenarioSuite) -> bool:
     return front_x + float(suite.end_in_view_m or 0.0) >= road_end
 
 
-def _leader_headway(road, ego, max_gap: float = 100.0) -> float:
+def leader_gap(road, ego, max_gap: float = 100.0):
+    """(bumper gap in metres, the leader) of the car ahead in the ego's lane; (NaN, None) without one
+    within ``max_gap``."""
     try:
         front, _ = road.neighbour_vehicles(ego, ego.lane_index)
     except (KeyError, ValueError):
-        return float("nan")
+        return float("nan"), None
     if front is None:
-        return float("nan")
+        return float("nan"), None
     lane = road.network.get_lane(ego.lane_index)
     gap = lane.local_coordinates(front.position)[0] - lane.local_coordinates(ego.position)[0]
     gap -= (front.LENGTH + ego.LENGTH) / 2
-    if gap > max_gap:
-        return float("nan")
-    return float(max(gap, 0.0) / max(ego.speed, 0.1))
+    return (float(gap), front) if gap <= max_gap else (float("nan"), None)
+
+
+def _leader_headway(road, ego, max_gap: float = 100.0) -> float:
+    gap, front = leader_gap(road, ego, max_gap)
+    return float("nan") if front is None else float(max(gap, 0.0) / max(ego.speed, 0.1))
 
 
 def _offroad(road, ego) -> bool:

@@ -57,19 +57,6 @@ class EpisodeAnatomy:
     replans: list[Replan] = field(default_factory=list)
 
 
-def _leader(road, ego) -> tuple[float, float]:
-    try:
-        front, _ = road.neighbour_vehicles(ego, ego.lane_index)
-    except (KeyError, ValueError):
-        return math.nan, math.nan
-    if front is None:
-        return math.nan, math.nan
-    lane = road.network.get_lane(ego.lane_index)
-    gap = lane.local_coordinates(front.position)[0] - lane.local_coordinates(ego.position)[0]
-    gap -= (front.LENGTH + ego.LENGTH) / 2
-    return (float(gap), float(front.speed)) if gap <= 100.0 else (math.nan, math.nan)
-
-
 def _hit_kind(road, ego) -> str:
     """Where the crashed car nearest the ego is, in the ego's frame: ``ahead`` within half a lane of
     its centre line and in front, else ``side``."""
@@ -136,7 +123,7 @@ def collision_anatomy(
     """
     from tqdm.auto import tqdm
 
-    from trajhf_rl.envs.closed_loop import ClosedLoopEpisode
+    from trajhf_rl.envs.closed_loop import ClosedLoopEpisode, leader_gap
     from trajhf_rl.modules.safety_select import SELECT_TERMS, SafetySelectedPlanner
 
     checker = planner if isinstance(planner, SafetySelectedPlanner) else SafetySelectedPlanner(planner, SELECT_TERMS)
@@ -154,7 +141,8 @@ def collision_anatomy(
                 samples = res.get("samples")
                 passed = res.get("safety_passed") if "safety_passed" in res.keys() else checker.passed(scene, samples)
             plan = res.get("plan")[0].float().cpu()
-            gap, lead = _leader(env.road, env.ego)
+            gap, front = leader_gap(env.road, env.ego)
+            lead = math.nan if front is None else float(front.speed)
             ep.replans.append(
                 Replan(
                     t=(env.frame - env.start_frame) * env.dt,

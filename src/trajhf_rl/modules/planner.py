@@ -320,15 +320,21 @@ def inference_settings(safety_select: bool | tuple[str, ...] | list[str], fallba
     return out
 
 
-def saved_safety_select(path: str | Path, cfg: dict | None = None) -> tuple[str, ...] | None:
-    """The safety checks a planner checkpoint plans with when loaded (None: none), from its ``config.json``
-    (``cfg``: that file's content, when already read)."""
+def _saved_inference(path: str | Path, cfg: dict | None) -> tuple[Path, dict]:
+    """(config.json's path, its ``inference`` field or {}) of a planner checkpoint."""
     cfg_file = Path(path) / "config.json"
     cfg = read_json(cfg_file, CheckpointError) if cfg is None else cfg
     inference = cfg.get("inference") if isinstance(cfg, dict) else None
-    if inference is None:
-        return None
-    terms = inference.get("safety_select") if isinstance(inference, dict) else "?"
+    if inference is not None and not isinstance(inference, dict):
+        raise CheckpointError(f"{cfg_file}: field 'inference.safety_select' must be a list of check names or null")
+    return cfg_file, inference or {}
+
+
+def saved_safety_select(path: str | Path, cfg: dict | None = None) -> tuple[str, ...] | None:
+    """The safety checks a planner checkpoint plans with when loaded (None: none), from its ``config.json``
+    (``cfg``: that file's content, when already read)."""
+    cfg_file, inference = _saved_inference(path, cfg)
+    terms = inference.get("safety_select")
     if terms is not None and (not isinstance(terms, list) or not all(isinstance(t, str) for t in terms)):
         raise CheckpointError(f"{cfg_file}: field 'inference.safety_select' must be a list of check names or null")
     return tuple(terms) if terms else None
@@ -336,12 +342,10 @@ def saved_safety_select(path: str | Path, cfg: dict | None = None) -> tuple[str,
 
 def saved_fallback(path: str | Path, cfg: dict | None = None) -> str | None:
     """The selection's fallback a planner checkpoint plans with (``inference.fallback``; None: none)."""
-    cfg_file = Path(path) / "config.json"
-    cfg = read_json(cfg_file, CheckpointError) if cfg is None else cfg
-    inference = cfg.get("inference") if isinstance(cfg, dict) else None
-    fb = inference.get("fallback") if isinstance(inference, dict) else None
     from trajhf_rl.modules.safety_select import FALLBACKS
 
+    cfg_file, inference = _saved_inference(path, cfg)
+    fb = inference.get("fallback")
     if fb is not None and fb not in FALLBACKS:
         raise CheckpointError(
             f"{cfg_file}: field 'inference.fallback' must be one of {list(FALLBACKS)} or null, got {fb!r}"

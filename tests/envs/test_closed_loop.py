@@ -119,6 +119,17 @@ def test_drive_episode_with_a_planner(tiny_planner_dir):
     assert log.ego.shape == (log.num_frames, 5) and log.reference_x.shape == (log.num_frames,)
 
 
+def test_drive_episode_calls_on_plan_at_each_replan_before_the_plan_is_driven(tiny_planner_dir):
+    from trajhf_rl.modules.planner import load_planner
+
+    p = load_planner(tiny_planner_dir)
+    env = ClosedLoopEpisode(p.schema, "highway", duration_s=2.0, replan_hz=1.0)
+    seen = []
+    log = drive_episode(p, env, seed=0, k=2, on_plan=lambda scene, out: seen.append((env.frame, out.get("plan").shape)))
+    assert [f for f, _ in seen] == list(log.plan_frames)  # one call per replan, at the frame the plan starts
+    assert all(tuple(shape[:2]) == (1, p.schema.future) for _, shape in seen)
+
+
 def test_cli_closed_loop(tiny_planner_dir, tmp_path):
     r = subprocess.run(
         [

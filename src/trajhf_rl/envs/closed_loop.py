@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -563,11 +564,15 @@ def drive_episode(
     k: int = 8,
     generator: torch.Generator | None = None,
     scenes: list | None = None,
+    on_plan: Callable[[TensorDict, TensorDict], None] | None = None,
 ) -> EpisodeLog:
     """One closed-loop episode with ``planner`` (its EM-aggregated plan of K samples) in the loop.
 
     With ``scenes`` (a list), every scene the planner was asked to plan from is appended to it (the
-    closed-loop states, e.g. as RL scenes: :func:`trajhf_rl.evaluation.closed_loop_eval.closed_loop_states`)."""
+    closed-loop states, e.g. as RL scenes: :func:`trajhf_rl.evaluation.closed_loop_eval.closed_loop_states`).
+    ``on_plan(scene, out)`` is called at every replan with the planner's output, before the plan is
+    driven, while ``env`` still holds that replan's traffic (e.g.
+    :func:`trajhf_rl.evaluation.anatomy.collision_anatomy` records what the safety checks saw)."""
     dev = next(planner.parameters()).device
     g = generator or torch.Generator(device=dev).manual_seed(seed)
     scene = env.reset(seed)
@@ -577,5 +582,7 @@ def drive_episode(
             scenes.append(scene)
         with torch.no_grad():
             out = planner.plan(scene.to(dev), k, generator=g)
+        if on_plan is not None:
+            on_plan(scene, out)
         scene = env.step(out.get("plan")[0].float().cpu().numpy())
     return env.log()

@@ -123,39 +123,34 @@ def collision_anatomy(
     """
     from tqdm.auto import tqdm
 
-    from trajhf_rl.envs.closed_loop import ClosedLoopEpisode, leader_gap
+    from trajhf_rl.envs.closed_loop import ClosedLoopEpisode, drive_episode, leader_gap
     from trajhf_rl.modules.safety_select import SELECT_TERMS, SafetySelectedPlanner
 
     checker = planner if isinstance(planner, SafetySelectedPlanner) else SafetySelectedPlanner(planner, SELECT_TERMS)
     env = ClosedLoopEpisode(planner.schema, suite, duration_s=duration_s)
-    dev = next(planner.parameters()).device
     out = []
-    planner.eval()
     for seed in tqdm(list(seeds), desc=f"anatomy {suite}", disable=not progress):
-        g = torch.Generator(device=dev).manual_seed(int(seed))
-        scene = env.reset(int(seed))
         ep = EpisodeAnatomy(seed=int(seed), collided=False)
-        while scene is not None:
+
+        def record(scene, res, ep=ep):
+            samples = res.get("samples")
             with torch.no_grad():
-                res = planner.plan(scene.to(dev), k, generator=g)
-                samples = res.get("samples")
                 passed = res.get("safety_passed") if "safety_passed" in res.keys() else checker.passed(scene, samples)
             plan = res.get("plan")[0].float().cpu()
             gap, front = leader_gap(env.road, env.ego)
-            lead = math.nan if front is None else float(front.speed)
             ep.replans.append(
                 Replan(
                     t=(env.frame - env.start_frame) * env.dt,
                     speed=float(env.ego.speed),
                     gap=gap,
-                    lead_speed=lead,
+                    lead_speed=math.nan if front is None else float(front.speed),
                     plan_end_speed=float(torch.linalg.vector_norm(plan[-1, :2] - plan[-2, :2]) / 0.5),
                     passed={n: int(passed[0, :, i].sum()) for i, n in enumerate(checker.term_names)},
                     k=int(samples.shape[1]),
                 )
             )
-            scene = env.step(plan.numpy())
-        log = env.log()
+
+        log = drive_episode(planner, env, int(seed), k=k, on_plan=record)
         hit = np.flatnonzero(log.collision)
         if hit.size:
             ep.collided = True

@@ -2,6 +2,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from tests.conftest import TINY
 from trajhf_rl import pipeline as pipeline_module
@@ -304,3 +305,29 @@ def test_a_run_folder_is_not_resumed_with_another_config(tmp_path):
     with pytest.raises(ValueError, match=r"another config \(data.mixture_scenes \(1200 -> 3000\).*force_resume=true"):
         pipeline_module.check_resume(tmp_path, full)
     pipeline_module.check_resume(tmp_path, {**full, "force_resume": True})
+
+
+def test_closed_loop_planners_give_the_baseline_the_finetuned_planners_inference(tmp_path):
+    from tests.conftest import tiny_planner
+    from trajhf_rl.diffusion.actions import ActionNormalizer
+    from trajhf_rl.modules.planner import copy_planner, saved_fallback, saved_safety_select
+    from trajhf_rl.pipeline import closed_loop_planners
+
+    norm = ActionNormalizer(torch.tensor([[10.0, 0.0]] * 8), torch.ones(8, 2))
+    tiny_planner(normalizer=norm).save_pretrained(tmp_path / "pre")
+    tiny_planner(seed=1, normalizer=norm).save_pretrained(tmp_path / "bare")
+    planners, bases, over = closed_loop_planners("aggressive", tmp_path / "pre", tmp_path / "bare", tmp_path / "b", {})
+    assert planners == {"w/o FT": tmp_path / "pre", "aggressive": tmp_path / "bare"}
+    assert bases == {"aggressive": "w/o FT"} and over == {} and not (tmp_path / "b").exists()
+
+    copy_planner(tmp_path / "bare", tmp_path / "sel", safety_select=["collision"], fallback="brake")
+    planners, bases, over = closed_loop_planners("aggressive", tmp_path / "pre", tmp_path / "sel", tmp_path / "b", {})
+    sel, base = "aggressive + safety selection (brake fallback)", "w/o FT + safety selection (brake fallback)"
+    assert saved_safety_select(tmp_path / "b" / "model") == ("collision",)  # driven the same way
+    assert saved_fallback(tmp_path / "b" / "model") == "brake"
+    assert bases == {sel: base, "aggressive": "w/o FT"} and over == {"aggressive": False}
+    assert set(planners) == {"w/o FT", base, "aggressive", sel}
+    planners, bases, _ = closed_loop_planners(
+        "aggressive", tmp_path / "pre", tmp_path / "sel", tmp_path / "b", {"bare_rows": False}
+    )
+    assert planners == {base: tmp_path / "b" / "model", sel: tmp_path / "sel"} and bases == {sel: base}

@@ -774,12 +774,14 @@ def closed_loop_planners(
     the selection, the bare finetuned one against bare w/o FT. Returns ``(planners, baselines,
     safety_select overrides)`` for :func:`closed_loop`.
     """
+    from trajhf_rl.modules.checkpoint import CheckpointError
     from trajhf_rl.modules.planner import copy_planner, saved_fallback, saved_safety_select
 
-    terms = saved_safety_select(final)
+    cfg = jsonio.read_json(final / "config.json", CheckpointError)
+    terms = saved_safety_select(final, cfg)
     if not terms:
         return {"w/o FT": pretrained, name: final}, {name: "w/o FT"}, {}
-    fallback = saved_fallback(final)
+    fallback = saved_fallback(final, cfg)
     copy_planner(pretrained, baseline_dir / "model", safety_select=list(terms), fallback=fallback)
     how = "safety selection" + (f" ({fallback} fallback)" if fallback else "")
     sel, base = f"{name} + {how}", f"w/o FT + {how}"

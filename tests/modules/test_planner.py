@@ -203,6 +203,10 @@ def test_copy_planner_sets_the_inference_and_bad_fields_are_named(tmp_path, high
     f.write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match=r"config.json: field 'inference.safety_select' must be a list"):
         load_planner(tmp_path / "base")
+    cfg["inference"] = ["collision"]
+    f.write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match=r"config.json: field 'inference' must be an object .*got list"):
+        load_planner(tmp_path / "base")
     cfg["inference"] = {"safety_select": ["brakes"]}
     f.write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match=r"inference.safety_select: safety selection terms \['brakes'\]"):

@@ -326,7 +326,9 @@ def _saved_inference(path: str | Path, cfg: dict | None) -> tuple[Path, dict]:
     cfg = read_json(cfg_file, CheckpointError) if cfg is None else cfg
     inference = cfg.get("inference") if isinstance(cfg, dict) else None
     if inference is not None and not isinstance(inference, dict):
-        raise CheckpointError(f"{cfg_file}: field 'inference.safety_select' must be a list of check names or null")
+        raise CheckpointError(
+            f"{cfg_file}: field 'inference' must be an object (safety_select, fallback), got {type(inference).__name__}"
+        )
     return cfg_file, inference or {}
 
 

@@ -239,3 +239,44 @@ def test_experiment_styles_run_apart_merge_through_records(tiny_run, tmp_path, m
     monkeypatch.setattr(provenance, "code_key", lambda: "another-code-version")
     with pytest.raises(ValueError, match="code_key is .*'another-code-version'"):
         results_main([*common, f"out={tmp_path / 'b'}", "run_styles=[aggressive@b]"])
+
+
+def test_recorded_driving_is_scored_without_a_normal_future_split(tiny_run, tmp_path):
+    """A style split of recorded driving (its card's source is not highway) has no normal counterfactual
+    future: the models are scored on the style and normal-episode splits, the report says why the
+    normal-future table is missing and gives the normal-episode meanADE ratio instead."""
+    import shutil
+
+    from trajhf_rl.experiments.model_eval import recorded_split
+
+    base = tmp_path / "recorded"
+    shutil.copytree(tiny_run[0], base, symlinks=True)
+    card = base / "data" / "aggressive" / "card.json"
+    assert not recorded_split(card.parent)  # generated data: the normal future is scored
+    meta = json.loads(card.read_text())
+    card.write_text(json.dumps({**meta, "source": "commonroad"}))
+    assert recorded_split(card.parent) and not recorded_split(tmp_path / "no-card")
+    docs = tmp_path / "results.md"
+    res = results_main(
+        [
+            f"styles={{aggressive@ngsim: {{folder: {base}, style: aggressive, source: ngsim}}}}",
+            f"out={tmp_path / 'exp'}",
+            f"docs={docs}",
+            *ONE_TINY_RL_ROW,
+            "ablations={}",
+            "dpo_beta_sweep=null",
+            "closed_loop.rows=[]",
+            "closed_loop.safety_select=[]",
+            "evaluate.k=2",
+            "evaluate.max_scenes=4",
+        ]
+    )
+    st = res["styles"]["aggressive@ngsim"]
+    assert not any(st["counterfactual"].values())  # nothing scored on a future nobody drove
+    rl = next(n for n in st["style"] if n.startswith("RL alone"))  # the name may say what the selection kept
+    assert st["style"][rl]["mean_ade"]["n"] == 1 and st["normal"][rl]["mean_ade"]["n"] == 1
+    text = docs.read_text()
+    assert "there is no normal-future split" in text and "### normal-future" not in text
+    assert "### normal-episode test split" in text
+    line = next(t for t in text.splitlines() if t.startswith(f"- {rl} vs w/o FT"))
+    assert "normal-future" not in line and "normal-episode minADE" in line and "meanADE" in line.split(";")[-2]

@@ -219,19 +219,36 @@ STYLE_SPLITS = (
     ("counterfactual", "normal-future (the style split's scenes, the normal counterfactual future)"),
     ("normal", "normal-episode"),
 )
+RECORDED_NOTE = (
+    "Recorded driving: the style split's scenes have no normal counterfactual future (nobody drove them "
+    "twice), so there is no normal-future split; the normal-episode split (the normal-driving dataset's "
+    "test split) is the normal-driving figure."
+)
+
+
+def _shown_splits(st: dict) -> list[tuple[str, str]]:
+    """The splits of ``STYLE_SPLITS`` that any row was scored on (recorded driving has no normal-future split)."""
+    return [(sp, label) for sp, label in STYLE_SPLITS if any(st.get(sp, {}).values())]
 
 
 def _versus_line(name: str, target: str, st: dict) -> str:
-    a, base, cf, nm = st["style"][name], st["style"][WO_FT], st["counterfactual"], st["normal"]
+    a, base, nm = st["style"][name], st["style"][WO_FT], st["normal"]
+    cf = st["counterfactual"] if any(st.get("counterfactual", {}).values()) else None
+    future = (
+        f"normal-future minADE {fmt(cf[name].get('min_ade'))} against w/o FT's {fmt(cf[WO_FT].get('min_ade'))} "
+        f"({ratio(cf[name], cf[WO_FT], 'min_ade')}), "
+        if cf
+        else ""
+    )
+    missed = f"normal-future {fmt(cf[name].get('missed'))} (w/o FT {fmt(cf[WO_FT].get('missed'))}), " if cf else ""
     return (
         f"- {name} vs w/o FT on the {target} split: EM ADE {change(a, base, 'em_ade')}, meanADE "
         f"{change(a, base, 'mean_ade')}, minADE {change(a, base, 'min_ade')}; oracle BOE {fmt(a.get('boe_oracle'))} "
-        f"(wins {fmt(a.get('boe_oracle_wins'))}); normal-future minADE {fmt(cf[name].get('min_ade'))} against w/o FT's "
-        f"{fmt(cf[WO_FT].get('min_ade'))} ({ratio(cf[name], cf[WO_FT], 'min_ade')}), normal-episode minADE "
+        f"(wins {fmt(a.get('boe_oracle_wins'))}); {future}normal-episode minADE "
         f"{fmt(nm[name].get('min_ade'))} against {fmt(nm[WO_FT].get('min_ade'))} "
-        f"({ratio(nm[name], nm[WO_FT], 'min_ade')}); scenes missed by more than {MISSED_M:g} m: normal-future "
-        f"{fmt(cf[name].get('missed'))} (w/o FT {fmt(cf[WO_FT].get('missed'))}), normal-episode "
-        f"{fmt(nm[name].get('missed'))} ({fmt(nm[WO_FT].get('missed'))})."
+        f"({ratio(nm[name], nm[WO_FT], 'min_ade')}), meanADE {fmt(nm[name].get('mean_ade'))} against "
+        f"{fmt(nm[WO_FT].get('mean_ade'))} ({ratio(nm[name], nm[WO_FT], 'mean_ade')}); scenes missed by more than "
+        f"{MISSED_M:g} m: {missed}normal-episode {fmt(nm[name].get('missed'))} ({fmt(nm[WO_FT].get('missed'))})."
     )
 
 
@@ -248,7 +265,9 @@ def style_section(cfg: dict, style: str, group: _Groups, store: dict, figs: Path
     results["styles"][style] = st
     md = [f"## {style}", "", f"Pipeline folder: `{store['folder']}`; target style `{target}`.", ""]
     md += store["rm_lines"]["pipeline"] + [""]
-    for split, label in STYLE_SPLITS:
+    if len(_shown_splits(st)) < len(STYLE_SPLITS):
+        md += [RECORDED_NOTE, ""]
+    for split, label in _shown_splits(st):
         md += [f"### {label.format(target=target)} test split", "", *table(st[split], "model"), ""]
     md += [_versus_line(n, target, st) for n in names.values() if n != WO_FT and st["style"][n].get("min_ade")]
     md.append("")
@@ -283,7 +302,7 @@ def pooled_section(cfg: dict, group: _Groups, shown: list[str], results: dict) -
             "Every row's runs of every instance (seeds x instances); mean ± 95 % t-interval over all of them.",
             "",
         ]
-        for split, label in STYLE_SPLITS:
+        for split, label in _shown_splits(st):
             md += [f"### {label.format(target=target)} test split", "", *table(st[split], "model"), ""]
     return md
 

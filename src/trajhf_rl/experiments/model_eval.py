@@ -1,6 +1,8 @@
 """Scoring the models of a comparison experiment: every finetuned run and w/o FT on the style, the
 normal-future and the normal-episode test splits with the same sampling seed per experiment seed
-(cached per model under ``OUT/eval``), then the mean and 95 % t-interval over seeds.
+(cached per model under ``OUT/eval``), then the mean and 95 % t-interval over seeds. Recorded driving
+(a style split whose data card's ``source`` is not ``highway``) has no normal counterfactual future, so
+its models are scored on the style and normal-episode splits only.
 
 Examples:
     >>> runs = [{"splits": {"style": {"min_ade": 1.0}}}, {"splits": {"style": {"min_ade": 3.0}}}]
@@ -73,6 +75,8 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
             res["train_final"]["selected_iteration"] = summary["selection"]["selected_iteration"]
     for split in SPLITS:
         ds = base / "data" / ("normal" if split == "normal" else target)
+        if split == "counterfactual" and recorded_split(ds):
+            continue  # recorded driving: no normal counterfactual future to score
         test = SceneDataset(ds).split("test")[: int(ec["max_scenes"])]
         if split == "counterfactual":  # the style split's scenes with their normal future
             test = counterfactual_scenes(test, str(ds / "test"))
@@ -106,6 +110,19 @@ def evaluate_job(cfg: dict, style: str, tag: str, seed: int) -> dict:
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(res))
     return res
+
+
+def recorded_split(ds: Path) -> bool:
+    """Whether the dataset folder ``ds`` holds recorded driving (its ``card.json`` names a ``source``
+    other than ``highway``): no normal counterfactual future exists for its scenes. A folder without a
+    card is generated data (the counterfactual check then names what is missing)."""
+    card = Path(ds) / "card.json"
+    if not card.is_file():
+        return False
+    from trajhf_rl.jsonio import read_json
+
+    meta = read_json(card)
+    return isinstance(meta, dict) and meta.get("source", "highway") not in ("highway", None)
 
 
 def _wait_for(path: Path, timeout_s: float = 3600.0) -> torch.Tensor:
@@ -150,10 +167,13 @@ TRAIN_KEYS = ("kl_ref", "reward_group_std", "reward_mean", "selected_iteration")
 
 def aggregate(evals: list[dict], split: str) -> dict:
     """Mean, 95 % t-interval half-width and count over the runs (seeds) of each score on ``split`` and
-    of the last RL iterations' diagnostics."""
+    of the last RL iterations' diagnostics; {} when no run was scored on ``split`` (recorded driving has
+    no normal-future split)."""
     out: dict = {}
+    if not any(split in e["splits"] for e in evals):
+        return out
     for key in AGG_KEYS:
-        vals = [e["splits"][split].get(key) for e in evals]
+        vals = [e["splits"].get(split, {}).get(key) for e in evals]
         if any(v is not None for v in vals):
             m, h = ci95([v for v in vals if v is not None])
             out[key] = {"mean": m, "ci95": h, "n": sum(v is not None for v in vals)}

@@ -37,7 +37,9 @@ nav:
       - Overview: results/index.md
       - The main job: results/main_job.md
       - Behaviour kept through the redesign: results/redesign_check.md
-      - "Does RL earn its place? (aggressive)": results/anchored.md
+      - "Does RL earn its place? (generated)": results/anchored.md
+      - "Does RL earn its place? (NGSIM)": results/anchored_ngsim.md
+      - "DPGRPO ablations over seeds": results/ablations.md
       - Experiment tables: results/experiment.md
       - "Notes: closed loop": results/closed_loop.md
       - "Notes: DPGRPO": results/dpgrpo.md

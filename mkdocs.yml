@@ -40,6 +40,7 @@ nav:
       - "Does RL earn its place? (generated)": results/anchored.md
       - "Does RL earn its place? (NGSIM)": results/anchored_ngsim.md
       - "DPGRPO ablations over seeds": results/ablations.md
+      - "A style that survives closed loop": results/closed_loop_styles.md
       - Experiment tables: results/experiment.md
       - "Notes: closed loop": results/closed_loop.md
       - "Notes: DPGRPO": results/dpgrpo.md

@@ -169,6 +169,27 @@ def _n(v: float | None, digits: int = 3) -> str:
     return "-" if v is None or v != v else f"{v:.{digits}f}"
 
 
+def seed_line(res: dict) -> str:
+    """Which episode seeds a closed-loop result drove, and whether they are a named set.
+
+    Examples:
+        >>> seed_line({"episodes": 100, "record": {"settings": {"seed": 500000}}})
+        'episode seeds 500000 .. 500099, the test set: no setting was chosen on them'
+        >>> seed_line({"episodes": 50, "record": {"settings": {"seed": 7}}})
+        'episode seeds 7 .. 56'
+    """
+    from trajhf_rl.evaluation.closed_loop_eval import EPISODE_SEEDS
+
+    first = int(res["record"]["settings"]["seed"])
+    line = f"episode seeds {first} .. {first + int(res['episodes']) - 1}"
+    named = {v: k for k, v in EPISODE_SEEDS.items()}.get(first)
+    if named == "test":
+        return line + ", the test set: no setting was chosen on them"
+    if named is not None:
+        return line + f", the {named} set"
+    return line
+
+
 def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]:
     """The closed-loop table of the rows (mean over seeds, 95 % interval; rates pooled with Wilson
     intervals), each against its baseline and beside the profile's move."""
@@ -179,7 +200,8 @@ def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]
     lines = [
         f"### Closed loop ({suite}, {res['episodes']} episodes of {res['duration_s']:g} s per planner)",
         "",
-        f"Every planner drives the same seeded episodes (docs/closed_loop.md); the style oracle moves from w/o FT "
+        f"Every planner drives the same seeded episodes ({seed_line(res)}; docs/closed_loop.md); the style "
+        f"oracle moves from w/o FT "
         f"toward the `{target}` profile on the same episodes. w/o FT: PDMS {_n(wo['pdms'])}, at-fault collisions "
         f"{_n(wo['collision_rate'])}, off-road {_n(wo['offroad_rate'])}, {_n(wo['mean_speed'], 2)} m/s, headway "
         f"median {_n(wo['headway_median'], 2)} s. Profiles: "

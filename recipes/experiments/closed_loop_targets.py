@@ -32,13 +32,18 @@ def row_label(tag: str, names: list[str]) -> str:
 
 
 def targets_table(res: dict, style: str, ci95) -> list[str]:
-    """Markdown rows: per group of ``res['groups']`` its seeds, figures and each of ``style``'s targets."""
+    """Markdown rows: per finetuned group of ``res['groups']`` its baseline (w/o FT driven the same way), its
+    seeds, figures and each of ``style``'s targets; the baselines' own groups (``wo_ft...``) are not rows."""
     targets = TARGETS.get(style)
     if not targets:
         raise SystemExit(f"no closed-loop targets for style {style!r} (known: {sorted(TARGETS)})")
-    head = "| row | seeds | " + " | ".join(t[4] for t in targets) + " | all met |"
-    lines = [head, "|" + "---|" * (len(targets) + 3)]
+    head = "| row | baseline | seeds | " + " | ".join(t[4] for t in targets) + " | all met |"
+    lines = [head, "|" + "---|" * (len(targets) + 4)]
+    oracle = (res.get("style") or {}).get("oracle") or {}
     for tag, names in res["groups"].items():
+        if tag.startswith("wo_ft"):  # a baseline (w/o FT driven some way): the rows are checked against it
+            continue
+        base = (oracle.get(names[0]) or {}).get("baseline", "-")
         checks = check_targets(group_figures(res, names, ci95), style)
         cells = []
         for c in checks:
@@ -50,7 +55,9 @@ def targets_table(res: dict, style: str, ci95) -> list[str]:
             cells.append(f"{shown} {'met' if c['met'] else 'not met'}")
         ok = all(c["met"] for c in checks)
         lines.append(
-            f"| {row_label(tag, names)} | {len(names)} | " + " | ".join(cells) + f" | {'yes' if ok else 'no'} |"
+            f"| {row_label(tag, names)} | {base} | {len(names)} | "
+            + " | ".join(cells)
+            + f" | {'yes' if ok else 'no'} |"
         )
     return lines
 

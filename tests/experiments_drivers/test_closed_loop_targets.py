@@ -44,7 +44,7 @@ def _result() -> dict:
         "good seed1": _oracle(2.6, -0.8),
         "bad seed0": _oracle(2.5, -0.1, lc=0.3),
     }
-    groups = {"good": ["good seed0", "good seed1"], "bad": ["bad seed0"]}
+    groups = {"good": ["good seed0", "good seed1"], "bad": ["bad seed0"], "wo_ft+select": ["w/o FT + safety selection"]}
     return {"planners": planners, "style": {"oracle": oracle}, "groups": groups, "episodes": 200, "duration_s": 20.0}
 
 
@@ -72,6 +72,9 @@ def test_targets_table_means_over_seeds_and_thresholds():
     # PDMS 0.075 under the baseline's, lane changes away from the profile
     assert "2.500 not met" in bad and "| 0.100 not met |" in bad and "-0.075 not met" in bad
     assert bad.rstrip().endswith("| no |")
+    # each row names its baseline; the baseline is not itself a row checked against the targets
+    assert good.startswith("| good | w/o FT + safety selection | 2 |")
+    assert not any(line.startswith("| w/o FT") for line in lines)
 
 
 def test_targets_unknown_style_and_missing_oracle(tmp_path):

@@ -21,13 +21,9 @@ from pathlib import Path
 from trajhf_rl.experiments import ci95
 from trajhf_rl.experiments.targets import TARGETS, check_targets, group_figures
 
-WO_FT = "w/o FT"
 
-
-def row_label(tag: str, names: list[str]) -> str:
+def row_label(names: list[str]) -> str:
     """A group's shown name: the first planner's name without its seed suffix."""
-    if tag == "wo_ft":
-        return WO_FT
     return names[0].rsplit(" seed", 1)[0] if " seed" in names[0] else names[0]
 
 
@@ -55,9 +51,7 @@ def targets_table(res: dict, style: str, ci95) -> list[str]:
             cells.append(f"{shown} {'met' if c['met'] else 'not met'}")
         ok = all(c["met"] for c in checks)
         lines.append(
-            f"| {row_label(tag, names)} | {base} | {len(names)} | "
-            + " | ".join(cells)
-            + f" | {'yes' if ok else 'no'} |"
+            f"| {row_label(names)} | {base} | {len(names)} | " + " | ".join(cells) + f" | {'yes' if ok else 'no'} |"
         )
     return lines
 

@@ -14,6 +14,9 @@ Several experiment rows (``--tags rl_alone sl ppo dpo``: the closed-loop table p
 planners from anywhere (``--planner NAME=STYLE=PATH``, e.g. a pilot finetune; ``NAME`` groups the
 seeds of one configuration when it ends in ``seedN``) drive the same episodes.
 
+The JSON's ``record`` and the Markdown's first line say when it was written, the code version, the
+episode seeds and the command that wrote them.
+
 Usage:
     python recipes/experiments/closed_loop_styles.py --pretrained runs/pipeline-aggressive/pretrain/model \
         --runs runs/experiments/runs --tags rl_alone --styles aggressive defensive --seeds 3 \
@@ -24,15 +27,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import sys
+from datetime import datetime, timezone
 from pathlib import Path
 
 from trajhf_rl import jsonio
+from trajhf_rl.evaluation.closed_loop_eval import episode_seed
+from trajhf_rl.experiments.closed_loop_rows import seed_line
 from trajhf_rl.experiments.closed_loop_styles import (
     collect_planners,
     select_planners,
     styles_closed_loop,
     styles_report,
 )
+from trajhf_rl.experiments.provenance import code_key, code_version
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -100,6 +109,7 @@ def main(argv: list[str] | None = None) -> dict:
         bare = select_planners(args.bare, ckpts, groups)
     except ValueError as e:
         raise SystemExit(str(e)) from None
+    seeds = int(args.seeds_set) if args.seeds_set.isdigit() else args.seeds_set
     res = styles_closed_loop(
         ckpts,
         targets,
@@ -114,9 +124,17 @@ def main(argv: list[str] | None = None) -> dict:
         cache=args.cache,
         until_end_in_view_m=args.until_end_in_view,
         bare=bare,
-        seeds=int(args.seeds_set) if args.seeds_set.isdigit() else args.seeds_set,
+        seeds=seeds,
     )
     res["tags"], res["seeds"] = args.tags, args.seeds
+    stamp = {
+        "code": code_version(),
+        "code_key": code_key(),
+        "written": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "command": shlex.join(["python", "recipes/experiments/closed_loop_styles.py", *(argv or sys.argv[1:])]),
+        "episode_seeds": seed_line({"episodes": args.episodes, "record": {"settings": {"seed": episode_seed(seeds)}}}),
+    }
+    res = {"record": stamp, **res}
     others = [p.split("=", 1)[0] for p in args.planner]
     md = styles_report(
         res,
@@ -126,6 +144,10 @@ def main(argv: list[str] | None = None) -> dict:
         suite=args.suite,
         episodes=args.episodes,
         duration_s=args.duration,
+    )
+    md = (
+        f"Written by `recipes/experiments/closed_loop_styles.py` on {stamp['written']}; code version "
+        f"`{stamp['code']}`; {stamp['episode_seeds']}. Command: `{stamp['command']}`\n\n" + md
     )
     print(md)
     if args.out:

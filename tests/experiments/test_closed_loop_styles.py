@@ -3,6 +3,8 @@ scoring episodes only until the road's end comes into view."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -115,6 +117,12 @@ def test_main_reports_with_and_without_the_cut(tmp_path, monkeypatch, view):
     res = mod.main(argv + ([] if view is None else ["--until-end-in-view", str(view)]))
     md = out.with_suffix(".md").read_text()
     off = res["planners"]["late seed0"]["summary"]["offroad_rate"]
+    stamp = res["record"]
+    assert stamp["code"] and stamp["code_key"] and stamp["written"].endswith("UTC")
+    assert "--planner 'late seed0=aggressive=" in stamp["command"]  # the command, quoted to run again
+    assert stamp["episode_seeds"] == "episode seeds 500000 .. 500049, the test set: no setting was chosen on them"
+    assert md.startswith(f"Written by `recipes/experiments/closed_loop_styles.py` on {stamp['written']}; code version")
+    assert json.loads(out.read_text())["record"] == stamp
     if view is None:
         assert off == 1.0 and "Scored until" not in md and "scored_until_end_in_view" not in res
     else:

@@ -4,8 +4,8 @@
 # preset of each figure it holds; the full recipe is `preset=full` (the pipeline config's defaults).
 data:
   mixture_scenes: 1200
-  style_scenes: 1000
-  normal_scenes: 600
+  style_scenes: 800
+  normal_scenes: 480
 pretrain:
   steps: 1000
   eval: {every: 500}
@@ -17,7 +17,7 @@ finetune:
   iterations: 40
 safety_rounds:
   rounds: 1
-  episodes: 24
+  episodes: 16
 closed_loop:
   episodes: 4
 evaluate:

@@ -34,7 +34,7 @@ from pathlib import Path
 
 from trajhf_rl import jsonio
 from trajhf_rl.evaluation.closed_loop_eval import episode_seed
-from trajhf_rl.experiments.closed_loop_rows import seed_line
+from trajhf_rl.experiments.closed_loop_rows import episode_seed_line
 from trajhf_rl.experiments.closed_loop_styles import (
     collect_planners,
     select_planners,
@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> dict:
         "code_key": code_key(),
         "written": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "command": shlex.join(["python", "recipes/experiments/closed_loop_styles.py", *(argv or sys.argv[1:])]),
-        "episode_seeds": seed_line({"episodes": args.episodes, "record": {"settings": {"seed": episode_seed(seeds)}}}),
+        "episode_seeds": episode_seed_line(episode_seed(seeds), args.episodes),
     }
     res = {"record": stamp, **res}
     others = [p.split("=", 1)[0] for p in args.planner]

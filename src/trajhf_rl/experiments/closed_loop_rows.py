@@ -169,25 +169,34 @@ def _n(v: float | None, digits: int = 3) -> str:
     return "-" if v is None or v != v else f"{v:.{digits}f}"
 
 
-def seed_line(res: dict) -> str:
-    """Which episode seeds a closed-loop result drove, and whether they are a named set.
+def episode_seed_line(first: int, episodes: int) -> str:
+    """Which episode seeds ``episodes`` episodes from seed ``first`` are, and whether they are a named set.
 
     Examples:
-        >>> seed_line({"episodes": 100, "record": {"settings": {"seed": 500000}}})
+        >>> episode_seed_line(500000, 100)
         'episode seeds 500000 .. 500099, the test set: no setting was chosen on them'
-        >>> seed_line({"episodes": 50, "record": {"settings": {"seed": 7}}})
+        >>> episode_seed_line(7, 50)
         'episode seeds 7 .. 56'
     """
     from trajhf_rl.evaluation.closed_loop_eval import EPISODE_SEEDS
 
-    first = int(res["record"]["settings"]["seed"])
-    line = f"episode seeds {first} .. {first + int(res['episodes']) - 1}"
+    line = f"episode seeds {first} .. {first + episodes - 1}"
     named = {v: k for k, v in EPISODE_SEEDS.items()}.get(first)
     if named == "test":
         return line + ", the test set: no setting was chosen on them"
     if named is not None:
         return line + f", the {named} set"
     return line
+
+
+def seed_line(res: dict) -> str:
+    """:func:`episode_seed_line` of a closed-loop result (its first seed and episode count).
+
+    Examples:
+        >>> seed_line({"episodes": 100, "record": {"settings": {"seed": 500000}}})
+        'episode seeds 500000 .. 500099, the test set: no setting was chosen on them'
+    """
+    return episode_seed_line(int(res["record"]["settings"]["seed"]), int(res["episodes"]))
 
 
 def closed_loop_lines(cfg: dict, style: str, suite: str, res: dict) -> list[str]:
